@@ -1,0 +1,23 @@
+"""The ``concord`` command. Each module registers its subcommands; imports stay lazy so
+``concord synth`` never loads FastAPI or Celery."""
+
+from __future__ import annotations
+
+import typer
+
+from app.cli import data, engine, service
+
+cli = typer.Typer(
+    name="concord",
+    help="Concord: pseudo-label LiDAR sequences with a concordance of temporal teachers.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+data.register(cli)
+engine.register(cli)
+service.register(cli)
+
+
+def main() -> None:
+    cli()

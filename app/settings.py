@@ -1,0 +1,76 @@
+"""The one settings class, read from ``CONCORD_*`` environment variables.
+
+Defaults give the embedded mode: SQLite, a filesystem broker and blob storage, all under
+``CONCORD_DATA_DIR`` (``./concord-data``). Production sets a PostgreSQL URL and a Redis
+broker; nothing else changes.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CONCORD_", env_file=None, extra="ignore")
+
+    data_dir: Path = Field(Path("concord-data"), description="Root for embedded-mode state.")
+    database_url: str = Field("", description="SQLAlchemy URL; default sqlite:///<data_dir>/concord.db")
+    storage_dir: Path | None = Field(None, description="Blob directory; default <data_dir>/blobs")
+    broker_url: str = Field("", description="Celery broker; default filesystem broker in <data_dir>")
+    result_backend: str = Field("", description="Celery result backend (unused by jobs: state is in the DB)")
+
+    # HTTP
+    host: str = "127.0.0.1"
+    port: int = 8000
+    api_key_header: str = "X-API-Key"
+    max_upload_bytes: int = 2 * 1024**3
+    max_expanded_bytes: int = 8 * 1024**3
+    max_expansion_ratio: float = 50.0
+    max_archive_members: int = 200_000
+
+    # Worker
+    torch_threads: int = 1
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    worker_concurrency: int = 1
+    task_soft_time_limit_s: int = 6 * 3600
+    task_hard_time_limit_s: int = 6 * 3600 + 300
+    reconcile_interval_s: float = 30.0
+    reconcile_stale_after_s: float = 120.0
+    review_lease_s: int = 600
+
+    log_level: str = "INFO"
+
+    @model_validator(mode="after")
+    def _derive_defaults(self) -> Settings:
+        if not self.database_url:
+            self.database_url = f"sqlite:///{(self.data_dir / 'concord.db').resolve()}"
+        if self.storage_dir is None:
+            self.storage_dir = self.data_dir / "blobs"
+        if not self.broker_url:
+            self.broker_url = "filesystem://"
+        return self
+
+    @property
+    def blob_dir(self) -> Path:
+        assert self.storage_dir is not None
+        return self.storage_dir
+
+    @property
+    def broker_dir(self) -> Path:
+        """Folders of the embedded filesystem broker."""
+        return self.data_dir / "broker"
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.database_url.startswith("sqlite")
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Process-wide settings (cached; tests clear the cache after changing the env)."""
+    return Settings()

@@ -1,0 +1,1 @@
+"""Shipped data files: the official SemanticKITTI class maps (MIT, see SEMANTIC-KITTI-LICENSE)."""

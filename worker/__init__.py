@@ -1,0 +1,1 @@
+"""Celery app and tasks: thin wrappers that load inputs, call ``models``, store results."""
