@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from app.cli import data, engine, service
+from app.cli import data, engine, evaluate, service, synth, up
 
 cli = typer.Typer(
     name="concord",
@@ -14,9 +14,8 @@ cli = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-data.register(cli)
-engine.register(cli)
-service.register(cli)
+for module in (data, synth, engine, evaluate, service, up):
+    module.register(cli)
 
 
 def main() -> None:

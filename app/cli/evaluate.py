@@ -1,0 +1,9 @@
+"""``concord`` subcommands: evaluate."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(cli: typer.Typer) -> None:
+    """Attach this module's commands to the root CLI."""

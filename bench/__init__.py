@@ -1,0 +1,1 @@
+"""Benchmarks and the demo driver (not part of the test-suite)."""
