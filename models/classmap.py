@@ -109,7 +109,7 @@ class ClassMap:
         )
 
     def to_yaml(self) -> str:
-        """Serialise back to the SemanticKITTI YAML layout (round-trips through ``from_yaml_text``)."""
+        """Serialise to the SemanticKITTI YAML layout (round-trips through ``from_yaml_text``)."""
         doc = {
             "labels": dict(self.labels),
             "color_map": {k: list(v) for k, v in self.color_map.items()},
@@ -128,7 +128,9 @@ class ClassMap:
     @property
     def class_names(self) -> list[str]:
         """Name of every training id 0..K-1 (id 0 is the ignore class)."""
-        return [self.labels.get(self.learning_map_inv[i], f"class-{i}") for i in range(self.num_classes)]
+        return [
+            self.labels.get(self.learning_map_inv[i], f"class-{i}") for i in range(self.num_classes)
+        ]
 
     @property
     def evaluated_ids(self) -> list[int]:
@@ -141,13 +143,15 @@ class ClassMap:
             lut[raw] = train
         return lut
 
-    def to_train(self, raw: npt.NDArray[np.uint32], path: str | Path = "<labels>") -> npt.NDArray[np.int64]:
+    def to_train(
+        self, raw: npt.NDArray[np.uint32], path: str | Path = "<labels>"
+    ) -> npt.NDArray[np.int64]:
         """Raw uint32 labels (semantic id in the low 16 bits) -> training ids, shape kept.
 
         Raises :class:`UnknownLabelError` naming ``path`` when an id is not in the map.
         """
         sem = np.asarray(raw, dtype=np.uint32) & np.uint32(0xFFFF)
-        out = self._lut()[sem]
+        out: npt.NDArray[np.int64] = self._lut()[sem]
         if (out < 0).any():
             unknown = np.unique(sem[out < 0])[:10].tolist()
             raise UnknownLabelError(path, f"label ids {unknown} are not in class map {self.name!r}")

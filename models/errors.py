@@ -54,3 +54,7 @@ class UnreadableFileError(DataError):
 
 class LayoutError(DataError):
     code = "layout"
+
+
+class TimesCountError(DataError):
+    code = "times-count"

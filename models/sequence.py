@@ -8,6 +8,10 @@ a window reads only the frames it needs.
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+from collections.abc import Sequence as SequenceOf
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -15,18 +19,32 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from models.checks import check_sequence_arrays
 from models.errors import LayoutError, PoseCountError
 from models.formats.semantickitti import (
     camera_to_lidar_poses,
+    lidar_to_camera_poses,
     read_bin,
     read_label,
     read_poses,
     read_times,
     read_tr,
+    write_bin,
+    write_calib,
+    write_label,
+    write_poses,
+    write_times,
 )
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
+
+# Calibration written by write_sequence: KITTI-odometry-like pinhole intrinsics (px) and the
+# x offsets (m) of the four cameras, so the P0..P3 lines look like a real calib.txt.
+_FOCAL_PX = 718.856
+_CX_PX = 607.1928
+_CY_PX = 185.2157
+_CAMERA_OFFSETS_M = (0.0, -0.54, 0.06, -0.48)
 
 
 @dataclass(frozen=True)
@@ -51,11 +69,11 @@ class Window:
     @property
     def reference_mask(self) -> npt.NDArray[np.bool_]:
         """(M,) bool: points that belong to the reference scan ``X_0``."""
-        return self.t == 0
+        return np.asarray(self.t == 0)
 
 
 class Sequence:
-    """One sequence folder: ``velodyne/``, optional ``labels/``, ``poses.txt``, ``calib.txt``, ``times.txt``."""
+    """One sequence folder: ``velodyne/``, optional ``labels/``, ``poses.txt``, ``calib.txt``..."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
@@ -158,7 +176,7 @@ class Sequence:
 
 
 def find_sequences(path: str | Path) -> list[Sequence]:
-    """Sequences under a dataset root (``sequences/SS``), a ``sequences`` folder, or one sequence."""
+    """Sequences under a dataset root (``sequences/SS``), a ``sequences`` folder or one sequence."""
     p = Path(path)
     if (p / "velodyne").is_dir():
         return [Sequence(p)]
@@ -167,3 +185,77 @@ def find_sequences(path: str | Path) -> list[Sequence]:
     if not seqs:
         raise LayoutError(p, "no sequences found (expected sequences/SS/velodyne/*.bin)")
     return seqs
+
+
+# ---------------------------------------------------------------------------- writing
+def default_calib(tr: F64) -> dict[str, F64]:
+    """KITTI-like ``P0..P3`` camera projections (3x4 padded to 4x4) plus the given ``Tr``.
+
+    The projections use KITTI-odometry-like intrinsics with a stereo baseline so any tool that
+    expects the five lines of a SemanticKITTI ``calib.txt`` finds plausible values.
+    """
+    K = np.array([[_FOCAL_PX, 0.0, _CX_PX], [0.0, _FOCAL_PX, _CY_PX], [0.0, 0.0, 1.0]])
+    out: dict[str, F64] = {}
+    for n, offset_m in enumerate(_CAMERA_OFFSETS_M):
+        p = np.eye(4)
+        p[:3, :3] = K
+        p[:3, 3] = K @ np.array([offset_m, 0.0, 0.0])
+        out[f"P{n}"] = p
+    out["Tr"] = np.asarray(tr, dtype=np.float64)
+    return out
+
+
+def write_sequence(
+    root: str | Path,
+    scans: SequenceOf[npt.NDArray[np.float32]],
+    labels: SequenceOf[npt.NDArray[np.uint32]] | None,
+    poses_lidar: npt.NDArray[np.float64],
+    tr: npt.NDArray[np.float64],
+    times: npt.NDArray[np.float64],
+) -> None:
+    """Write a SemanticKITTI sequence folder from arrays.
+
+    ``scans``: F arrays ``(N_i, 4) float32`` x, y, z (m, LiDAR frame), intensity;
+    ``labels``: F arrays ``(N_i,) uint32`` raw ids (instance in the high 16 bits) or ``None``;
+    ``poses_lidar``: ``(F, 4, 4) float64`` LiDAR -> world; ``tr``: ``(4, 4)`` LiDAR -> camera;
+    ``times``: ``(F,) float64`` seconds. Writes ``velodyne/NNNNNN.bin``,
+    ``labels/NNNNNN.label``, ``poses.txt`` (camera frame ``Tr @ P @ inv(Tr)``), ``calib.txt``
+    (``P0..P3`` and ``Tr``) and ``times.txt``.
+
+    Every input is checked before anything is written; a new ``root`` is built in a temporary
+    sibling folder and renamed into place, so a failure leaves no half-written sequence.
+    """
+    out = Path(root)
+    poses = np.asarray(poses_lidar, dtype=np.float64)
+    trm = np.asarray(tr, dtype=np.float64)
+    tms = np.asarray(times, dtype=np.float64).reshape(-1)
+    check_sequence_arrays(out, scans, labels, poses, trm, tms)
+    if out.exists():
+        _write_sequence_files(out, scans, labels, poses, trm, tms)
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
+    try:
+        _write_sequence_files(tmp, scans, labels, poses, trm, tms)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _write_sequence_files(
+    out: Path,
+    scans: SequenceOf[npt.NDArray[np.float32]],
+    labels: SequenceOf[npt.NDArray[np.uint32]] | None,
+    poses: F64,
+    tr: F64,
+    times: F64,
+) -> None:
+    for i, scan in enumerate(scans):
+        write_bin(out / "velodyne" / f"{i:06d}.bin", scan)
+    if labels is not None:
+        for i, lab in enumerate(labels):
+            write_label(out / "labels" / f"{i:06d}.label", lab)
+    write_poses(out / "poses.txt", lidar_to_camera_poses(poses, tr))
+    write_calib(out / "calib.txt", dict(default_calib(tr)))
+    write_times(out / "times.txt", times)

@@ -1,4 +1,4 @@
-"""SemanticKITTI files: ``.bin`` scans, ``.label`` labels, ``poses.txt``, ``calib.txt``, ``times.txt``.
+"""SemanticKITTI files: ``.bin`` scans, ``.label`` labels, ``poses``/``calib``/``times.txt``.
 
 Scans are float32 ``(N, 4)`` = x, y, z, intensity in the LiDAR frame (m). Labels are uint32:
 semantic id in the low 16 bits, instance id in the high 16. Poses are stored in the camera
@@ -13,7 +13,13 @@ import numpy as np
 import numpy.typing as npt
 
 from models.atomic import atomic_open, atomic_write_text
-from models.errors import CalibrationError, DataError, NonFiniteError, ScanSizeError, UnreadableFileError
+from models.errors import (
+    CalibrationError,
+    DataError,
+    NonFiniteError,
+    ScanSizeError,
+    UnreadableFileError,
+)
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -34,7 +40,9 @@ def read_bin(path: str | Path, mmap: bool = True, check_finite: bool = False) ->
     except OSError as exc:
         raise UnreadableFileError(p, f"cannot read scan: {exc.strerror}") from exc
     if size % POINT_BYTES:
-        raise ScanSizeError(p, f"size {size} bytes is not a multiple of {POINT_BYTES} (x,y,z,i float32)")
+        raise ScanSizeError(
+            p, f"size {size} bytes is not a multiple of {POINT_BYTES} (x,y,z,i float32)"
+        )
     if size == 0:
         pts: F32 = np.zeros((0, 4), dtype=np.float32)
     elif mmap:
@@ -105,7 +113,9 @@ def _read_matrices(path: Path, what: str) -> F64:
         except ValueError as exc:
             raise DataError(path, f"line {lineno}: not a number ({exc})") from exc
         if len(vals) != 12:
-            raise DataError(path, f"line {lineno}: expected 12 numbers (3x4 matrix), got {len(vals)}")
+            raise DataError(
+                path, f"line {lineno}: expected 12 numbers (3x4 matrix), got {len(vals)}"
+            )
         rows.append(vals)
     mats = np.tile(np.eye(4), (len(rows), 1, 1))
     if rows:
@@ -146,7 +156,9 @@ def read_calib(path: str | Path) -> dict[str, F64]:
         except ValueError as exc:
             raise CalibrationError(p, f"line {lineno}: not a number ({exc})") from exc
         if len(vals) != 12:
-            raise CalibrationError(p, f"line {lineno}: {key.strip()} needs 12 numbers, got {len(vals)}")
+            raise CalibrationError(
+                p, f"line {lineno}: {key.strip()} needs 12 numbers, got {len(vals)}"
+            )
         m = np.eye(4)
         m[:3, :4] = np.asarray(vals).reshape(3, 4)
         out[key.strip()] = m
