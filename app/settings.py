@@ -42,6 +42,17 @@ class Settings(BaseSettings):
     reconcile_interval_s: float = 30.0
     reconcile_stale_after_s: float = 120.0
     review_lease_s: int = 600
+    # Worker part 2 (issue 5): queues, heartbeats, retries, scheduling
+    queue_training: str = "training"
+    queue_inference: str = "inference"
+    heartbeat_interval_s: float = 10.0
+    task_max_retries: int = 3
+    task_retry_backoff_s: float = 5.0
+    worker_prefetch: int = 1
+    beat_schedule_file: Path | None = Field(None, description="Beat state; default <data_dir>/celerybeat-schedule")
+    retrain_check_interval_s: float = 60.0
+    demo_sequences: int = 3
+    demo_frames: int = 30
 
     log_level: str = "INFO"
 
