@@ -1,0 +1,337 @@
+"""Per-point concordance of temporal teachers, and the two baselines (CT, ensemble).
+
+For every point and teacher ``t`` with softmax output ``y^t`` (over all K training ids):
+
+1. ``k_t = argmax_k y^t_k``                       (each teacher's label)
+2. ``T* = argmax_t max_k y^t_k``, ``k* = k_{T*}``, ``y* = y^{T*}_{k*}``
+3. ``c = min(1, y* + lam * #{t != T*: k_t == k*})``
+4. optionally ``label = ignore_id`` where ``c < theta`` (global, or per class indexed by k*).
+
+Tie rule (same as ``np.argmax``): the lowest class index wins among equal probabilities and
+the lowest teacher index wins among equal maxima. NaN or values outside ``[0, 1]`` are
+rejected with :class:`DataError`.
+
+Speed: the hot path is a single fused pass over ``(T, P, K)`` compiled with numba, because
+every NumPy formulation needs a reduction along the short, innermost K axis, which alone
+costs ~10x a contiguous ``max(axis=0)`` pass (measured: bench/concordance_speed.py). The
+NumPy formulation is kept as ``backend="numpy"`` (and as fallback when numba is missing);
+both give bit-identical results.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.errors import DataError
+
+IGNORE_ID = 0
+MAX_TEACHERS = 64  # the agreement bitmask is a uint64
+_RANGE_TOL = 1e-3  # softmax outputs may overshoot 1 by rounding
+
+Backend = Literal["auto", "numba", "numpy"]
+Theta = float | NDArray[np.float32] | None
+
+
+@dataclass(frozen=True)
+class PseudoLabels:
+    """Per-point pseudo-labels of one scan; every array has shape ``(P,)``.
+
+    ``label`` int64 k* (``ignore_id`` where thresholded out); ``confidence`` float32 c in
+    [0, 1]; ``votes`` uint8 number of teachers whose argmax is k* (1..T, T* included);
+    ``agreement`` uint64 bitmask, bit t set iff teacher t voted k*; ``entropy`` float32
+    entropy (nats) of the teachers' votes over classes; ``strongest`` int16 index of T*.
+    """
+
+    label: NDArray[np.int64]
+    confidence: NDArray[np.float32]
+    votes: NDArray[np.uint8]
+    agreement: NDArray[np.uint64]
+    entropy: NDArray[np.float32]
+    strongest: NDArray[np.int16]
+
+    @property
+    def num_points(self) -> int:
+        return int(self.label.shape[0])
+
+    def kept(self, ignore_id: int = IGNORE_ID) -> NDArray[np.bool_]:
+        """``(P,) bool``: points whose label is not the ignore id."""
+        return np.asarray(self.label != ignore_id)
+
+
+# ---------------------------------------------------------------------------- validation
+def _as_probs(probs: NDArray[Any], ndim: int, what: str) -> NDArray[np.float32]:
+    arr = np.asarray(probs)
+    if arr.ndim != ndim:
+        shape = "(T, P, K)" if ndim == 3 else "(P, K)"
+        raise DataError(what, f"expected a {ndim}-D {shape} array, got shape {arr.shape}")
+    if arr.shape[-1] < 1:
+        raise DataError(what, "needs at least one class (K >= 1)")
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise DataError(what, f"expected float probabilities, got dtype {arr.dtype}")
+    return np.ascontiguousarray(arr, dtype=np.float32)
+
+
+def _check_range(lo: NDArray[np.float32], hi: NDArray[np.float32], what: str) -> None:
+    """``lo``/``hi``: per-(teacher, point) min/max over K (NaN propagates into them)."""
+    if lo.size == 0:
+        return
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        raise DataError(what, "contains NaN or infinite probabilities")
+    if lo.min() < -_RANGE_TOL or hi.max() > 1 + _RANGE_TOL:
+        raise DataError(what, f"probabilities must lie in [0, 1], got [{lo.min()}, {hi.max()}]")
+
+
+def _check_lam(lam: float) -> float:
+    if not (math.isfinite(lam) and lam >= 0):
+        raise DataError("lambda", f"must be a finite number >= 0, got {lam}")
+    return float(lam)
+
+
+# ---------------------------------------------------------------------------- vote statistics
+def _vote_entropy(choice: NDArray[np.int64]) -> NDArray[np.float32]:
+    """Entropy (nats) of the class histogram of ``choice: (T, P)`` teacher votes -> ``(P,)``.
+
+    Uses ``H = -(1/T) sum_t log(n_t / T)`` with ``n_t`` the number of teachers voting like t,
+    which equals ``-sum_k p_k log p_k`` without a ``(P, K)`` histogram.
+    """
+    T = choice.shape[0]
+    same = np.zeros(choice.shape, dtype=np.float64)
+    for t in range(T):  # loops over teachers only
+        same += choice == choice[t]
+    ent = -np.log(same / T).sum(axis=0) / T
+    out: NDArray[np.float32] = np.maximum(ent, 0.0).astype(np.float32)  # -0.0 -> 0.0
+    return out
+
+
+def _votes_for(choice: NDArray[np.int64], label: NDArray[np.int64]) -> tuple[
+    NDArray[np.uint8], NDArray[np.uint64]
+]:
+    """Votes and agreement bitmask of ``choice: (T, P)`` for ``label: (P,)``."""
+    agree = choice == label[None, :]
+    votes = agree.sum(axis=0).astype(np.uint8)
+    bits = np.left_shift(np.uint64(1), np.arange(choice.shape[0], dtype=np.uint64))
+    mask = np.bitwise_or.reduce(np.where(agree, bits[:, None], np.uint64(0)), axis=0)
+    return votes, np.asarray(mask, dtype=np.uint64)
+
+
+# ---------------------------------------------------------------------------- numpy backend
+def _concordance_numpy(probs: NDArray[np.float32], lam: float) -> PseudoLabels:
+    P = probs.shape[1]
+    choice = probs.argmax(axis=2)  # (T, P) k_t, lowest class wins ties
+    top = np.take_along_axis(probs, choice[..., None], axis=2)[..., 0]  # (T, P) max_k y^t
+    _check_range(probs.min(axis=2), top, "probs")
+    strongest = top.argmax(axis=0)  # (P,) T*, lowest teacher wins ties
+    cols = np.arange(P)
+    label = choice[strongest, cols].astype(np.int64)
+    y_star = top[strongest, cols]
+    votes, agreement = _votes_for(choice, label)
+    conf = np.minimum(np.float32(1), y_star + np.float32(lam) * (votes.astype(np.float32) - 1))
+    return PseudoLabels(
+        label=label,
+        confidence=conf.astype(np.float32),
+        votes=votes,
+        agreement=agreement,
+        entropy=_vote_entropy(choice),
+        strongest=strongest.astype(np.int16),
+    )
+
+
+# ---------------------------------------------------------------------------- numba backend
+def _kernel_py(
+    probs: NDArray[np.float32],
+    lam: float,
+    choice: NDArray[np.int64],
+    label: NDArray[np.int64],
+    conf: NDArray[np.float32],
+    votes: NDArray[np.uint8],
+    agreement: NDArray[np.uint64],
+    entropy: NDArray[np.float32],
+    strongest: NDArray[np.int16],
+) -> int:
+    """Fused single pass; returns the number of out-of-range/NaN values (0 when valid).
+
+    ``choice`` is a ``(T, P)`` scratch buffer for the teachers' labels.
+    """
+    T, P, K = probs.shape
+    bad = 0
+    lam32 = np.float32(lam)
+    for p in range(P):
+        best_t = 0
+        best_v = np.float32(-1.0)
+        for t in range(T):
+            row = probs[t, p]
+            kk = 0
+            v = row[0]
+            for k in range(K):
+                x = row[k]
+                # NaN fails both comparisons and is counted as bad
+                if not (x >= -_RANGE_TOL and x <= 1.0 + _RANGE_TOL):
+                    bad += 1
+                if x > v:
+                    v = x
+                    kk = k
+            choice[t, p] = kk
+            if v > best_v:
+                best_v = v
+                best_t = t
+        ks = choice[best_t, p]
+        n = 0
+        mask = np.uint64(0)
+        h = 0.0
+        for t in range(T):
+            if choice[t, p] == ks:
+                n += 1
+                mask |= np.uint64(1) << np.uint64(t)
+            same = 0
+            for s in range(T):
+                if choice[s, p] == choice[t, p]:
+                    same += 1
+            h -= math.log(same / T)
+        label[p] = ks
+        c = best_v + lam32 * np.float32(n - 1)
+        conf[p] = c if c < 1.0 else np.float32(1.0)
+        votes[p] = n
+        agreement[p] = mask
+        entropy[p] = max(h / T, 0.0)
+        strongest[p] = best_t
+    return bad
+
+
+_kernel: Callable[..., int] | None = None
+_numba_failed = False
+
+
+def _get_kernel() -> Callable[..., int] | None:
+    """Compile the kernel on first use (cached on disk by numba); ``None`` without numba."""
+    global _kernel, _numba_failed
+    if _kernel is None and not _numba_failed:
+        try:
+            import numba
+        except ImportError:  # pragma: no cover - numba is a declared dependency
+            _numba_failed = True
+            return None
+        _kernel = numba.njit(cache=True, nogil=True, boundscheck=False)(_kernel_py)
+    return _kernel
+
+
+def _concordance_numba(probs: NDArray[np.float32], lam: float) -> PseudoLabels | None:
+    kernel = _get_kernel()
+    if kernel is None:
+        return None
+    T, P, _ = probs.shape
+    label = np.empty(P, dtype=np.int64)
+    conf = np.empty(P, dtype=np.float32)
+    votes = np.empty(P, dtype=np.uint8)
+    agreement = np.empty(P, dtype=np.uint64)
+    entropy = np.empty(P, dtype=np.float32)
+    strongest = np.empty(P, dtype=np.int16)
+    choice = np.empty((T, P), dtype=np.int64)
+    bad = kernel(probs, lam, choice, label, conf, votes, agreement, entropy, strongest)
+    if bad:
+        lo, hi = probs.min(axis=2), probs.max(axis=2)  # slow path only on bad input
+        _check_range(lo, hi, "probs")
+    return PseudoLabels(label, conf, votes, agreement, entropy, strongest)
+
+
+# ---------------------------------------------------------------------------- public API
+def concordance(
+    probs: NDArray[np.float32],
+    lam: float = 0.1,
+    theta: Theta = None,
+    ignore_id: int = IGNORE_ID,
+    backend: Backend = "auto",
+) -> PseudoLabels:
+    """Concordance pseudo-labels of ``T >= 1`` teachers.
+
+    ``probs``: ``(T, P, K)`` float32 softmax outputs (any float dtype is cast), T <= 64.
+    ``lam``: agreement bonus per agreeing other teacher (>= 0). ``theta``: ``None`` (no
+    threshold), a float, or a ``(K,)`` per-class array indexed by k*; points with
+    ``c < theta`` get ``ignore_id``. Returns :class:`PseudoLabels` of ``(P,)`` arrays.
+    """
+    arr = _as_probs(probs, 3, "probs")
+    T = arr.shape[0]
+    if not 1 <= T <= MAX_TEACHERS:
+        raise DataError("probs", f"needs 1..{MAX_TEACHERS} teachers, got T={T}")
+    lam = _check_lam(lam)
+    pl = _concordance_numba(arr, lam) if backend != "numpy" else None
+    if pl is None:
+        if backend == "numba":
+            raise RuntimeError("backend='numba' requested but numba is not installed")
+        pl = _concordance_numpy(arr, lam)
+    return pl if theta is None else apply_threshold(pl, theta, ignore_id, num_classes=arr.shape[2])
+
+
+def apply_threshold(
+    pl: PseudoLabels,
+    theta: float | NDArray[np.float32],
+    ignore_id: int = IGNORE_ID,
+    num_classes: int | None = None,
+) -> PseudoLabels:
+    """Set ``label = ignore_id`` where ``confidence < theta``; other fields are unchanged.
+
+    ``theta``: a float, or a ``(K,)`` float array of per-class thresholds indexed by the
+    point's label (``num_classes``, when given, is checked against K).
+    """
+    th = np.asarray(theta, dtype=np.float32)
+    if th.ndim == 0:
+        if not np.isfinite(th):
+            raise DataError("theta", f"must be finite, got {float(th)}")
+        below = pl.confidence < th
+    elif th.ndim == 1:
+        if num_classes is not None and th.shape[0] != num_classes:
+            raise DataError(
+                "theta", f"per-class theta has {th.shape[0]} entries, expected K={num_classes}"
+            )
+        if pl.num_points and int(pl.label.max()) >= th.shape[0]:
+            top = int(pl.label.max())
+            raise DataError("theta", f"per-class theta: {th.shape[0]} entries, label {top} occurs")
+        if not np.isfinite(th).all():
+            raise DataError("theta", "per-class thresholds must be finite")
+        below = pl.confidence < th[pl.label]
+    else:
+        raise DataError("theta", f"must be a number or a (K,) array, got shape {th.shape}")
+    return replace(pl, label=np.where(below, np.int64(ignore_id), pl.label).astype(np.int64))
+
+
+def confidence_threshold(
+    probs: NDArray[np.float32], theta: Theta = None, ignore_id: int = IGNORE_ID
+) -> PseudoLabels:
+    """CT baseline: one teacher's ``(P, K)`` probabilities; label = argmax, c = max prob."""
+    arr = _as_probs(probs, 2, "probs")
+    return concordance(arr[None], lam=0.0, theta=theta, ignore_id=ignore_id)
+
+
+def ensemble(
+    probs: NDArray[np.float32], theta: Theta = None, ignore_id: int = IGNORE_ID
+) -> PseudoLabels:
+    """Ensemble baseline ``E^{n,n,n}``: mean of ``(T, P, K)`` probabilities.
+
+    label = argmax of the mean, c = max of the mean; ``votes``/``agreement``/``entropy``
+    describe the individual teachers' argmax against that label; ``strongest`` is the
+    teacher with the highest probability for the label.
+    """
+    arr = _as_probs(probs, 3, "probs")
+    T = arr.shape[0]
+    if not 1 <= T <= MAX_TEACHERS:
+        raise DataError("probs", f"needs 1..{MAX_TEACHERS} teachers, got T={T}")
+    mean = arr.mean(axis=0, dtype=np.float32)
+    base = concordance(mean[None], lam=0.0)
+    choice = arr.argmax(axis=2)
+    votes, agreement = _votes_for(choice, base.label)
+    idx = np.broadcast_to(base.label[None, :, None], (T, arr.shape[1], 1))
+    on_label = np.take_along_axis(arr, idx, axis=2)
+    pl = PseudoLabels(
+        label=base.label,
+        confidence=base.confidence,
+        votes=votes,
+        agreement=agreement,
+        entropy=_vote_entropy(choice),
+        strongest=on_label[..., 0].argmax(axis=0).astype(np.int16),
+    )
+    return pl if theta is None else apply_threshold(pl, theta, ignore_id, num_classes=arr.shape[2])
