@@ -1,0 +1,260 @@
+"""Segmentation metrics, computed as the official SemanticKITTI evaluator does.
+
+Conventions of ``evaluate_semantics.py`` / ``auxiliary/np_ioueval.py`` that we replicate:
+
+- the confusion matrix has rows = prediction, columns = ground truth, over training ids
+  (raw ids go through the learning map first, semantic id = low 16 bits);
+- for the statistics only the *columns* of ignored classes are zeroed, so points whose
+  ground truth is ignored never count, while a point predicted as an ignored class with a
+  valid ground truth is a false negative of its true class;
+- ``IoU_k = tp / (tp + fp + fn + 1e-15)``; a class with empty union scores 0 and still
+  enters the mean; ``mIoU`` = mean over all non-ignored classes;
+- ``accuracy = sum(tp) / (sum(tp + fp) over non-ignored classes + 1e-15)``.
+
+Pseudo-label quality vs. ``theta`` (precision, coverage, mIoU of the kept points) is in
+:func:`precision_coverage`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.classmap import ClassMap
+from models.errors import DataError, LabelCountError, LayoutError
+from models.formats.semantickitti import read_label
+
+EPS = 1e-15  # the official evaluator's epsilon in the IoU and accuracy denominators
+IGNORE_ID = 0
+
+
+def confusion_matrix(
+    pred: NDArray[np.integer[Any]], gt: NDArray[np.integer[Any]], num_classes: int
+) -> NDArray[np.int64]:
+    """``(K, K) int64`` counts, rows = prediction, columns = ground truth.
+
+    ``pred``, ``gt``: same-shape integer training ids in ``[0, K)``.
+    """
+    p = np.asarray(pred).reshape(-1)
+    g = np.asarray(gt).reshape(-1)
+    if p.shape != g.shape:
+        raise DataError("pred", f"has {p.size} points but ground truth has {g.size}")
+    if p.size and (min(p.min(), g.min()) < 0 or max(p.max(), g.max()) >= num_classes):
+        raise DataError("pred", f"training ids must lie in [0, {num_classes - 1}]")
+    flat = p.astype(np.int64) * num_classes + g.astype(np.int64)
+    counts = np.bincount(flat, minlength=num_classes * num_classes)
+    return counts.reshape(num_classes, num_classes).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class IoUResult:
+    """Per-class IoU ``(K,) float64`` (ignored classes included, as the official code
+    returns them), mIoU and accuracy over the ``evaluated`` ids."""
+
+    iou: NDArray[np.float64]
+    miou: float
+    accuracy: float
+    class_names: list[str]
+    evaluated: list[int]
+    tp: NDArray[np.int64] = field(repr=False)
+    fp: NDArray[np.int64] = field(repr=False)
+    fn: NDArray[np.int64] = field(repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``miou``, ``accuracy``, ``iou`` per evaluated class name, counts."""
+        return {
+            "miou": self.miou,
+            "accuracy": self.accuracy,
+            "iou": {self.class_names[i]: float(self.iou[i]) for i in self.evaluated},
+            "evaluated": list(self.evaluated),
+            "tp": [int(self.tp[i]) for i in self.evaluated],
+            "fp": [int(self.fp[i]) for i in self.evaluated],
+            "fn": [int(self.fn[i]) for i in self.evaluated],
+        }
+
+
+def iou(
+    conf: NDArray[np.int64],
+    ignore: Iterable[int] = (IGNORE_ID,),
+    class_names: list[str] | None = None,
+) -> IoUResult:
+    """IoU, mIoU and accuracy from a ``(K, K)`` confusion matrix (rows = prediction)."""
+    c = np.array(conf, dtype=np.int64, copy=True)
+    if c.ndim != 2 or c.shape[0] != c.shape[1]:
+        raise DataError("confusion", f"must be square (K, K), got shape {c.shape}")
+    K = c.shape[0]
+    ign = sorted({int(i) for i in ignore if 0 <= int(i) < K})
+    evaluated = [k for k in range(K) if k not in ign]
+    c[:, ign] = 0
+    tp = np.diag(c).copy()
+    fp = c.sum(axis=1) - tp
+    fn = c.sum(axis=0) - tp
+    per_class = tp / (tp + fp + fn + EPS)
+    inc = np.asarray(evaluated, dtype=np.int64)
+    miou = float(per_class[inc].mean()) if inc.size else 0.0
+    accuracy = float(tp.sum() / (tp[inc].sum() + fp[inc].sum() + EPS))
+    names = class_names if class_names is not None else [f"class-{k}" for k in range(K)]
+    return IoUResult(per_class, miou, accuracy, list(names), evaluated, tp, fp, fn)
+
+
+class SegmentationEvaluator:
+    """Accumulates a confusion matrix over scans (training ids), like ``iouEval.addBatch``."""
+
+    def __init__(self, num_classes: int, ignore: Iterable[int] = (IGNORE_ID,)) -> None:
+        self.num_classes = num_classes
+        self.ignore = tuple(ignore)
+        self.conf = np.zeros((num_classes, num_classes), dtype=np.int64)
+        self.points = 0
+        self.scans = 0
+
+    def add(
+        self, pred_train_ids: NDArray[np.integer[Any]], gt_train_ids: NDArray[np.integer[Any]]
+    ) -> None:
+        """Add one scan: ``(N,)`` predicted and ground-truth training ids."""
+        self.conf += confusion_matrix(pred_train_ids, gt_train_ids, self.num_classes)
+        self.points += int(np.asarray(gt_train_ids).size)
+        self.scans += 1
+
+    def iou(self, class_names: list[str] | None = None) -> IoUResult:
+        return iou(self.conf, self.ignore, class_names)
+
+    def result(self, classmap: ClassMap | None = None) -> dict[str, Any]:
+        """JSON-ready dict: ``miou``, ``accuracy``, ``iou`` per class name, counts, confusion."""
+        res = self.iou(classmap.class_names if classmap is not None else None)
+        out = res.to_dict()
+        out.update(scans=self.scans, points=self.points, confusion=self.conf.tolist())
+        return out
+
+
+def _label_files(folder: Path) -> dict[str, Path]:
+    return {p.stem: p for p in sorted(folder.glob("*.label"))}
+
+
+def _sequence_pairs(
+    data_root: Path, pred_root: Path, seq: str, only_predicted: bool
+) -> list[tuple[Path, Path]]:
+    gt_dir = data_root / "sequences" / seq / "labels"
+    pr_dir = pred_root / "sequences" / seq / "predictions"
+    for d in (gt_dir, pr_dir):
+        if not d.is_dir():
+            raise LayoutError(d, "folder not found")
+    gts, prs = _label_files(gt_dir), _label_files(pr_dir)
+    missing = sorted(set(prs) - set(gts))
+    if missing:
+        raise LabelCountError(pr_dir, f"predictions without ground truth: {', '.join(missing[:5])}")
+    if not only_predicted and len(gts) != len(prs):
+        raise LabelCountError(
+            pr_dir, f"{len(prs)} prediction files but {len(gts)} label files in {gt_dir}"
+        )
+    return [(gts[k], prs[k]) for k in sorted(prs)]
+
+
+def discover_sequences(pred_root: Path) -> list[str]:
+    """Sequences of ``pred_root/sequences`` that have a ``predictions`` folder, sorted."""
+    seq_dir = pred_root / "sequences"
+    if not seq_dir.is_dir():
+        raise LayoutError(seq_dir, "folder not found")
+    return sorted(p.name for p in seq_dir.iterdir() if (p / "predictions").is_dir())
+
+
+def evaluate_folders(
+    data_root: Path,
+    pred_root: Path,
+    classmap: ClassMap,
+    sequences: list[str] | None = None,
+    only_predicted: bool = False,
+) -> dict[str, Any]:
+    """Official-style evaluation of ``PRED/sequences/SS/predictions/*.label`` against
+    ``DATA/sequences/SS/labels/*.label`` (both raw uint32 ids, mapped by ``classmap``).
+
+    ``sequences``: e.g. ``["08"]`` (numbers are zero-padded to two digits as the official
+    tool does); ``None`` = every sequence with a ``predictions`` folder in ``pred_root``.
+    Files are paired by name; unless ``only_predicted``, every label file needs a
+    prediction (the official tool asserts equal counts). Returns the
+    :meth:`SegmentationEvaluator.result` dict plus ``sequences``.
+    """
+    data_root, pred_root = Path(data_root), Path(pred_root)
+    for root in (data_root, pred_root):
+        if not root.is_dir():
+            raise LayoutError(root, "folder not found")
+    if sequences is None:
+        seqs = discover_sequences(pred_root)
+        if not seqs:
+            raise LayoutError(pred_root / "sequences", "no sequence has a predictions folder")
+    else:
+        seqs = [f"{int(s):02d}" if s.isdigit() else s for s in sequences]
+    ev = SegmentationEvaluator(classmap.num_classes, sorted(classmap.ignore))
+    for seq in seqs:
+        for gt_path, pr_path in _sequence_pairs(data_root, pred_root, seq, only_predicted):
+            gt = classmap.to_train(read_label(gt_path), gt_path)
+            pr = classmap.to_train(read_label(pr_path), pr_path)
+            if gt.shape != pr.shape:
+                raise LabelCountError(
+                    pr_path, f"{pr.size} predictions but {gt.size} labels in {gt_path}"
+                )
+            ev.add(pr, gt)
+    out = ev.result(classmap)
+    out["sequences"] = seqs
+    return out
+
+
+def precision_coverage(
+    pred: NDArray[np.int64],
+    confidence: NDArray[np.float32],
+    gt: NDArray[np.int64],
+    thetas: NDArray[np.float32],
+    ignore_id: int = IGNORE_ID,
+    num_classes: int | None = None,
+) -> dict[str, NDArray[Any]]:
+    """Pseudo-label quality as a function of the threshold.
+
+    ``pred``, ``gt``: ``(P,)`` training ids (``pred`` before or after thresholding);
+    ``confidence``: ``(P,)`` float32; ``thetas``: ``(J,)``. For each theta the *kept*
+    points have ``confidence >= theta``, a non-ignored prediction and a non-ignored ground
+    truth. Returns ``(J,)`` arrays: ``theta``; ``coverage`` = kept / points with non-ignored
+    ground truth; ``precision`` = accuracy of the kept points (NaN when none is kept);
+    ``miou`` = official-style mIoU of the kept points over the classes present in ``gt``
+    (absent classes would add the same 0 to every method); ``kept`` counts.
+    """
+    p = np.asarray(pred, dtype=np.int64).reshape(-1)
+    g = np.asarray(gt, dtype=np.int64).reshape(-1)
+    c = np.asarray(confidence, dtype=np.float32).reshape(-1)
+    th = np.atleast_1d(np.asarray(thetas, dtype=np.float32)).reshape(-1)
+    if not (p.shape == g.shape == c.shape):
+        raise DataError("pred", f"pred {p.shape}, confidence {c.shape} and gt {g.shape} differ")
+    top = max(int(p.max(initial=0)), int(g.max(initial=0))) + 1
+    K = int(num_classes) if num_classes is not None else top
+    if top > K or min(int(p.min(initial=0)), int(g.min(initial=0))) < 0:
+        raise DataError("pred", f"training ids must lie in [0, {K - 1}]")
+    J = th.shape[0]
+    order = np.argsort(th, kind="stable")
+    th_sorted = th[order]
+    # bin b = number of thetas <= c: a point is kept for sorted theta j iff b > j, so one
+    # 3-D histogram and a reversed cumulative sum give the confusion matrix of every theta
+    b = np.searchsorted(th_sorted, c, side="right")
+    valid = (g != ignore_id) & (p != ignore_id)
+    flat = (b[valid] * K + p[valid]) * K + g[valid]
+    hist = np.bincount(flat, minlength=(J + 1) * K * K).reshape(J + 1, K, K)
+    conf_sorted = np.cumsum(hist[::-1], axis=0)[::-1][1:]  # (J, K, K), row j: b > j
+    confs = np.empty_like(conf_sorted)
+    confs[order] = conf_sorted
+    present = set(np.unique(g[g != ignore_id]).tolist())
+    absent = [k for k in range(K) if k not in present] + [ignore_id]
+    kept = confs.sum(axis=(1, 2))
+    correct = np.trace(confs, axis1=1, axis2=2)
+    n_gt = int((g != ignore_id).sum())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(kept > 0, correct / np.maximum(kept, 1), np.nan)
+    miou = np.array([iou(confs[j], absent).miou if present else 0.0 for j in range(J)])
+    return {
+        "theta": th,
+        "coverage": (kept / max(n_gt, 1)).astype(np.float64),
+        "precision": precision.astype(np.float64),
+        "miou": miou.astype(np.float64),
+        "kept": kept.astype(np.int64),
+    }
