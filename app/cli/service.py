@@ -1,9 +1,103 @@
-"""``concord`` subcommands: service."""
+"""``concord`` subcommands: service (``serve``, ``admin create-key``, ``db upgrade``)."""
 
 from __future__ import annotations
 
 import typer
 
+from app.cli.errors import fail
+
 
 def register(cli: typer.Typer) -> None:
     """Attach this module's commands to the root CLI."""
+    admin = typer.Typer(help="Administration: API keys.", no_args_is_help=True)
+    db = typer.Typer(help="Database schema.", no_args_is_help=True)
+    cli.add_typer(admin, name="admin")
+    cli.add_typer(db, name="db")
+
+    @cli.command("serve")
+    def serve(
+        host: str | None = typer.Option(None, help="Bind address (default CONCORD_HOST)"),
+        port: int | None = typer.Option(None, help="Port (default CONCORD_PORT)"),
+        workers: int = typer.Option(1, min=1, help="uvicorn worker processes"),
+        migrate: bool = typer.Option(True, help="Run database migrations first"),
+    ) -> None:
+        """Run the HTTP API with uvicorn; settings come from CONCORD_* environment variables."""
+        import uvicorn
+
+        from app.db.migrate import upgrade
+        from app.settings import get_settings
+
+        settings = get_settings()
+        if migrate:
+            try:
+                upgrade(settings.database_url)
+            except Exception as exc:
+                raise fail(f"database {_safe_url(settings.database_url)}: {exc}") from None
+            # The parent must not hand its connection pool to forked workers.
+            from app.db.session import dispose_all
+
+            dispose_all()
+        uvicorn.run(
+            "app.main:app_from_env",
+            factory=True,
+            host=host or settings.host,
+            port=port or settings.port,
+            workers=workers,
+            log_level=settings.log_level.lower(),
+            access_log=False,
+        )
+
+    @db.command("upgrade")
+    def db_upgrade(revision: str = typer.Argument("head")) -> None:
+        """Apply migrations to CONCORD_DATABASE_URL (idempotent)."""
+        from app.db.migrate import current, upgrade
+        from app.settings import get_settings
+
+        url = get_settings().database_url
+        try:
+            upgrade(url, revision)
+            typer.echo(f"database at revision {current(url)}")
+        except Exception as exc:
+            raise fail(f"database {_safe_url(url)}: {exc}") from None
+
+    @admin.command("create-key")
+    def create_key(
+        role: str = typer.Option(..., help="annotator or admin"),
+        project: int | None = typer.Option(None, help="Scope the key to this project id"),
+        name: str = typer.Option("", help="A note to recognise the key by"),
+    ) -> None:
+        """Create an API key and print it once (only its hash is stored)."""
+        from app.auth import KeyRequestError
+        from app.auth import create_key as _create
+        from app.db.migrate import upgrade
+        from app.db.session import session_scope
+        from app.db.tables import AuditLog
+        from app.settings import get_settings
+
+        url = get_settings().database_url
+        try:
+            upgrade(url)
+            with session_scope(url) as session:
+                row, key = _create(session, role, project, name)
+                session.add(
+                    AuditLog(
+                        actor_key_id=None,
+                        action="key.create",
+                        target_type="api_key",
+                        target_id=str(row.id),
+                        details={"role": role, "project_id": project, "via": "cli"},
+                    )
+                )
+        except KeyRequestError as exc:
+            raise fail(str(exc)) from None
+        typer.echo(key)
+
+
+def _safe_url(url: str) -> str:
+    """The URL without its password, for error messages."""
+    from sqlalchemy.engine import make_url
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:
+        return "<unparseable URL>"

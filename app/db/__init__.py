@@ -1,0 +1,1 @@
+"""Persistence: SQLAlchemy tables, the per-process engine/session factory, migrations."""

@@ -1,0 +1,88 @@
+"""FastAPI dependencies: settings, DB session, blob store, the authenticated principal."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated
+
+from fastapi import Depends, Path, Request
+from sqlalchemy.orm import Session
+
+from app.auth import Principal, authenticate
+from app.db.session import session_scope
+from app.db.tables import Project
+from app.metrics import Metrics
+from app.problems import Problem, not_found
+from app.settings import Settings
+from app.storage import BlobStore
+
+MAX_ID = 2_147_483_647  # PostgreSQL INTEGER; larger ids would be a database error, not a 404
+
+
+def get_settings_dep(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_store(request: Request) -> BlobStore:
+    store: BlobStore = request.app.state.store
+    return store
+
+
+def get_metrics(request: Request) -> Metrics:
+    metrics: Metrics = request.app.state.metrics
+    return metrics
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """A session per request; committed when the handler returns, rolled back on error."""
+    # Looked up per call (cached per process id), so a forked server never reuses an engine.
+    with session_scope(request.app.state.settings.database_url) as session:
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+StoreDep = Annotated[BlobStore, Depends(get_store)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+
+
+def get_principal(request: Request, session: SessionDep) -> Principal:
+    """The caller of this request, from the API key header; 401 when missing or invalid."""
+    header = request.app.state.settings.api_key_header
+    key = request.headers.get(header)
+    challenge = {"WWW-Authenticate": f'ApiKey header="{header}"'}
+    if not key:
+        raise Problem(401, "unauthenticated", f"missing API key header {header}", headers=challenge)
+    principal = authenticate(session, key)
+    if principal is None:
+        raise Problem(401, "unauthenticated", "invalid or revoked API key", headers=challenge)
+    return principal
+
+
+def require(role: str) -> Callable[[Principal], Principal]:
+    """Dependency factory: the caller must hold ``role`` (admin implies annotator); else 403."""
+
+    def _check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+        if not principal.has_role(role):
+            raise Problem(403, "forbidden", f"this action needs the {role} role")
+        return principal
+
+    return _check
+
+
+Annotator = Annotated[Principal, Depends(require("annotator"))]
+Admin = Annotated[Principal, Depends(require("admin"))]
+
+ProjectId = Annotated[int, Path(ge=1, le=MAX_ID, description="Project id")]
+SequenceId = Annotated[int, Path(ge=1, le=MAX_ID, description="Sequence id")]
+FrameIndex = Annotated[int, Path(ge=0, le=MAX_ID, description="Frame index within the sequence")]
+ModelId = Annotated[int, Path(ge=1, le=MAX_ID, description="Model version id")]
+
+
+def visible_project(session: Session, principal: Principal, project_id: int) -> Project:
+    """The project if it exists and the key may see it; 404 otherwise (scoped keys see one)."""
+    project = session.get(Project, project_id) if principal.can_see(project_id) else None
+    if project is None:
+        raise not_found("project", project_id)
+    return project

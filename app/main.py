@@ -1,0 +1,62 @@
+"""The FastAPI application factory."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from app import problems
+from app.metrics import Metrics, MetricsMiddleware
+from app.routes import routers
+from app.settings import Settings, get_settings
+from app.storage import BlobStore
+
+API_PREFIX = "/api/v1"
+
+DESCRIPTION = """Annotation assist for LiDAR sequences: upload SemanticKITTI sequences, let a
+concordance of temporal teachers pseudo-label them, review, and download labels.
+
+Every endpoint except health needs an API key in the `X-API-Key` header (configurable).
+Every error is an RFC 9457 `application/problem+json` object."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app for ``settings`` (default: from ``CONCORD_*`` env).
+
+    Health routes live at the root (``/healthz``, ``/readyz``, ``/metrics``); everything else
+    under ``/api/v1``. No database connection is opened here: engines are created lazily per
+    process (see :mod:`app.db.session`).
+    """
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        yield
+        from app.db.session import dispose_all
+
+        dispose_all()
+
+    app = FastAPI(
+        title="Concord",
+        version="0.1.0",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    metrics = Metrics()
+    app.state.settings = settings
+    app.state.store = BlobStore(settings.blob_dir)
+    app.state.metrics = metrics
+    problems.install(app)
+    for router, prefix in routers(API_PREFIX):
+        app.include_router(router, prefix=prefix)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    logging.getLogger("concord").setLevel(settings.log_level)
+    return app
+
+
+def app_from_env() -> FastAPI:
+    """Factory for ``uvicorn --factory app.main:app_from_env``."""
+    return create_app(get_settings())

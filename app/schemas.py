@@ -1,0 +1,215 @@
+"""Pydantic request and response models of the HTTP API."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+
+# No control characters (NUL would be a database error) and no path separators.
+Name = Annotated[
+    str, StringConstraints(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f/\\]+$")
+]
+Split = Literal["labeled", "unlabeled", "validation"]
+ReviewStatus = Literal["none", "pending", "accepted", "rejected", "corrected"]
+Role = Literal["annotator", "admin"]
+MAX_RANGE = 16
+T = TypeVar("T")
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    status: Literal["ok"]
+    checks: dict[str, str]
+
+
+# ---------------------------------------------------------------------------- projects
+class ProjectSettings(BaseModel):
+    """Concordance and retraining settings of a project (all optional on update)."""
+
+    model_config = ConfigDict(populate_by_name=True, extra="forbid")
+
+    teacher_ranges: list[Annotated[int, Field(ge=1, le=MAX_RANGE)]] | None = Field(
+        None, min_length=1, max_length=8, description="Temporal range n of each teacher T_{-n:n}"
+    )
+    student_past: int | None = Field(
+        None, ge=0, le=MAX_RANGE, description="Student window past frames"
+    )
+    student_future: int | None = Field(
+        None, ge=0, le=0, description="Student is online: 0 future frames"
+    )
+    lambda_: float | None = Field(
+        None, alias="lambda", ge=0.0, le=1.0, description="Agreement bonus λ"
+    )
+    theta: float | None = Field(None, ge=0.0, le=1.0, description="Confidence threshold θ")
+    retrain_after_n_accepted: int | None = Field(None, ge=1, le=1_000_000)
+    retrain_cron: (
+        Annotated[str, StringConstraints(max_length=100, pattern=r"^[0-9*/,\- ]+$")] | None
+    ) = Field(None, description="Five-field cron expression, e.g. '0 3 * * *'")
+    review_settings: dict[str, float | int | str | bool] | None = None
+
+    @field_validator("retrain_cron")
+    @classmethod
+    def _five_fields(cls, v: str | None) -> str | None:
+        if v is not None and len(v.split()) != 5:
+            raise ValueError("cron expression needs 5 fields")
+        return v
+
+
+class ProjectCreate(ProjectSettings):
+    name: Name
+    class_map: Literal["semantic-kitti", "semantic-kitti-all", "custom"] = Field(
+        "semantic-kitti",
+        description="A built-in SemanticKITTI map, or 'custom' with class_map_yaml",
+    )
+    class_map_yaml: Annotated[str, StringConstraints(max_length=1_000_000)] | None = Field(
+        None, description="A class map YAML in the semantic-kitti.yaml format (class_map='custom')"
+    )
+    task_type: Literal["segmentation"] = "segmentation"
+
+
+class ProjectOut(BaseModel):
+    model_config = ConfigDict(populate_by_name=True)
+
+    id: int
+    name: str
+    class_map_name: str
+    task_type: str
+    teacher_ranges: list[int]
+    student_past: int
+    student_future: int
+    lambda_: float = Field(serialization_alias="lambda")
+    theta: float
+    retrain_after_n_accepted: int | None
+    retrain_cron: str | None
+    review_settings: dict[str, Any]
+    num_classes: int
+    created_at: dt.datetime
+    updated_at: dt.datetime
+
+
+# ---------------------------------------------------------------------------- sequences
+class SequenceCreate(BaseModel):
+    """An empty sequence to be filled frame by frame."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: Name
+
+
+class SequenceOut(BaseModel):
+    id: int
+    project_id: int
+    name: str
+    frame_count: int
+    content_hash: str | None
+    source: str
+    labeled_frames: int
+    created_at: dt.datetime
+
+
+class FrameOut(BaseModel):
+    sequence_id: int
+    index: int
+    name: str
+    point_count: int
+    pose: list[list[float]] = Field(description="4x4 LiDAR pose (sensor -> world), row-major")
+    time_s: float | None
+    has_label: bool
+    split: Split
+    review_status: ReviewStatus
+    scan_url: str
+    label_url: str | None
+
+
+class SplitRequest(BaseModel):
+    """Set frame splits: explicit frames, and/or the first ``labeled_percent`` of each sequence.
+
+    With ``labeled_percent`` the first ``ceil(p% * F)`` frames of every sequence become
+    ``labeled`` (they must carry labels) and the rest ``unlabeled``; validation frames stay.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    labeled_percent: float | None = Field(None, gt=0.0, le=100.0)
+    sequence_ids: list[Annotated[int, Field(ge=1, le=2_147_483_647)]] | None = Field(
+        None,
+        max_length=10_000,
+        description="Limit to these sequences (default: all of the project)",
+    )
+    frames: list[FrameSplit] | None = Field(None, max_length=1_000_000)
+
+
+class FrameSplit(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    sequence_id: int = Field(ge=1, le=2_147_483_647)
+    index: int = Field(ge=0, le=2_147_483_647)
+    split: Split
+
+
+class SplitResult(BaseModel):
+    counts: dict[str, int]
+
+
+# ---------------------------------------------------------------------------- labels and models
+class LabelSetOut(BaseModel):
+    id: int
+    project_id: int
+    kind: str
+    model_version_id: int | None
+    job_id: int | None
+    frame_count: int
+    created_at: dt.datetime
+
+
+class ModelVersionOut(BaseModel):
+    id: int
+    project_id: int
+    role: str
+    window_past: int
+    window_future: int
+    config: dict[str, Any]
+    metrics: dict[str, Any]
+    promoted: bool
+    has_checkpoint: bool
+    job_id: int | None
+    created_at: dt.datetime
+
+
+# ---------------------------------------------------------------------------- keys
+class KeyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    role: Role
+    project_id: int | None = Field(None, ge=1, le=2_147_483_647)
+    name: Annotated[str, StringConstraints(max_length=200, pattern=r"^[^\x00-\x1f]*$")] = ""
+
+
+class KeyOut(BaseModel):
+    id: int
+    prefix: str
+    role: str
+    project_id: int | None
+    name: str
+    created_at: dt.datetime
+    revoked_at: dt.datetime | None
+
+
+class KeyCreated(KeyOut):
+    key: str = Field(description="The secret key; shown only in this response")
+
+
+class AuditOut(BaseModel):
+    id: int
+    actor_key_id: int | None
+    action: str
+    target_type: str
+    target_id: str | None
+    details: dict[str, Any]
+    at: dt.datetime
+
+
+class Page(BaseModel, Generic[T]):
+    items: list[T]
+    next_cursor: int | None = Field(None, description="Pass as ?cursor= for the next page")
