@@ -138,10 +138,25 @@ class ClassMap:
         return [i for i in range(self.num_classes) if i not in self.ignore]
 
     def _lut(self) -> npt.NDArray[np.int64]:
-        lut = np.full(0x10000, -1, dtype=np.int64)
-        for raw, train in self.learning_map.items():
-            lut[raw] = train
-        return lut
+        """(65536,) int64: raw semantic id -> training id, -1 for ids the map lacks."""
+        cached: npt.NDArray[np.int64] | None = self.__dict__.get("_lut_cache")
+        if cached is None:
+            cached = np.full(0x10000, -1, dtype=np.int64)
+            n = len(self.learning_map)
+            raw = np.fromiter(self.learning_map.keys(), dtype=np.int64, count=n)
+            cached[raw] = np.fromiter(self.learning_map.values(), dtype=np.int64, count=n)
+            # Frozen dataclass: cache via __dict__ (the map never changes after loading).
+            self.__dict__["_lut_cache"] = cached
+        return cached
+
+    def known_mask(self) -> npt.NDArray[np.bool_]:
+        """(65536,) bool: True for raw semantic ids present in ``learning_map``."""
+        return np.asarray(self._lut() >= 0)
+
+    def name_of(self, raw_id: int) -> str:
+        """Name of raw semantic id ``raw_id`` (low 16 bits), or ``unknown-<id>``."""
+        sem = int(raw_id) & 0xFFFF
+        return self.labels.get(sem, f"unknown-{sem}")
 
     def to_train(
         self, raw: npt.NDArray[np.uint32], path: str | Path = "<labels>"

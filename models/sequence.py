@@ -20,8 +20,9 @@ import numpy as np
 import numpy.typing as npt
 
 from models.checks import check_sequence_arrays
-from models.errors import LayoutError, PoseCountError
+from models.errors import LabelCountError, LayoutError, PoseCountError
 from models.formats.semantickitti import (
+    POINT_BYTES,
     camera_to_lidar_poses,
     lidar_to_camera_poses,
     read_bin,
@@ -45,6 +46,11 @@ _FOCAL_PX = 718.856
 _CX_PX = 607.1928
 _CY_PX = 185.2157
 _CAMERA_OFFSETS_M = (0.0, -0.54, 0.06, -0.48)
+
+
+def frame_order_key(stem: str) -> tuple[int, int, str]:
+    """Sort key for frame file stems: numeric order (``9`` < ``10``), then other names."""
+    return (0, int(stem), stem) if stem.isdigit() else (1, 0, stem)
 
 
 @dataclass(frozen=True)
@@ -80,7 +86,9 @@ class Sequence:
         vel = self.root / "velodyne"
         if not vel.is_dir():
             raise LayoutError(self.root, "not a sequence folder (no velodyne/ directory)")
-        self.frame_names: list[str] = sorted(p.stem for p in vel.glob("*.bin"))
+        self.frame_names: list[str] = sorted(
+            (p.stem for p in vel.glob("*.bin") if p.is_file()), key=frame_order_key
+        )
         if not self.frame_names:
             raise LayoutError(vel, "no .bin scans")
 
@@ -100,6 +108,10 @@ class Sequence:
     def scan(self, i: int) -> F32:
         """(N, 4) float32, memory-mapped."""
         return read_bin(self.scan_path(i))
+
+    def point_count(self, i: int) -> int:
+        """Points in frame ``i`` from the file size alone (no data read)."""
+        return self.scan_path(i).stat().st_size // POINT_BYTES
 
     def has_labels(self, i: int) -> bool:
         return self.label_path(i).is_file()
@@ -128,6 +140,7 @@ class Sequence:
 
     @cached_property
     def times(self) -> F64 | None:
+        """(F,) float64 seconds from ``times.txt``, or ``None`` without it."""
         p = self.root / "times.txt"
         return read_times(p) if p.is_file() else None
 
@@ -139,39 +152,51 @@ class Sequence:
         return [i, *range(lo, i), *range(i + 1, hi + 1)]
 
     def window(self, i: int, past: int = 0, future: int = 0) -> Window:
-        """Build the window ``X_{-past:future}`` around frame ``i`` (see :class:`Window`)."""
+        """Build the window ``X_{-past:future}`` around frame ``i`` (see :class:`Window`).
+
+        Reads only the window's frames (memory-mapped scans, their label files); each frame is
+        moved by one ``(4, 4)`` relative transform ``inv(pose_i) @ pose_f`` applied to all its
+        points at once. Raises :class:`LabelCountError` when a label file does not match its
+        scan, and :class:`LayoutError` when a multi-frame window lacks ``poses.txt``.
+        """
         frames = self.window_frames(i, past, future)
         poses = self.poses
         if poses is None and len(frames) > 1:
             raise LayoutError(self.root / "poses.txt", "needed for multi-frame windows but missing")
+        scans = [self.scan(f) for f in frames]
+        sizes = np.array([len(sc) for sc in scans], dtype=np.int64)
+        bounds = np.concatenate([[0], np.cumsum(sizes)])
+        total = int(bounds[-1])
+        points = np.empty((total, 4), dtype=np.float32)
+        labels = np.zeros(total, dtype=np.uint32)
+        labeled_frames = np.zeros(len(frames), dtype=bool)
         ref_inv = np.linalg.inv(poses[i]) if poses is not None else np.eye(4)
-        pts, ts, fr, labs, labeled = [], [], [], [], []
-        any_labels = False
-        for f in frames:
-            scan = self.scan(f)
-            xyz = np.asarray(scan[:, :3], dtype=np.float64)
-            if f != i and poses is not None:
-                rel = ref_inv @ poses[f]
-                xyz = xyz @ rel[:3, :3].T + rel[:3, 3]
-            block = np.empty((len(scan), 4), dtype=np.float32)
-            block[:, :3] = xyz
-            block[:, 3] = scan[:, 3]
-            pts.append(block)
-            ts.append(np.full(len(scan), f - i, dtype=np.int16))
-            fr.append(np.full(len(scan), f, dtype=np.int32))
+        for k, (f, scan) in enumerate(zip(frames, scans, strict=True)):
+            lo, hi = int(bounds[k]), int(bounds[k + 1])
+            if f == i or poses is None:
+                points[lo:hi] = scan
+            else:
+                # Relative transform in float64, applied in float32: < 1e-5 m error at 100 m.
+                rel = (ref_inv @ poses[f]).astype(np.float32)
+                np.matmul(scan[:, :3], rel[:3, :3].T, out=points[lo:hi, :3])
+                points[lo:hi, :3] += rel[:3, 3]
+                points[lo:hi, 3] = scan[:, 3]
             lab = self.labels(f)
-            labeled.append(np.full(len(scan), lab is not None, dtype=bool))
-            any_labels |= lab is not None
-            if lab is None:
-                lab = np.zeros(len(scan), dtype=np.uint32)
-            labs.append(lab)
+            if lab is not None:
+                if len(lab) != len(scan):
+                    raise LabelCountError(
+                        self.label_path(f), f"{len(lab)} labels for {len(scan)} points"
+                    )
+                labels[lo:hi] = lab
+                labeled_frames[k] = True
+        frame_ids = np.asarray(frames, dtype=np.int32)
         return Window(
             reference=i,
-            points=np.concatenate(pts),
-            t=np.concatenate(ts),
-            frame=np.concatenate(fr),
-            labels=np.concatenate(labs) if any_labels else None,
-            labeled=np.concatenate(labeled),
+            points=points,
+            t=np.repeat((frame_ids - i).astype(np.int16), sizes),
+            frame=np.repeat(frame_ids, sizes),
+            labels=labels if labeled_frames.any() else None,
+            labeled=np.repeat(labeled_frames, sizes),
         )
 
 

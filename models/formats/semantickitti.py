@@ -99,11 +99,18 @@ def join_label(semantic: npt.ArrayLike, instance: npt.ArrayLike | None = None) -
 
 
 # ---------------------------------------------------------------------------- poses / calib / times
-def _read_matrices(path: Path, what: str) -> F64:
+def _read_text(path: Path, what: str) -> str:
+    """UTF-8 text of a small metadata file; :class:`UnreadableFileError` naming it otherwise."""
     try:
-        text = path.read_text("utf-8")
+        return path.read_text("utf-8")
     except OSError as exc:
-        raise UnreadableFileError(path, f"cannot read {what}: {exc.strerror}") from exc
+        raise UnreadableFileError(path, f"cannot read {what}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise UnreadableFileError(path, f"{what} is not a text file ({exc.reason})") from exc
+
+
+def _read_matrices(path: Path, what: str) -> F64:
+    text = _read_text(path, what)
     rows = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -140,10 +147,7 @@ def write_poses(path: str | Path, poses: npt.ArrayLike) -> None:
 def read_calib(path: str | Path) -> dict[str, F64]:
     """Read ``calib.txt`` into ``{name: (4, 4) float64}`` (each 3x4 entry padded to 4x4)."""
     p = Path(path)
-    try:
-        text = p.read_text("utf-8")
-    except OSError as exc:
-        raise UnreadableFileError(p, f"cannot read calibration: {exc.strerror}") from exc
+    text = _read_text(p, "calibration")
     out: dict[str, F64] = {}
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -185,10 +189,24 @@ def write_calib(path: str | Path, calib: dict[str, npt.ArrayLike]) -> None:
 def read_times(path: str | Path) -> F64:
     """Read ``times.txt`` as ``(F,) float64`` seconds."""
     p = Path(path)
-    try:
-        return np.atleast_1d(np.loadtxt(p, dtype=np.float64, ndmin=1))
-    except (OSError, ValueError) as exc:
-        raise UnreadableFileError(p, f"cannot read times: {exc}") from exc
+    text = _read_text(p, "times")
+    vals: list[float] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 1:
+            raise DataError(p, f"line {lineno}: expected one time in seconds, got {len(fields)}")
+        try:
+            vals.append(float(fields[0]))
+        except ValueError as exc:
+            raise DataError(p, f"line {lineno}: not a number ({fields[0]!r})") from exc
+    out = np.asarray(vals, dtype=np.float64)
+    if not np.isfinite(out).all():
+        raise NonFiniteError(
+            p, f"time on line {int(np.flatnonzero(~np.isfinite(out))[0]) + 1} is NaN or inf"
+        )
+    return out
 
 
 def write_times(path: str | Path, times: npt.ArrayLike) -> None:
