@@ -54,6 +54,10 @@ class Settings(BaseSettings):
     demo_sequences: int = 3
     demo_frames: int = 30
 
+    # Data validation (issue 2): |R^T R - I| and |det R - 1| allowed in a rigid pose or Tr;
+    # poses on disk carry ~7 significant digits, so 1e-3 only flags real scale/shear.
+    pose_rigid_tol: float = Field(1e-3, gt=0)
+
     log_level: str = "INFO"
 
     @model_validator(mode="after")
