@@ -1,0 +1,263 @@
+"""Training/inference data: frame references, prepared windows, augmentation, batching.
+
+A :class:`FrameRef` names one reference frame: its sequence folder, index, and optionally
+a label file and a per-point confidence ``.npy`` that override the sequence's own
+``labels/`` (the service keeps accepted labels in blob storage; pseudo-labels live in a
+``PL`` folder). Neighbour indices are computed once per (frame, window) and cached,
+because the radius search is the CPU bottleneck; augmentation is applied afterwards with
+rigid (distance-preserving) transforms plus a small scale and jitter.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from models.classmap import ClassMap
+from models.errors import DataError, LabelCountError
+from models.formats.semantickitti import read_label
+from models.neighbors import gather_neighbors, voxel_subsample
+from models.networks.config import NetworkConfig
+from models.networks.inputs import NetInput
+from models.sequence import Sequence, Window
+
+F32 = npt.NDArray[np.float32]
+I64 = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One reference frame: ``sequence`` folder, frame ``index``, optional overrides.
+
+    ``labels``: uint32 raw-id ``.label`` file to use instead of ``sequence/labels/``;
+    ``confidence``: (P,) float32 ``.npy`` of per-point loss weights ``c`` (default 1).
+    """
+
+    sequence: Path
+    index: int
+    labels: Path | None = None
+    confidence: Path | None = None
+
+    def label_path(self) -> Path:
+        """The label file this reference trains on (override, else the sequence's own)."""
+        if self.labels is not None:
+            return self.labels
+        return Sequence(self.sequence).label_path(self.index)
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "sequence": str(self.sequence),
+            "index": self.index,
+            "labels": None if self.labels is None else str(self.labels),
+            "confidence": None if self.confidence is None else str(self.confidence),
+        }
+
+
+class AugmentConfig(BaseModel):
+    """Random z-rotation, x-flip, isotropic scale and per-point jitter (training only)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    rotate: bool = True
+    flip: bool = True
+    scale: tuple[float, float] = (0.95, 1.05)
+    jitter: float = Field(0.01, ge=0, description="Std of Gaussian xyz jitter (m).")
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A window ready for the network (NumPy; before augmentation).
+
+    ``window_xyz`` (M, 3) float32 m; ``window_feat`` (M, 2) float32 (t, intensity);
+    ``ref_xyz`` (R, 3) float32; ``nbr_idx`` (R, F*k) int64 into the window (padding repeats a
+    real point);
+    ``points`` (N, 4) float32 reference scan; ``point_to_ref`` (N,) int64;
+    ``labels`` (N,) int64 training ids or None; ``weights`` (N,) float32 or None.
+    """
+
+    window_xyz: F32
+    window_feat: F32
+    ref_xyz: F32
+    nbr_idx: I64
+    points: F32
+    point_to_ref: I64
+    labels: I64 | None = None
+    weights: F32 | None = None
+
+
+def prepare_window(window: Window, cfg: NetworkConfig, workers: int = 1) -> Prepared:
+    """Voxel reference points + capped per-frame radius search for one window (no labels).
+
+    Points of ``window`` outside the network's ``[-past, future]`` range are dropped, so a
+    wide window can be shared by several teachers.
+    """
+    keep = (window.t >= -cfg.past) & (window.t <= cfg.future)
+    pts = window.points[keep]
+    t = window.t[keep]
+    ref = t == 0
+    points0 = np.ascontiguousarray(pts[ref], dtype=np.float32)
+    ref_xyz, point_to_ref = voxel_subsample(points0[:, :3], cfg.encoder.voxel_size)
+    enc = cfg.encoder
+    offsets = cfg.offsets
+    nbr = gather_neighbors(
+        ref_xyz, pts, t, offsets, [enc.radius(o) for o in offsets], enc.k, workers
+    )
+    nbr = nbr.reshape(len(ref_xyz), -1)
+    # Pad empty neighbour slots with a point of the reference point's own voxel (always
+    # within reach): a duplicate never changes a max-pool, so the encoder needs no mask.
+    _, first = np.unique(point_to_ref, return_index=True)
+    own = np.flatnonzero(ref)[first]
+    nbr = np.where(nbr == len(pts), own[:, None], nbr)
+    feat = np.stack([t.astype(np.float32), pts[:, 3]], axis=1)
+    return Prepared(
+        window_xyz=np.ascontiguousarray(pts[:, :3], dtype=np.float32),
+        window_feat=feat,
+        ref_xyz=ref_xyz,
+        nbr_idx=nbr,
+        points=points0,
+        point_to_ref=point_to_ref,
+    )
+
+
+def load_targets(ref: FrameRef, n_points: int, classmap: ClassMap) -> tuple[I64, F32]:
+    """Training ids (N,) int64 and weights (N,) float32 for ``ref``'s reference scan.
+
+    Raises :class:`LabelCountError` / :class:`DataError` naming the file on a size mismatch
+    or a bad confidence array.
+    """
+    path = ref.label_path()
+    raw = read_label(path)
+    if len(raw) != n_points:
+        raise LabelCountError(path, f"{len(raw)} labels for {n_points} points")
+    labels = classmap.to_train(raw, path)
+    if ref.confidence is None:
+        return labels, np.ones(n_points, np.float32)
+    try:
+        conf = np.load(ref.confidence, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise DataError(ref.confidence, f"cannot read confidence array: {exc}") from exc
+    if conf.shape != (n_points,):
+        raise LabelCountError(
+            ref.confidence, f"confidence shape {conf.shape}, expected ({n_points},)"
+        )
+    if not np.isfinite(conf).all() or (conf < 0).any() or (conf > 1).any():
+        raise DataError(ref.confidence, "confidences must be finite and within [0, 1]")
+    return labels, conf.astype(np.float32)
+
+
+class WindowDataset:
+    """Prepared (cached) windows for a list of frame references and one network window."""
+
+    def __init__(
+        self,
+        refs: list[FrameRef],
+        cfg: NetworkConfig,
+        classmap: ClassMap | None = None,
+        cache_size: int = 4096,
+        workers: int = 1,
+    ) -> None:
+        self.refs = refs
+        self.cfg = cfg
+        self.classmap = classmap
+        self.workers = workers
+        self._cache: OrderedDict[int, Prepared] = OrderedDict()
+        self._cache_size = cache_size
+        self._sequences: dict[Path, Sequence] = {}
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def sequence(self, path: Path) -> Sequence:
+        if path not in self._sequences:
+            self._sequences[path] = Sequence(path)
+        return self._sequences[path]
+
+    def __getitem__(self, i: int) -> Prepared:
+        hit = self._cache.get(i)
+        if hit is not None:
+            self._cache.move_to_end(i)
+            return hit
+        ref = self.refs[i]
+        seq = self.sequence(ref.sequence)
+        prep = prepare_window(
+            seq.window(ref.index, self.cfg.past, self.cfg.future), self.cfg, self.workers
+        )
+        if self.classmap is not None:
+            labels, weights = load_targets(ref, len(prep.points), self.classmap)
+            prep = Prepared(**{**prep.__dict__, "labels": labels, "weights": weights})
+        self._cache[i] = prep
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return prep
+
+
+def augment(p: Prepared, aug: AugmentConfig, rng: np.random.Generator) -> Prepared:
+    """Same random similarity transform for window, reference points and scan; jitter per point."""
+    angle = rng.uniform(0, 2 * np.pi) if aug.rotate else 0.0
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    if aug.flip and rng.random() < 0.5:
+        rot = rot @ np.diag([1.0, -1.0, 1.0])
+    rot = (rot * rng.uniform(*aug.scale)).astype(np.float32)
+    wx = p.window_xyz @ rot.T
+    if aug.jitter > 0:
+        wx = wx + rng.normal(0, aug.jitter, wx.shape).astype(np.float32)
+    pts = p.points.copy()
+    pts[:, :3] = pts[:, :3] @ rot.T
+    return Prepared(**{**p.__dict__, "window_xyz": wx, "ref_xyz": p.ref_xyz @ rot.T, "points": pts})
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Network input plus flattened targets: ``labels`` (N,) int64, ``weights`` (N,) float32."""
+
+    inp: NetInput
+    labels: torch.Tensor | None
+    weights: torch.Tensor | None
+    sizes: list[int]
+
+
+def collate(items: list[Prepared]) -> Batch:
+    """Concatenate prepared windows; indices are offset so each sample stays separate."""
+    wx, wf, rx, nb, pts, p2r, pb, labs, wts = [], [], [], [], [], [], [], [], []
+    m_total = sum(len(p.window_xyz) for p in items)
+    m_off = r_off = 0
+    for b, p in enumerate(items):  # loop over samples, never points
+        m = len(p.window_xyz)
+        wx.append(p.window_xyz)
+        wf.append(p.window_feat)
+        rx.append(p.ref_xyz)
+        nb.append(np.where(p.nbr_idx == m, m_total, p.nbr_idx + m_off))
+        pts.append(p.points)
+        p2r.append(p.point_to_ref + r_off)
+        pb.append(np.full(len(p.points), b, np.int64))
+        if p.labels is not None and p.weights is not None:
+            labs.append(p.labels)
+            wts.append(p.weights)
+        m_off += m
+        r_off += len(p.ref_xyz)
+    wx.append(np.zeros((1, 3), np.float32))  # the sentinel row
+    wf.append(np.zeros((1, 2), np.float32))
+    inp = NetInput(
+        window_xyz=torch.from_numpy(np.concatenate(wx)),
+        window_feat=torch.from_numpy(np.concatenate(wf)),
+        ref_xyz=torch.from_numpy(np.concatenate(rx)),
+        nbr_idx=torch.from_numpy(np.concatenate(nb)),
+        points=torch.from_numpy(np.concatenate(pts)),
+        point_to_ref=torch.from_numpy(np.concatenate(p2r)),
+        point_batch=torch.from_numpy(np.concatenate(pb)),
+        batch_size=len(items),
+    )
+    full = len(labs) == len(items)
+    return Batch(
+        inp=inp,
+        labels=torch.from_numpy(np.concatenate(labs)) if full else None,
+        weights=torch.from_numpy(np.concatenate(wts)) if full else None,
+        sizes=[len(p.points) for p in items],
+    )

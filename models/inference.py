@@ -1,0 +1,243 @@
+"""Inference: per-point class probabilities from a checkpoint, and the pseudo-labeling
+pipeline (concordance, or the CT / ensemble baselines) writing SemanticKITTI-style files.
+
+Stable API used by the CLI and the service worker:
+
+- ``Predictor.load(path, device="auto")`` — load once, then
+  ``predict_probs(sequence, index) -> (P, K) float32`` for frame ``index`` of a sequence,
+  ``predict_scan(points (N, 4)) -> (N, K) float32`` for a lone scan.
+- ``pseudo_label_frames(teachers, sequence, indices, lam, theta, method)`` -> iterator of
+  ``(index, PseudoLabels)``; ``write_pseudo_labels(out_root, sequence_name, frame_name, pl,
+  classmap)`` writes one frame; ``pseudo_label_dataset(...)`` does all frames + manifest.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from models.atomic import atomic_write_bytes, atomic_write_text
+from models.checkpoint import Checkpoint, file_sha256, load_checkpoint
+from models.classmap import ClassMap
+from models.concordance import PseudoLabels, concordance, confidence_threshold, ensemble
+from models.dataset import Prepared, collate, prepare_window
+from models.errors import DataError
+from models.formats.semantickitti import write_label
+from models.networks.config import NetworkConfig
+from models.networks.device import resolve_device
+from models.networks.registry import build_network
+from models.sequence import Sequence, Window
+
+F32 = npt.NDArray[np.float32]
+Method = Literal["concordance", "ct", "ensemble"]
+METHODS: tuple[str, ...] = ("concordance", "ct", "ensemble")
+
+
+def probabilities(net: torch.nn.Module, prep: Prepared, device: torch.device) -> F32:
+    """Softmax of ``net`` on one prepared window: (N, K) float32 (eval mode, no grad)."""
+    net.eval()
+    with torch.inference_mode():
+        logits = net(collate([prep]).inp.to(device))
+        return torch.softmax(logits.float(), dim=1).cpu().numpy()
+
+
+class Predictor:
+    """A network loaded once from a checkpoint, ready to predict probabilities."""
+
+    def __init__(self, ckpt: Checkpoint, device: str = "auto", path: Path | None = None) -> None:
+        self.checkpoint = ckpt
+        self.config: NetworkConfig = ckpt.network
+        self.classmap: ClassMap = ckpt.classmap()
+        self.device = resolve_device(device)
+        self.path = path
+        self.version = file_sha256(path) if path is not None else ""
+        net = build_network(self.config)
+        net.load_state_dict(ckpt.state_dict)
+        self.net = net.to(self.device).eval()
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "auto") -> Predictor:
+        """Load ``path`` (a checkpoint file); :class:`DataError` naming it when unreadable."""
+        return cls(load_checkpoint(path), device=device, path=Path(path))
+
+    @property
+    def past(self) -> int:
+        return self.config.past
+
+    @property
+    def future(self) -> int:
+        return self.config.future
+
+    @property
+    def num_classes(self) -> int:
+        return self.config.num_classes
+
+    def describe(self) -> dict[str, Any]:
+        """Manifest entry: path, sha256, window, validation mIoU (if recorded)."""
+        return {
+            "path": str(self.path) if self.path else None,
+            "sha256": self.version,
+            "window": self.config.window_name,
+            "val_miou": self.checkpoint.metrics.get("val_miou"),
+        }
+
+    def predict_window(self, window: Window) -> F32:
+        """(P, K) float32 for the reference scan of ``window`` (extra frames are ignored)."""
+        return probabilities(self.net, prepare_window(window, self.config), self.device)
+
+    def predict_probs(self, sequence: Sequence, index: int) -> F32:
+        """(P, K) float32 class probabilities for every point of frame ``index``."""
+        return self.predict_window(sequence.window(index, self.past, self.future))
+
+    def predict_scan(self, points: npt.NDArray[np.float32]) -> F32:
+        """(N, K) float32 for a lone scan ``points`` (N, 4) with no temporal context."""
+        pts = np.ascontiguousarray(points, dtype=np.float32)
+        n = len(pts)
+        w = Window(0, pts, np.zeros(n, np.int16), np.zeros(n, np.int32), None, np.zeros(n, bool))
+        return self.predict_window(w)
+
+
+def combine(
+    probs: F32, method: Method, lam: float, theta: float | None, ct_teacher: int = 0
+) -> PseudoLabels:
+    """Pseudo-labels from ``probs`` (T, P, K) float32 by ``method``.
+
+    ``concordance``: the concordance rule over all teachers; ``ct``: teacher ``ct_teacher``
+    alone with a confidence threshold; ``ensemble``: mean of probabilities.
+    """
+    if method == "concordance":
+        return concordance(probs, lam=lam, theta=theta)
+    if method == "ct":
+        return confidence_threshold(probs[ct_teacher], theta=theta)
+    if method == "ensemble":
+        return ensemble(probs, theta=theta)
+    raise ValueError(f"unknown pseudo-label method {method!r}; choose from {METHODS}")
+
+
+def pseudo_label_frames(
+    teachers: list[Predictor],
+    sequence: Sequence,
+    indices: Iterable[int],
+    lam: float = 0.1,
+    theta: float | None = None,
+    method: Method = "concordance",
+    ct_teacher: int = 0,
+) -> Iterator[tuple[int, PseudoLabels]]:
+    """Yield ``(index, PseudoLabels)`` per frame; one widest window is built and shared."""
+    if not teachers:
+        raise ValueError("at least one teacher is needed")
+    past = max(t.past for t in teachers)
+    future = max(t.future for t in teachers)
+    for i in indices:
+        window = sequence.window(i, past, future)
+        probs = np.stack([t.predict_window(window) for t in teachers])
+        yield i, combine(probs, method, lam, theta, ct_teacher)
+
+
+def _npy_bytes(arr: npt.NDArray[Any]) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
+def write_pseudo_labels(
+    out_root: str | Path, sequence_name: str, frame_name: str, pl: PseudoLabels, classmap: ClassMap
+) -> None:
+    """Write one frame under ``out_root/sequences/SS/``: ``predictions/NNNNNN.label`` (uint32
+    raw ids, ignore -> 0), ``confidence/NNNNNN.npy`` (P,) float32, ``votes/NNNNNN.npy`` (P,)
+    uint8 agreement counts. Each file is written atomically."""
+    base = Path(out_root) / "sequences" / sequence_name
+    raw = np.where(pl.label == 0, np.uint32(0), classmap.to_raw(pl.label)).astype(np.uint32)
+    write_label(base / "predictions" / f"{frame_name}.label", raw)
+    atomic_write_bytes(
+        base / "confidence" / f"{frame_name}.npy", _npy_bytes(pl.confidence.astype(np.float32))
+    )
+    atomic_write_bytes(base / "votes" / f"{frame_name}.npy", _npy_bytes(pl.votes.astype(np.uint8)))
+
+
+@dataclass(frozen=True)
+class PseudoLabelPaths:
+    """Where :func:`write_pseudo_labels` puts a frame's files."""
+
+    labels: Path
+    confidence: Path
+    votes: Path
+
+    @classmethod
+    def of(cls, out_root: str | Path, sequence_name: str, frame_name: str) -> PseudoLabelPaths:
+        base = Path(out_root) / "sequences" / sequence_name
+        return cls(
+            base / "predictions" / f"{frame_name}.label",
+            base / "confidence" / f"{frame_name}.npy",
+            base / "votes" / f"{frame_name}.npy",
+        )
+
+
+def best_teacher(teachers: list[Predictor]) -> int:
+    """Index of the teacher with the highest recorded validation mIoU (else the first)."""
+    scores = [t.checkpoint.metrics.get("val_miou") for t in teachers]
+    if all(s is None for s in scores):
+        return 0
+    return int(np.argmax([-1.0 if s is None else float(s) for s in scores]))
+
+
+def pseudo_label_dataset(
+    teachers: list[Predictor],
+    frames: dict[Path, list[int]],
+    out_root: str | Path,
+    lam: float = 0.1,
+    theta: float | None = 0.9,
+    method: Method = "concordance",
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Pseudo-label ``frames`` (sequence folder -> frame indices) into ``out_root``.
+
+    Writes every frame's files, then ``out_root/manifest.json`` last (so a manifest means a
+    complete folder). Returns the manifest: teachers (path, sha256, window), method,
+    lambda, theta, frame/point counts and coverage (fraction of points not ignored).
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown pseudo-label method {method!r}; choose from {METHODS}")
+    classmap = teachers[0].classmap
+    for t in teachers[1:]:
+        if t.classmap.learning_map_inv != classmap.learning_map_inv:
+            raise DataError(
+                t.path or "<teacher>", "teachers were trained with different class maps"
+            )
+    ct = best_teacher(teachers)
+    total = sum(len(v) for v in frames.values())
+    done = points = kept = 0
+    per_seq: dict[str, list[int]] = {}
+    for root, indices in frames.items():
+        seq = Sequence(root)
+        for i, pl in pseudo_label_frames(teachers, seq, indices, lam, theta, method, ct):
+            write_pseudo_labels(out_root, seq.name, seq.frame_names[i], pl, classmap)
+            per_seq.setdefault(seq.name, []).append(i)
+            points += len(pl.label)
+            kept += int((pl.label != 0).sum())
+            done += 1
+            if progress is not None:
+                progress(done, total)
+    manifest: dict[str, Any] = {
+        "format": "concord-pseudo-labels/1",
+        "method": method,
+        "lambda": lam,
+        "theta": theta,
+        "teachers": [t.describe() for t in teachers],
+        "ct_teacher": ct if method == "ct" else None,
+        "classmap_yaml": classmap.to_yaml(),
+        "counts": {"frames": done, "points": points, "labeled_points": kept},
+        "coverage": kept / points if points else 0.0,
+        "frames": per_seq,
+        "sources": {Path(r).name: str(r) for r in frames},
+    }
+    atomic_write_text(Path(out_root) / "manifest.json", json.dumps(manifest, indent=2))
+    return manifest

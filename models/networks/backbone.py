@@ -1,0 +1,97 @@
+"""Default backbone (pure PyTorch): point MLP -> bird's-eye-view 2D U-Net -> point head.
+
+Per-point features of ``X_0`` (raw point + its voxel's time-aware feature) are max-scattered
+into a BEV grid, a small U-Net adds context, and the grid features are gathered back and
+concatenated with the point features, so every point of ``X_0`` gets logits.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from models.networks.config import BackboneConfig
+from models.networks.encoder import mlp
+from models.networks.inputs import NetInput
+
+# Raw point features: x, y, z, intensity, planar range.
+POINT_FEATURES = 5
+# Logit given to the ignore class 0 so it is never predicted (finite: safe in bf16 softmax).
+IGNORE_LOGIT = -1.0e4
+
+
+def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class UNet2d(nn.Module):
+    """U-Net with ``len(channels)`` levels (stride 2 between levels, nearest upsampling)."""
+
+    def __init__(self, cin: int, channels: tuple[int, ...]) -> None:
+        super().__init__()
+        self.down = nn.ModuleList()
+        prev = cin
+        for i, c in enumerate(channels):
+            self.down.append(_block(prev, c, stride=1 if i == 0 else 2))
+            prev = c
+        self.up = nn.ModuleList(
+            _block(channels[i + 1] + channels[i], channels[i])
+            for i in reversed(range(len(channels) - 1))
+        )
+        self.out_channels = channels[0]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skips = []
+        for block in self.down:
+            x = block(x)
+            skips.append(x)
+        for block, skip in zip(self.up, reversed(skips[:-1]), strict=True):
+            x = nn.functional.interpolate(x, size=skip.shape[-2:], mode="nearest")
+            x = block(torch.cat([x, skip], dim=1))
+        return x
+
+
+class BevUNetBackbone(nn.Module):
+    """Logits (N, K) for every reference-scan point from its encoder feature."""
+
+    def __init__(self, cfg: BackboneConfig, encoder_channels: int, num_classes: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        pc = cfg.point_channels
+        self.point_mlp = mlp([POINT_FEATURES + encoder_channels, pc, pc])
+        self.unet = UNet2d(pc, cfg.channels)
+        self.head = mlp(
+            [pc + self.unet.out_channels, cfg.head_channels, num_classes - 1], last_relu=False
+        )
+
+    def bev_cells(self, inp: NetInput) -> torch.Tensor:
+        """(N,) int64 flat cell ``b * G * G + iy * G + ix``; outside points clamp to the border."""
+        g = self.cfg.grid
+        ij = (
+            torch.floor((inp.points[:, :2] + self.cfg.extent) / self.cfg.cell_size)
+            .long()
+            .clamp_(0, g - 1)
+        )
+        return (inp.point_batch * g + ij[:, 1]) * g + ij[:, 0]
+
+    def forward(self, inp: NetInput, enc: torch.Tensor) -> torch.Tensor:
+        pts = inp.points
+        raw = torch.cat([pts, pts[:, :2].norm(dim=1, keepdim=True)], dim=1)
+        f = self.point_mlp(torch.cat([raw, enc[inp.point_to_ref]], dim=1))  # (N, pc)
+        g, b = self.cfg.grid, inp.batch_size
+        cells = self.bev_cells(inp)
+        bev = f.new_zeros(b * g * g, f.shape[1])
+        bev = bev.scatter_reduce(
+            0, cells[:, None].expand_as(f), f, reduce="amax", include_self=False
+        )
+        grid = bev.view(b, g, g, -1).permute(0, 3, 1, 2).contiguous()
+        out = self.unet(grid).permute(0, 2, 3, 1).reshape(b * g * g, -1)
+        logits = self.head(torch.cat([f, out[cells]], dim=1))
+        return torch.cat([logits.new_full((logits.shape[0], 1), IGNORE_LOGIT), logits], dim=1)

@@ -1,0 +1,181 @@
+"""Training loop for teachers and students (one function, the window decides which).
+
+``train(config, data, classmap, ...) -> Checkpoint``: Adam, cosine learning-rate decay,
+augmentation, deterministic order and seeds, confidence-weighted student loss
+(``models.losses.student_loss``: c = 1 for human labels, c from the ``.npy`` for
+pseudo-labels, ignore excluded), progress callback, resumable checkpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from models.checkpoint import Checkpoint, save_checkpoint
+from models.classmap import ClassMap
+from models.dataset import AugmentConfig, FrameRef, WindowDataset, augment, collate
+from models.inference import probabilities
+from models.losses import student_loss
+from models.metrics import SegmentationEvaluator
+from models.networks.config import NetworkConfig
+from models.networks.device import resolve_device
+from models.networks.registry import build_network
+
+# (epoch, step, total_steps, loss) — the Celery worker reports these.
+Progress = Callable[[int, int, int, float], None]
+
+
+class TrainConfig(BaseModel):
+    """Everything about a training run except the data; saved in the checkpoint."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    network: NetworkConfig = Field(default_factory=NetworkConfig)
+    epochs: int = Field(10, ge=1)
+    batch_size: int = Field(2, ge=1)
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(0.0, ge=0)
+    schedule: Literal["cosine", "constant"] = "cosine"
+    lovasz_weight: float = Field(1.0, ge=0)
+    seed: int = 0
+    device: str = "auto"
+    bf16: bool = Field(
+        False, description="bf16 autocast (CPU and CUDA); off by default, see docs/ENGINE.md"
+    )
+    augment: AugmentConfig = Field(default_factory=AugmentConfig)
+    search_workers: int = Field(1, ge=-1, description="cKDTree query workers (-1: all cores).")
+
+
+def _autocast(cfg: TrainConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:
+    if not cfg.bf16:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+def _epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
+    """Deterministic permutation for ``epoch`` (independent of earlier epochs: resumable)."""
+    return np.random.default_rng([seed, epoch]).permutation(n)
+
+
+def _batches(order: np.ndarray, size: int) -> Iterator[np.ndarray]:
+    for s in range(0, len(order), size):
+        yield order[s : s + size]
+
+
+def evaluate_refs(
+    net: torch.nn.Module, ds: WindowDataset, device: torch.device, classmap: ClassMap
+) -> dict[str, Any]:
+    """Official-style mIoU of ``net`` on the labeled references of ``ds``."""
+    ev = SegmentationEvaluator(classmap.num_classes, classmap.ignore)
+    for i in range(len(ds)):
+        prep = ds[i]
+        assert prep.labels is not None
+        ev.add(probabilities(net, prep, device).argmax(1), prep.labels)
+    return ev.result(classmap)
+
+
+def train(
+    config: TrainConfig,
+    data: list[FrameRef],
+    classmap: ClassMap,
+    *,
+    val: list[FrameRef] | None = None,
+    split: dict[str, Any] | None = None,
+    progress: Progress | None = None,
+    resume: Checkpoint | None = None,
+    checkpoint_path: str | Path | None = None,
+) -> Checkpoint:
+    """Train a network of ``config.network`` on ``data`` and return its checkpoint.
+
+    ``data``: reference frames with labels (human, c = 1, or pseudo with a confidence
+    file); ``val``: optional labeled frames for ``metrics["val_miou"]``; ``split``: stored
+    verbatim; ``resume``: a checkpoint of the same config to continue from its epoch;
+    ``checkpoint_path``: when given, the checkpoint is saved there after every epoch.
+    """
+    if not data:
+        raise ValueError("no training frames")
+    if config.network.num_classes != classmap.num_classes:
+        raise ValueError(
+            f"network has {config.network.num_classes} classes, class map {classmap.num_classes}"
+        )
+    device = resolve_device(config.device)
+    torch.manual_seed(config.seed)
+    net = build_network(config.network).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    steps_per_epoch = -(-len(data) // config.batch_size)
+    total = steps_per_epoch * config.epochs
+    sched: torch.optim.lr_scheduler.LRScheduler = (
+        torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=config.lr * 0.02)
+        if config.schedule == "cosine"
+        else torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    )
+    metrics: dict[str, Any] = {"loss": [], "epoch_seconds": []}
+    start_epoch = 0
+    if resume is not None:
+        if resume.network != config.network:
+            raise ValueError("resume checkpoint was trained with a different network config")
+        net.load_state_dict(resume.state_dict)
+        if resume.optimizer is not None:
+            opt.load_state_dict(resume.optimizer)
+        if resume.scheduler is not None:
+            sched.load_state_dict(resume.scheduler)
+        metrics = dict(resume.metrics)
+        start_epoch = resume.epoch
+    ds = WindowDataset(data, config.network, classmap, workers=config.search_workers)
+    ckpt = Checkpoint(config.network, classmap.to_yaml(), {}, config.model_dump(mode="json"))
+    step = start_epoch * steps_per_epoch
+    for epoch in range(start_epoch, config.epochs):
+        t0 = time.perf_counter()
+        net.train()
+        rng = np.random.default_rng([config.seed, epoch, 1])
+        losses = []
+        for idx in _batches(_epoch_order(len(ds), config.seed, epoch), config.batch_size):
+            batch = collate([augment(ds[int(i)], config.augment, rng) for i in idx])
+            assert batch.labels is not None and batch.weights is not None
+            inp = batch.inp.to(device)
+            with _autocast(config, device):
+                logits = net(inp)
+            loss = student_loss(
+                logits.float(),
+                batch.labels.to(device),
+                batch.weights.to(device),
+                lovasz_weight=config.lovasz_weight,
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            sched.step()
+            step += 1
+            losses.append(float(loss.detach()))
+            if progress is not None:
+                progress(epoch, step, total, losses[-1])
+        metrics["loss"] = [*metrics.get("loss", []), float(np.mean(losses))]
+        metrics["epoch_seconds"] = [*metrics.get("epoch_seconds", []), time.perf_counter() - t0]
+        ckpt = Checkpoint(
+            network=config.network,
+            classmap_yaml=classmap.to_yaml(),
+            state_dict={k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+            train_config=config.model_dump(mode="json"),
+            metrics=dict(metrics),
+            split=split or {"train": [r.to_json() for r in data]},
+            epoch=epoch + 1,
+            optimizer=opt.state_dict(),
+            scheduler=sched.state_dict(),
+        )
+        if checkpoint_path is not None and epoch + 1 < config.epochs:
+            save_checkpoint(checkpoint_path, ckpt)
+    if val:
+        val_ds = WindowDataset(val, config.network, classmap, workers=config.search_workers)
+        res = evaluate_refs(net, val_ds, device, classmap)
+        ckpt.metrics["val_miou"] = res["miou"]
+        ckpt.metrics["val_iou"] = res["iou"]
+    if checkpoint_path is not None:
+        save_checkpoint(checkpoint_path, ckpt)
+    return ckpt
