@@ -58,6 +58,10 @@ class Settings(BaseSettings):
     # poses on disk carry ~7 significant digits, so 1e-3 only flags real scale/shear.
     pose_rigid_tol: float = Field(1e-3, gt=0)
 
+    # Engine (issue 3): pseudo-label defaults of the concordance rule
+    concordance_lambda: float = Field(0.1, ge=0, description="Agreement bonus per other teacher.")
+    concordance_theta: float = Field(0.9, description="Confidence below which a point is ignored.")
+
     log_level: str = "INFO"
 
     @model_validator(mode="after")

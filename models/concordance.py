@@ -145,8 +145,8 @@ def _concordance_numpy(probs: NDArray[np.float32], lam: float) -> PseudoLabels:
 # ---------------------------------------------------------------------------- numba backend
 def _kernel_py(
     probs: NDArray[np.float32],
+    bits: NDArray[np.int32],
     lam: float,
-    choice: NDArray[np.int64],
     label: NDArray[np.int64],
     conf: NDArray[np.float32],
     votes: NDArray[np.uint8],
@@ -154,51 +154,58 @@ def _kernel_py(
     entropy: NDArray[np.float32],
     strongest: NDArray[np.int16],
 ) -> int:
-    """Fused single pass; returns the number of out-of-range/NaN values (0 when valid).
+    """Fused single pass over ``probs: (T, P, K)``; ``bits`` is its int32 view.
 
-    ``choice`` is a ``(T, P)`` scratch buffer for the teachers' labels.
+    For non-negative floats the int32 bit pattern orders like the value, so
+    ``(bits << 8) | (255 - k)`` is an integer key whose maximum gives the row's max and
+    its lowest index at once, a branch-free reduction the compiler vectorises (K <= 256).
+    Returns the number of suspicious rows (negative, > 1, NaN, inf): the caller then
+    re-validates and recomputes on the exact float path.
     """
     T, P, K = probs.shape
-    bad = 0
+    choice = np.empty(T, dtype=np.int64)
+    neg_log = np.zeros(T + 1, dtype=np.float64)  # -log(n/T)/T for n teachers voting alike
+    for n in range(1, T + 1):
+        neg_log[n] = -math.log(n / T) / T
+    one_bits = np.int64(0x3F800000)  # bit pattern of 1.0f
     lam32 = np.float32(lam)
+    bad = 0
     for p in range(P):
+        best_bits = np.int64(-1)
         best_t = 0
-        best_v = np.float32(-1.0)
         for t in range(T):
-            row = probs[t, p]
-            kk = 0
-            v = row[0]
+            key = np.int64(-(1 << 62))
+            low = np.int32(0)
             for k in range(K):
-                x = row[k]
-                # NaN fails both comparisons and is counted as bad
-                if not (x >= -_RANGE_TOL and x <= 1.0 + _RANGE_TOL):
-                    bad += 1
-                if x > v:
-                    v = x
-                    kk = k
-            choice[t, p] = kk
-            if v > best_v:
-                best_v = v
+                b = bits[t, p, k]
+                key = max(key, (np.int64(b) << 8) | (255 - k))
+                low = min(low, b)
+            choice[t] = 255 - (key & 255)
+            vb = key >> 8
+            if low < 0 or vb > one_bits:
+                bad += 1
+            if vb > best_bits:  # strict: the lowest teacher wins ties
+                best_bits = vb
                 best_t = t
-        ks = choice[best_t, p]
-        n = 0
+        ks = choice[best_t]
+        n_agree = 0
         mask = np.uint64(0)
         h = 0.0
         for t in range(T):
-            if choice[t, p] == ks:
-                n += 1
+            kt = choice[t]
+            if kt == ks:
+                n_agree += 1
                 mask |= np.uint64(1) << np.uint64(t)
             same = 0
             for s in range(T):
-                if choice[s, p] == choice[t, p]:
-                    same += 1
-            h -= math.log(same / T)
+                same += choice[s] == kt
+            h += neg_log[same]
+        c = probs[best_t, p, ks] + lam32 * np.float32(n_agree - 1)
         label[p] = ks
-        c = best_v + lam32 * np.float32(n - 1)
-        conf[p] = c if c < 1.0 else np.float32(1.0)
-        votes[p] = n
+        conf[p] = c if c < np.float32(1.0) else np.float32(1.0)
+        votes[p] = n_agree
         agreement[p] = mask
-        entropy[p] = max(h / T, 0.0)
+        entropy[p] = h if h > 0.0 else 0.0
         strongest[p] = best_t
     return bad
 
@@ -221,21 +228,23 @@ def _get_kernel() -> Callable[..., int] | None:
 
 
 def _concordance_numba(probs: NDArray[np.float32], lam: float) -> PseudoLabels | None:
+    """``None`` when numba is missing, K > 256, or the input needs the exact float path."""
     kernel = _get_kernel()
-    if kernel is None:
+    P, K = probs.shape[1], probs.shape[2]
+    if kernel is None or K > 256:
         return None
-    T, P, _ = probs.shape
     label = np.empty(P, dtype=np.int64)
     conf = np.empty(P, dtype=np.float32)
     votes = np.empty(P, dtype=np.uint8)
     agreement = np.empty(P, dtype=np.uint64)
     entropy = np.empty(P, dtype=np.float32)
     strongest = np.empty(P, dtype=np.int16)
-    choice = np.empty((T, P), dtype=np.int64)
-    bad = kernel(probs, lam, choice, label, conf, votes, agreement, entropy, strongest)
+    bits = probs.view(np.int32)
+    bad = kernel(probs, bits, lam, label, conf, votes, agreement, entropy, strongest)
     if bad:
-        lo, hi = probs.min(axis=2), probs.max(axis=2)  # slow path only on bad input
-        _check_range(lo, hi, "probs")
+        # raises on real problems; tiny negatives / overshoots within tolerance go the float way
+        _check_range(probs.min(axis=2), probs.max(axis=2), "probs")
+        return None
     return PseudoLabels(label, conf, votes, agreement, entropy, strongest)
 
 
@@ -259,10 +268,10 @@ def concordance(
     if not 1 <= T <= MAX_TEACHERS:
         raise DataError("probs", f"needs 1..{MAX_TEACHERS} teachers, got T={T}")
     lam = _check_lam(lam)
+    if backend == "numba" and _get_kernel() is None:
+        raise RuntimeError("backend='numba' requested but numba is not installed")
     pl = _concordance_numba(arr, lam) if backend != "numpy" else None
     if pl is None:
-        if backend == "numba":
-            raise RuntimeError("backend='numba' requested but numba is not installed")
         pl = _concordance_numpy(arr, lam)
     return pl if theta is None else apply_threshold(pl, theta, ignore_id, num_classes=arr.shape[2])
 
