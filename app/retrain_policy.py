@@ -77,7 +77,16 @@ def parse_cron(expr: str) -> Cron:
     if len(parts) != 5:
         raise ValueError(f"cron expression {expr!r} needs 5 fields (minute hour dom month dow)")
     sets = [_parse_field(p, n, lo, hi) for p, (n, lo, hi) in zip(parts, _FIELDS, strict=True)]
-    return Cron(*sets, days_any=parts[2] == "*", weekdays_any=parts[4] == "*")
+    minutes, hours, days, months, weekdays = sets
+    return Cron(
+        minutes,
+        hours,
+        days,
+        months,
+        weekdays,
+        days_any=parts[2] == "*",
+        weekdays_any=parts[4] == "*",
+    )
 
 
 def cron_due(expr: str, last_run: datetime, now: datetime, horizon_days: int = 400) -> bool:

@@ -51,6 +51,9 @@ class Settings(BaseSettings):
     worker_prefetch: int = 1
     beat_schedule_file: Path | None = Field(None, description="Beat state; default <data_dir>/celerybeat-schedule")
     retrain_check_interval_s: float = 60.0
+    train_epochs: int = 10
+    promotion_min_gain: float = 0.0
+    review_rare_class_freq: float = 0.01
     demo_sequences: int = 3
     demo_frames: int = 30
 

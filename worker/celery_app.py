@@ -10,15 +10,22 @@ database, so a lost or duplicated message is harmless (see ``docs/SERVICE.md``).
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
 from celery import Celery
 from celery.signals import worker_process_init
 from kombu import Queue
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
+from app.db.session import session_scope
+from app.db.tables import Job, utcnow
 from app.settings import Settings, get_settings
 from worker.schedule import beat_schedule
+
+log = logging.getLogger("concord.worker")
 
 # Job type -> (task name, queue kind). Training-like work never blocks labeling.
 JOB_TASKS: dict[str, tuple[str, str]] = {
@@ -126,6 +133,50 @@ def enqueue_job(job_id: int, job_type: str, app: Celery | None = None) -> None:
     (app or celery_app).send_task(task, args=[job_id], queue=queue_name(kind))
 
 
+def create_job_row(
+    db: Session,
+    project_id: int,
+    job_type: str,
+    params: dict[str, Any] | None = None,
+    idempotency_key: str | None = None,
+) -> tuple[Job, bool]:
+    """Add a queued job to ``db`` (not committed); ``(job, created)``.
+
+    With an ``idempotency_key`` already used in the project, returns that job instead.
+    """
+    if job_type not in JOB_TASKS:
+        raise ValueError(f"unknown job type {job_type!r}; choose from {sorted(JOB_TASKS)}")
+    if idempotency_key:
+        existing = db.scalar(
+            select(Job).where(Job.project_id == project_id, Job.idempotency_key == idempotency_key)
+        )
+        if existing is not None:
+            return existing, False
+    job = Job(
+        project_id=project_id,
+        type=job_type,
+        params=params or {},
+        status="queued",
+        progress={"stage": "queued", "done": 0, "total": 0, "eta_s": None},
+        idempotency_key=idempotency_key,
+        heartbeat_at=utcnow(),
+    )
+    db.add(job)
+    db.flush()
+    return job, True
+
+
+def try_enqueue(job_id: int, job_type: str) -> bool:
+    """:func:`enqueue_job`, logging instead of raising: a committed row is never lost, the
+    reconciler sends it once the broker is back."""
+    try:
+        enqueue_job(job_id, job_type)
+        return True
+    except Exception as exc:
+        log.warning("enqueue of job %s failed (reconciler will retry): %s", job_id, exc)
+        return False
+
+
 def submit_job(
     project_id: int,
     job_type: str,
@@ -133,42 +184,11 @@ def submit_job(
     idempotency_key: str | None = None,
     settings: Settings | None = None,
 ) -> int:
-    """Create a queued job row, commit, then enqueue its id; returns the job id.
-
-    With an ``idempotency_key`` already used in the project, returns the existing job.
-    """
-    from sqlalchemy import select
-
-    from app.db.session import session_scope
-    from app.db.tables import Job, utcnow
-
-    if job_type not in JOB_TASKS:
-        raise ValueError(f"unknown job type {job_type!r}; choose from {sorted(JOB_TASKS)}")
+    """Create a queued job row, commit, then enqueue its id; returns the job id."""
     s = settings or get_settings()
     with session_scope(s.database_url) as db:
-        if idempotency_key:
-            existing = db.scalar(
-                select(Job.id).where(
-                    Job.project_id == project_id, Job.idempotency_key == idempotency_key
-                )
-            )
-            if existing is not None:
-                return int(existing)
-        job = Job(
-            project_id=project_id,
-            type=job_type,
-            params=params or {},
-            status="queued",
-            idempotency_key=idempotency_key,
-            heartbeat_at=utcnow(),
-        )
-        db.add(job)
-        db.flush()
+        job, created = create_job_row(db, project_id, job_type, params, idempotency_key)
         job_id = int(job.id)
-    try:
-        enqueue_job(job_id, job_type)
-    except Exception:  # broker unreachable: the row is committed, the reconciler sends it
-        import logging
-
-        logging.getLogger("concord.worker").warning("enqueue of job %s failed", job_id)
+    if created:
+        try_enqueue(job_id, job_type)
     return job_id

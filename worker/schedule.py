@@ -95,8 +95,8 @@ def maybe_schedule_retrain(
     Returns the new job id, or ``None``.
     """
     from app.db.session import session_scope
-    from app.db.tables import Job, Project, utcnow
-    from worker.celery_app import enqueue_job
+    from app.db.tables import Job, Project
+    from worker.celery_app import create_job_row, try_enqueue
 
     s = settings or get_settings()
     trigger = retrain_due(project_id, s, now)
@@ -112,21 +112,10 @@ def maybe_schedule_retrain(
         )
         if active:
             return None
-        job = Job(
-            project_id=project_id,
-            type="retrain",
-            params={"trigger": trigger},
-            status="queued",
-            heartbeat_at=utcnow(),
-        )
-        db.add(job)
-        db.flush()
+        job, _ = create_job_row(db, project_id, "retrain", {"trigger": trigger})
         job_id = int(job.id)
     log.info("project %s: retraining job %s created (trigger %s)", project_id, job_id, trigger)
-    try:
-        enqueue_job(job_id, "retrain")
-    except Exception as exc:  # the reconciler sends it later
-        log.warning("enqueue of retrain job %s failed: %s", job_id, exc)
+    try_enqueue(job_id, "retrain")
     return job_id
 
 
