@@ -197,12 +197,14 @@ def pseudo_label_dataset(
     theta: float | None = 0.9,
     method: Method = "concordance",
     progress: Callable[[int, int], None] | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Pseudo-label ``frames`` (sequence folder -> frame indices) into ``out_root``.
 
     Writes every frame's files, then ``out_root/manifest.json`` last (so a manifest means a
     complete folder). Returns the manifest: teachers (path, sha256, window), method,
-    lambda, theta, frame/point counts and coverage (fraction of points not ignored).
+    lambda, theta, frame/point counts and coverage (fraction of points not ignored), plus
+    ``extra`` entries (e.g. the labeled split, so a student can be trained from the folder).
     """
     if method not in METHODS:
         raise ValueError(f"unknown pseudo-label method {method!r}; choose from {METHODS}")
@@ -238,6 +240,7 @@ def pseudo_label_dataset(
         "coverage": kept / points if points else 0.0,
         "frames": per_seq,
         "sources": {Path(r).name: str(r) for r in frames},
+        **(extra or {}),
     }
     atomic_write_text(Path(out_root) / "manifest.json", json.dumps(manifest, indent=2))
     return manifest

@@ -1,9 +1,445 @@
-"""``concord`` subcommands: engine."""
+"""``concord`` engine subcommands: train-teachers, pseudo-label, train-student, predict.
+
+Dataset folders in, files out; no server needed. Heavy imports (torch) happen inside the
+commands so ``concord --help`` stays fast.
+
+Run folder written by ``train-teachers``::
+
+    RUN/teacher-pN-fN.pt ...  one checkpoint per temporal range (past N, future N)
+    RUN/run.json              teachers (file, window, val mIoU) + the labeled split
+"""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
 import typer
+
+from app.cli.errors import fail, one_line_errors
+
+if TYPE_CHECKING:
+    from models.classmap import ClassMap
+    from models.dataset import FrameRef
+    from models.training import Progress, TrainConfig
+
+RUN_FILE = "run.json"
+STUDENT_FILE = "student.pt"
+
+DeviceOpt = Annotated[
+    str | None, typer.Option("--device", help="auto, cpu or cuda (default: CONCORD_DEVICE).")
+]
+EpochsOpt = Annotated[int | None, typer.Option("--epochs", min=1, help="Training epochs.")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed (weights, order, augmentation).")]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="YAML/JSON training config (network sizes, lr, batch size)."),
+]
+ClassMapOpt = Annotated[
+    str | None, typer.Option("--class-map", help="Built-in map name or YAML file.")
+]
+ValOpt = Annotated[
+    Path | None,
+    typer.Option("--val", help="Labeled validation dataset: records val mIoU in checkpoints."),
+]
 
 
 def register(cli: typer.Typer) -> None:
     """Attach this module's commands to the root CLI."""
+    cli.command("train-teachers")(train_teachers_cmd)
+    cli.command("pseudo-label")(pseudo_label_cmd)
+    cli.command("train-student")(train_student_cmd)
+    cli.command("predict")(predict_cmd)
+
+
+# ---------------------------------------------------------------------------- helpers
+def parse_ranges(spec: str) -> list[int]:
+    """``"1,2,3"`` -> ``[1, 2, 3]`` (positive, unique)."""
+    try:
+        ranges = [int(s) for s in spec.split(",") if s.strip()]
+    except ValueError:
+        raise ValueError(
+            f"--ranges {spec!r}: expected comma-separated integers like 1,2,3"
+        ) from None
+    if not ranges or any(r < 0 for r in ranges) or len(set(ranges)) != len(ranges):
+        raise ValueError(f"--ranges {spec!r}: expected distinct non-negative integers")
+    return ranges
+
+
+def parse_window(spec: str) -> tuple[int, int]:
+    """``"-1:0"`` -> ``(past=1, future=0)``."""
+    a, sep, b = spec.partition(":")
+    try:
+        lo, hi = int(a), int(b)
+    except ValueError:
+        raise ValueError(f"--window {spec!r}: expected -M:F such as -1:0") from None
+    if not sep or lo > 0 or hi < 0:
+        raise ValueError(f"--window {spec!r}: expected -M:F with M >= 0, F >= 0")
+    return -lo, hi
+
+
+def _settings_device(device: str | None) -> str:
+    from app.settings import get_settings
+
+    return device or get_settings().device
+
+
+def _setup_torch() -> None:
+    import torch
+
+    from app.settings import get_settings
+
+    torch.set_num_threads(max(1, get_settings().torch_threads))
+
+
+def base_config(path: Path | None, classmap: ClassMap) -> TrainConfig:
+    """Training config from ``--config`` (YAML or JSON), with K set from the class map."""
+    import yaml
+
+    from models.training import TrainConfig
+
+    doc: dict[str, Any] = {}
+    if path is not None:
+        try:
+            doc = yaml.safe_load(path.read_text("utf-8")) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ValueError(f"{path}: cannot read training config: {exc}") from exc
+        if not isinstance(doc, dict):
+            raise ValueError(f"{path}: training config must be a mapping")
+    net = dict(doc.get("network") or {})
+    net["num_classes"] = classmap.num_classes
+    try:
+        return TrainConfig.model_validate({**doc, "network": net})
+    except Exception as exc:  # pydantic.ValidationError: report it on one line
+        where = path if path is not None else "config"
+        raise ValueError(f"{where}: invalid training config: {str(exc).splitlines()[0]}") from None
+
+
+def with_window(cfg: TrainConfig, past: int, future: int, **over: Any) -> TrainConfig:
+    """Copy of ``cfg`` with the network window (and any top-level fields) replaced."""
+    net = cfg.network.model_copy(update={"past": past, "future": future})
+    return cfg.model_copy(
+        update={"network": net, **{k: v for k, v in over.items() if v is not None}}
+    )
+
+
+class _Bar:
+    """tqdm bar fed by the training progress callback."""
+
+    def __init__(self, desc: str) -> None:
+        self.desc = desc
+        self.bar: Any = None
+
+    def __call__(self, epoch: int, step: int, total: int, loss: float) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=total, desc=self.desc, unit="step", leave=True)
+            self.bar.update(step - 1)
+        self.bar.update(1)
+        self.bar.set_postfix(epoch=epoch + 1, loss=f"{loss:.3f}")
+        if step >= total:
+            self.bar.close()
+
+
+def _val_refs(val: Path | None, classmap: ClassMap) -> list[FrameRef] | None:
+    if val is None:
+        return None
+    from models.dataset import FrameRef
+    from models.sequence import find_sequences
+
+    refs = [
+        FrameRef(s.root, i) for s in find_sequences(val) for i in range(len(s)) if s.has_labels(i)
+    ]
+    if not refs:
+        raise ValueError(f"{val}: --val dataset has no labeled frames")
+    return refs
+
+
+def _train_one(
+    cfg: TrainConfig,
+    refs: list[FrameRef],
+    classmap: ClassMap,
+    out: Path,
+    val: list[FrameRef] | None,
+    split: dict[str, Any],
+    progress: Progress,
+) -> dict[str, Any]:
+    from models.checkpoint import load_checkpoint, save_checkpoint
+    from models.training import train
+
+    resume = None
+    if out.is_file():  # resume an interrupted run of the same config
+        old = load_checkpoint(out)
+        if old.network == cfg.network and old.epoch < cfg.epochs:
+            resume = old
+        elif old.network == cfg.network and old.epoch >= cfg.epochs and "val_miou" in old.metrics:
+            typer.echo(f"{out}: already trained, kept", err=True)
+            return old.metrics
+    ckpt = train(
+        cfg,
+        refs,
+        classmap,
+        val=val,
+        split=split,
+        progress=progress,
+        resume=resume,
+        checkpoint_path=out,
+    )
+    save_checkpoint(out, ckpt)
+    return ckpt.metrics
+
+
+# ---------------------------------------------------------------------------- commands
+@one_line_errors
+def train_teachers_cmd(
+    data: Annotated[Path, typer.Argument(help="Dataset root (sequences/SS) or one sequence.")],
+    out: Annotated[Path, typer.Option("--out", help="Run folder to write checkpoints into.")],
+    ranges: Annotated[
+        str, typer.Option("--ranges", help="Temporal ranges n of T_{-n:n}.")
+    ] = "1,2,3",
+    labeled_fraction: Annotated[
+        float, typer.Option("--labeled-fraction", help="First fraction of every sequence labeled.")
+    ] = 0.2,
+    frames: Annotated[
+        str | None,
+        typer.Option("--frames", help="Explicit labeled frames, e.g. '00:0-9,20;01:0-4'."),
+    ] = None,
+    past_only: Annotated[
+        bool, typer.Option("--past-only", help="Past-only teachers T_{-n:0}.")
+    ] = False,
+    epochs: EpochsOpt = None,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = None,
+    config: ConfigOpt = None,
+    class_map: ClassMapOpt = None,
+    val: ValOpt = None,
+) -> None:
+    """Train one teacher per temporal range on the labeled split of DATA."""
+    from models.classmap import ClassMap
+    from models.sequence import find_sequences
+    from models.splits import AbsentClassWarning, make_split, parse_frame_list
+
+    _setup_torch()
+    cm = ClassMap.resolve(class_map)
+    seqs = find_sequences(data)
+    rs = parse_ranges(ranges)
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", AbsentClassWarning)
+        split = make_split(
+            seqs, labeled_fraction, parse_frame_list(frames) if frames else None, classmap=cm
+        )
+    for w in caught:
+        typer.echo(f"warning: {w.message}", err=True)
+    if not split.labeled:
+        raise fail("no labeled frames in the split")
+    base = base_config(config, cm)
+    val_refs = _val_refs(val, cm)
+    out.mkdir(parents=True, exist_ok=True)
+    teachers = []
+    for n in rs:
+        cfg = with_window(
+            base,
+            n,
+            0 if past_only else n,
+            epochs=epochs,
+            seed=seed,
+            device=_settings_device(device),
+        )
+        path = out / f"teacher-p{cfg.network.past}-f{cfg.network.future}.pt"
+        metrics = _train_one(
+            cfg,
+            split.labeled,
+            cm,
+            path,
+            val_refs,
+            split.to_json(),
+            _Bar(f"teacher {cfg.network.window_name}"),
+        )
+        teachers.append(
+            {
+                "file": path.name,
+                "window": cfg.network.window_name,
+                "val_miou": metrics.get("val_miou"),
+            }
+        )
+    from models.atomic import atomic_write_text
+
+    run = {"teachers": teachers, "split": split.to_json(), "data": str(data)}
+    atomic_write_text(out / RUN_FILE, json.dumps(run, indent=2))
+    typer.echo(f"wrote {len(teachers)} teachers to {out}")
+
+
+def _load_run(run_dir: Path) -> dict[str, Any]:
+    p = run_dir / RUN_FILE
+    try:
+        run: dict[str, Any] = json.loads(p.read_text("utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"{p}: not a teacher run folder (no {RUN_FILE})") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: unreadable run file: {exc}") from exc
+    if not run.get("teachers"):
+        raise ValueError(f"{p}: lists no teachers")
+    return run
+
+
+def _labeled_by_name(split: dict[str, Any]) -> dict[str, set[int]]:
+    return {Path(k).name: set(v) for k, v in (split.get("labeled") or {}).items()}
+
+
+@one_line_errors
+def pseudo_label_cmd(
+    data: Annotated[Path, typer.Argument(help="Dataset root (sequences/SS) or one sequence.")],
+    teachers: Annotated[Path, typer.Option("--teachers", help="Run folder of train-teachers.")],
+    out: Annotated[Path, typer.Option("--out", help="Pseudo-label folder PL to write.")],
+    lam: Annotated[float | None, typer.Option("--lambda", min=0, help="Agreement bonus.")] = None,
+    theta: Annotated[
+        float | None, typer.Option("--theta", help="Confidence threshold (below: ignore).")
+    ] = None,
+    method: Annotated[
+        str, typer.Option("--method", help="concordance, ct (best single teacher) or ensemble.")
+    ] = "concordance",
+    device: DeviceOpt = None,
+) -> None:
+    """Pseudo-label every unlabeled frame of DATA with the teachers of a run."""
+    from app.settings import get_settings
+    from models.inference import METHODS, Predictor, pseudo_label_dataset
+    from models.sequence import find_sequences
+
+    if method not in METHODS:
+        raise fail(f"--method {method!r}: choose from {', '.join(METHODS)}")
+    _setup_torch()
+    s = get_settings()
+    run = _load_run(teachers)
+    dev = _settings_device(device)
+    preds = [Predictor.load(teachers / t["file"], dev) for t in run["teachers"]]
+    labeled = _labeled_by_name(run.get("split", {}))
+    frames = {
+        seq.root: [i for i in range(len(seq)) if i not in labeled.get(seq.name, set())]
+        for seq in find_sequences(data)
+    }
+    from tqdm import tqdm
+
+    bar = tqdm(total=sum(map(len, frames.values())), desc=f"pseudo-label ({method})", unit="scan")
+    manifest = pseudo_label_dataset(
+        preds,
+        frames,
+        out,
+        lam=s.concordance_lambda if lam is None else lam,
+        theta=s.concordance_theta if theta is None else theta,
+        method=method,  # type: ignore[arg-type]
+        progress=lambda done, total: bar.update(1),
+        extra={"labeled": run.get("split", {}).get("labeled", {})},
+    )
+    bar.close()
+    typer.echo(
+        f"wrote {manifest['counts']['frames']} frames to {out} "
+        f"(coverage {manifest['coverage']:.3f})"
+    )
+
+
+@one_line_errors
+def train_student_cmd(
+    data: Annotated[Path, typer.Argument(help="Dataset root (sequences/SS) or one sequence.")],
+    pseudo_labels: Annotated[
+        Path, typer.Option("--pseudo-labels", help="PL folder written by pseudo-label.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Run folder for student.pt.")],
+    window: Annotated[str, typer.Option("--window", help="Student window -M:0.")] = "-1:0",
+    epochs: EpochsOpt = None,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = None,
+    config: ConfigOpt = None,
+    val: ValOpt = None,
+) -> None:
+    """Train an online student on the labeled frames (c = 1) plus the pseudo-labels (c)."""
+    from models.dataset import FrameRef
+    from models.inference import PseudoLabelPaths
+    from models.sequence import find_sequences
+
+    past, future = parse_window(window)
+    if future != 0:
+        raise fail(f"--window {window!r}: a student sees no future frames (use -M:0)")
+    _setup_torch()
+    mpath = pseudo_labels / "manifest.json"
+    try:
+        manifest = json.loads(mpath.read_text("utf-8"))
+    except FileNotFoundError:
+        raise fail(f"{mpath}: not a pseudo-label folder (no manifest.json)") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise fail(f"{mpath}: unreadable manifest: {exc}") from None
+    from models.classmap import ClassMap
+
+    cm = ClassMap.from_yaml_text(manifest["classmap_yaml"], path=str(mpath))
+    labeled = _labeled_by_name({"labeled": manifest.get("labeled", {})})
+    pl_frames = {k: set(v) for k, v in manifest.get("frames", {}).items()}
+    refs: list[FrameRef] = []
+    for seq in find_sequences(data):
+        for i in range(len(seq)):
+            if i in labeled.get(seq.name, set()):
+                refs.append(FrameRef(seq.root, i))
+            elif i in pl_frames.get(seq.name, set()):
+                p = PseudoLabelPaths.of(pseudo_labels, seq.name, seq.frame_names[i])
+                refs.append(FrameRef(seq.root, i, labels=p.labels, confidence=p.confidence))
+    if not refs:
+        raise fail(f"{data}: no frame is labeled or pseudo-labeled by {pseudo_labels}")
+    cfg = with_window(
+        base_config(config, cm), past, 0, epochs=epochs, seed=seed, device=_settings_device(device)
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    split = {
+        "labeled": manifest.get("labeled", {}),
+        "pseudo_labels": str(pseudo_labels),
+        "pseudo_label_method": manifest.get("method"),
+    }
+    path = out / STUDENT_FILE
+    metrics = _train_one(
+        cfg, refs, cm, path, _val_refs(val, cm), split, _Bar(f"student {cfg.network.window_name}")
+    )
+    extra = f", val mIoU {metrics['val_miou']:.3f}" if metrics.get("val_miou") is not None else ""
+    typer.echo(f"wrote {path} ({len(refs)} frames{extra})")
+
+
+@one_line_errors
+def predict_cmd(
+    source: Annotated[
+        Path, typer.Argument(help="Dataset root, sequence folder, or one .bin/.pcd/.ply scan.")
+    ],
+    model: Annotated[Path, typer.Option("--model", help="Checkpoint (e.g. RUN/student.pt).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")],
+    device: DeviceOpt = None,
+) -> None:
+    """Predict labels with a checkpoint; writes predictions/NNNNNN.label (raw ids)."""
+    from models.formats.pointfile import POINT_SUFFIXES, read_scan
+    from models.formats.semantickitti import write_label
+    from models.inference import Predictor
+    from models.sequence import find_sequences
+
+    _setup_torch()
+    pred = Predictor.load(model, _settings_device(device))
+    cm = pred.classmap
+    if source.is_file():
+        if source.suffix.lower() not in POINT_SUFFIXES:
+            raise fail(f"{source}: not a scan ({', '.join(POINT_SUFFIXES)}) or a dataset folder")
+        points, _ = read_scan(source)
+        write_label(
+            out / "predictions" / f"{source.stem}.label",
+            cm.to_raw(pred.predict_scan(points).argmax(1)),
+        )
+        typer.echo(f"wrote {out / 'predictions' / (source.stem + '.label')}")
+        return
+    from tqdm import tqdm
+
+    seqs = find_sequences(source)
+    n = 0
+    for seq in seqs:
+        for i in tqdm(range(len(seq)), desc=f"predict {seq.name}", unit="scan"):
+            labels = cm.to_raw(pred.predict_probs(seq, i).argmax(1))
+            write_label(
+                out / "sequences" / seq.name / "predictions" / f"{seq.frame_names[i]}.label", labels
+            )
+            n += 1
+    typer.echo(f"wrote {n} prediction files under {out}")
