@@ -113,11 +113,15 @@ def read_pcd(path: str | Path) -> Scan:
     try:
         with p.open("rb") as fh:
             cloud = PointCloud.from_fileobj(fh)
-        data = np.asarray(cloud.pc_data)
+        # ascii files with one point parse to a 0-d record
+        data = np.atleast_1d(np.asarray(cloud.pc_data))
+        expected = int(cloud.metadata.points)
     except OSError as exc:
         raise UnreadableFileError(p, f"cannot read PCD: {exc.strerror or exc}") from exc
     except Exception as exc:  # pypcd4 raises many types on malformed headers/data
         raise UnreadableFileError(p, f"not a valid PCD file ({_one_line(exc)})") from exc
+    if len(data) != expected:  # pypcd4 reads a cut-off payload without complaint
+        raise UnreadableFileError(p, f"header declares {expected} points, data holds {len(data)}")
     return _from_struct(data, p)
 
 
