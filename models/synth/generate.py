@@ -1,0 +1,243 @@
+"""Render scans of a generated street and write SemanticKITTI-layout sequences with boxes."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from models.atomic import atomic_write_text
+from models.formats.boxes import Box3D, wrap_angle, write_boxes
+from models.formats.semantickitti import join_label
+from models.sequence import write_sequence
+from models.synth import classes as cl
+from models.synth.config import SynthConfig
+from models.synth.lidar import Lidar
+from models.synth.primitives import Primitives
+from models.synth.scene import Scene, build_scene
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+U32 = npt.NDArray[np.uint32]
+
+# LiDAR -> camera of a KITTI-like rig: camera x right, y down, z forward, mounted a little
+# behind and below the LiDAR.
+TR_LIDAR_TO_CAMERA: F64 = np.array(
+    [
+        [0.0, -1.0, 0.0, 0.0],
+        [0.0, 0.0, -1.0, -0.08],
+        [1.0, 0.0, 0.0, -0.27],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One rendered scan: ``points`` (N, 4) float32 x, y, z (m, LiDAR frame), intensity in
+    [0, 1]; ``labels`` (N,) uint32 raw id | instance << 16; ``boxes`` in the LiDAR frame."""
+
+    points: F32
+    labels: U32
+    boxes: list[Box3D]
+
+
+def _rng(seed: int, *stream: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, *stream]))
+
+
+def lidar_poses(ego: F64, sensor_height: float) -> F64:
+    """(F, 4, 4) float64 LiDAR -> world poses relative to the first scan (so the first
+    written pose is the identity, as in SemanticKITTI). ``ego``: (F, 3) x, y, yaw."""
+    n = len(ego)
+    world = np.tile(np.eye(4), (n, 1, 1))
+    c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
+    world[:, 0, 0], world[:, 0, 1], world[:, 1, 0], world[:, 1, 1] = c, -s, s, c
+    world[:, 0, 3], world[:, 1, 3], world[:, 2, 3] = ego[:, 0], ego[:, 1], sensor_height
+    return np.linalg.inv(world[0])[None] @ world
+
+
+class Renderer:
+    """Casts the scans of one scene; ``render(i)`` is deterministic for (seed, sequence, i)."""
+
+    def __init__(self, scene: Scene, cfg: SynthConfig, seed: int, sequence: int) -> None:
+        self.scene, self.cfg = scene, cfg
+        self.seed, self.sequence = seed, sequence
+        self.lidar = Lidar(cfg)
+        self.ground_reflect = cl.ground_reflectivity(cfg)
+        self.static_radius = scene.static.footprint_radius()
+
+    def world_shapes(self, time: float) -> tuple[Primitives, F64]:
+        """All shapes at ``time`` s in world coordinates and the things' (K, 2) positions."""
+        sc = self.scene
+        pos = sc.things.positions(time)
+        parts = sc.parts.moved(pos[sc.owner], sc.things.yaw[sc.owner])
+        return Primitives.concat([sc.static, parts]), pos
+
+    def render(self, i: int) -> Frame:
+        """Scan ``i``: first hits of every ray, noise, dropout, labels and boxes."""
+        cfg, sc = self.cfg, self.scene
+        rng = _rng(self.seed, self.sequence, 1, i)
+        ex, ey, eyaw = (float(v) for v in sc.ego[i])
+        time = i / cfg.frame_rate
+        world, pos = self.world_shapes(time)
+        near = np.hypot(world.center[:, 0] - ex, world.center[:, 1] - ey)
+        world = world.take(near - world.footprint_radius() < cfg.max_range)
+        # Into the sensor frame: translate, then rotate by -yaw; z relative to the sensor.
+        n = len(world)
+        local = world.moved(np.full((n, 2), [-ex, -ey]), np.zeros(n)).moved(
+            np.zeros((n, 2)), np.full(n, -eyaw), dz=-cfg.sensor_height
+        )
+        hits = self.lidar.cast(local)
+        origin = np.array([ex, ey, cfg.sensor_height])
+        t_ground, code = sc.ground.cast(self.lidar.dirs, origin, eyaw)
+        on_obj = hits.t < t_ground
+        shape = np.where(on_obj, hits.shape, 0)
+        t = np.where(on_obj, hits.t, t_ground)
+        dirs = self.lidar.dirs
+        label = np.where(on_obj, local.label[shape] if n else 0, cl.GROUND_LABELS[code])
+        instance = np.where(on_obj, local.instance[shape] if n else 0, 0).astype(np.uint32)
+        reflect = np.where(on_obj, local.reflect[shape] if n else 0, self.ground_reflect[code])
+        cos = np.where(on_obj, hits.cos, np.abs(dirs[:, 2]))
+
+        n_rays = len(t)
+        # Every random draw is made for every ray, so noise never depends on the scene.
+        noise = rng.standard_normal((3, n_rays))
+        u = rng.random(n_rays)
+        depth = rng.exponential(1.0, n_rays)
+        foliage = label == cl.VEGETATION
+        t = t + cfg.vegetation_penetration * depth * foliage + cfg.range_noise * noise[0]
+        frac = np.where(np.isfinite(t), t / cfg.max_range, 1.0)
+        keep = (
+            np.isfinite(t)
+            & (t >= cfg.min_range)
+            & (t <= cfg.max_range)
+            & (u >= cfg.dropout + cfg.far_dropout * frac**2)
+        )
+        idx = np.flatnonzero(keep)
+        xyz = dirs[idx] * t[idx, None]
+        terrain = label[idx] == cl.TERRAIN
+        xyz[:, 2] += cfg.terrain_roughness * noise[1, idx] * terrain
+        inten = reflect[idx] * (0.35 + 0.65 * cos[idx]) * (1.0 - 0.3 * frac[idx])
+        inten = np.clip(inten + cfg.intensity_noise * noise[2, idx], 0.0, 1.0)
+        points = np.empty((len(idx), 4), dtype=np.float32)
+        points[:, :3] = xyz
+        points[:, 3] = inten
+        labels = join_label(label[idx], instance[idx])
+        boxes = self._boxes(pos, instance[idx], ex, ey, eyaw)
+        return Frame(points, labels, boxes)
+
+    def _boxes(self, pos: F64, instance: U32, ex: float, ey: float, eyaw: float) -> list[Box3D]:
+        """Boxes of cars, trucks, cyclists, pedestrians with enough points, LiDAR frame."""
+        th = self.scene.things
+        counts = np.bincount(instance, minlength=len(th) + 1)[1:]
+        boxed = np.isin(th.base, list(cl.BOX_TYPE))
+        dx, dy = pos[:, 0] - ex, pos[:, 1] - ey
+        c, s = np.cos(eyaw), np.sin(eyaw)
+        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        near = np.hypot(lx, ly) <= self.cfg.max_range
+        sel = np.flatnonzero(boxed & near & (counts >= max(self.cfg.box_min_points, 0)))
+        return [
+            Box3D(
+                type=cl.BOX_TYPE[int(th.base[k])],
+                center=(
+                    float(lx[k]),
+                    float(ly[k]),
+                    float(th.start[k, 2] + th.size[k, 2] / 2 - self.cfg.sensor_height),
+                ),
+                size=(float(th.size[k, 0]), float(th.size[k, 1]), float(th.size[k, 2])),
+                yaw=wrap_angle(float(th.yaw[k]) - eyaw),
+                track_id=int(th.instance[k]),
+            )
+            for k in sel
+        ]
+
+
+def generate_sequence(
+    out: Path,
+    frames: int,
+    seed: int,
+    sequence: int = 0,
+    config: SynthConfig | None = None,
+    progress: Progress | None = None,
+) -> None:
+    """Write one sequence folder ``out`` (velodyne/, labels/, boxes/, poses.txt, calib.txt,
+    times.txt). Byte-identical for the same (config, seed, sequence, frames). The folder is
+    built in a temporary sibling and renamed into place; ``out`` must not exist.
+
+    ``progress(done, frames)`` is called after every rendered scan.
+    """
+    cfg = config or SynthConfig()
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out}: already exists; choose an empty output folder")
+    scene = build_scene(cfg, _rng(seed, sequence, 0), frames)
+    renderer = Renderer(scene, cfg, seed, sequence)
+    scans, labels, boxes = [], [], []
+    for i in range(frames):
+        fr = renderer.render(i)
+        scans.append(fr.points)
+        labels.append(fr.labels)
+        boxes.append(fr.boxes)
+        if progress is not None:
+            progress(i + 1, frames)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
+    try:
+        seq_dir = tmp / "seq"
+        times = np.arange(frames, dtype=np.float64) / cfg.frame_rate
+        poses = lidar_poses(scene.ego, cfg.sensor_height)
+        write_sequence(seq_dir, scans, labels, poses, TR_LIDAR_TO_CAMERA, times)
+        for i, bx in enumerate(boxes):
+            write_boxes(seq_dir / "boxes" / f"{i:06d}.txt", bx)
+        os.replace(seq_dir, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def generate_dataset(
+    out: Path,
+    sequences: int,
+    frames: int,
+    seed: int,
+    config: SynthConfig | None = None,
+    progress: Progress | None = None,
+) -> None:
+    """Write ``out/sequences/00 .. NN`` (``sequences`` folders of ``frames`` scans each) and
+    ``out/synth.json`` (the config and seed). Sequence ``k`` uses streams (seed, k), so any
+    sequence can be regenerated alone. Refuses to overwrite existing sequence folders.
+
+    ``progress(done, total)`` counts scans over all sequences.
+    """
+    cfg = config or SynthConfig()
+    if sequences < 1:
+        raise ValueError(f"sequences must be >= 1, got {sequences}")
+    if sequences > 100:
+        raise ValueError(f"at most 100 sequences (two-digit folder names), got {sequences}")
+    root = Path(out) / "sequences"
+    targets = [root / f"{k:02d}" for k in range(sequences)]
+    clash = [str(t) for t in targets if t.exists()]
+    if clash:
+        raise FileExistsError(f"{clash[0]}: already exists; choose an empty output folder")
+    total = sequences * frames
+    for k, target in enumerate(targets):
+        done = k * frames
+
+        def step(i: int, _n: int, done: int = done) -> None:
+            if progress is not None:
+                progress(done + i, total)
+
+        generate_sequence(target, frames, seed, k, cfg, step)
+    meta = {"seed": seed, "sequences": sequences, "frames": frames, "config": cfg.model_dump()}
+    atomic_write_text(Path(out) / "synth.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")

@@ -1,0 +1,82 @@
+"""The ground: a 2D raster of region codes (road, marking, parking, sidewalk, terrain), each
+region a flat surface at its own height, so kerbs are small vertical steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from models.synth.classes import G_TERRAIN
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+
+@dataclass
+class GroundMap:
+    """``region``: (NX, NY) uint8 region codes of world cells ``cell`` m wide starting at
+    world (``x0``, ``y0``); ``heights``: (K,) float64 surface height (m above road) per code.
+    Outside the raster the ground is terrain.
+    """
+
+    region: npt.NDArray[np.uint8]
+    x0: float
+    y0: float
+    cell: float
+    heights: F64
+
+    def index(self, x: F64, y: F64) -> tuple[I64, I64]:
+        """Raster indices of world points (unclipped)."""
+        return (
+            np.floor((x - self.x0) / self.cell).astype(np.int64),
+            np.floor((y - self.y0) / self.cell).astype(np.int64),
+        )
+
+    def paint(self, x_lo: float, x_hi: float, y_lo: float, y_hi: float, code: int) -> None:
+        """Set the code of every cell whose centre lies in the world rectangle."""
+        nx, ny = self.region.shape
+        i0 = max(int(np.ceil((x_lo - self.x0) / self.cell - 0.5)), 0)
+        i1 = min(int(np.floor((x_hi - self.x0) / self.cell - 0.5)) + 1, nx)
+        j0 = max(int(np.ceil((y_lo - self.y0) / self.cell - 0.5)), 0)
+        j1 = min(int(np.floor((y_hi - self.y0) / self.cell - 0.5)) + 1, ny)
+        if i0 < i1 and j0 < j1:
+            self.region[i0:i1, j0:j1] = code
+
+    def lookup(self, x: F64, y: F64) -> npt.NDArray[np.uint8]:
+        """(N,) uint8 region codes at world points ``x``, ``y`` (N,) float64."""
+        i, j = self.index(x, y)
+        nx, ny = self.region.shape
+        inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        out = np.full(len(x), G_TERRAIN, dtype=np.uint8)
+        out[inside] = self.region[i[inside], j[inside]]
+        return out
+
+    def cast(self, dirs: F64, origin: F64, yaw: float) -> tuple[F64, npt.NDArray[np.uint8]]:
+        """First ground hit of rays from a sensor at world ``origin`` (3,) with heading ``yaw``.
+
+        ``dirs``: (R, 3) float64 unit directions in the sensor frame. Returns ``t`` (R,)
+        float64 range (inf when the ray never meets the ground) and ``code`` (R,) uint8.
+        A ray meets the highest surface level whose crossing point lies on a region at
+        least that high; when that region is higher than the level the ray struck a kerb's
+        vertical face, reported at the crossing point.
+        """
+        n = len(dirs)
+        t = np.full(n, np.inf)
+        code = np.zeros(n, dtype=np.uint8)
+        down = np.flatnonzero(dirs[:, 2] < -1e-9)
+        d = dirs[down]
+        c, s = np.cos(yaw), np.sin(yaw)
+        wx, wy = c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]
+        todo = np.ones(len(down), dtype=bool)
+        for level in np.unique(self.heights)[::-1]:
+            tl = (level - origin[2]) / d[:, 2]
+            x, y = origin[0] + tl * wx, origin[1] + tl * wy
+            got = self.lookup(x, y)
+            ok = todo & (self.heights[got] >= level - 1e-9)
+            t[down[ok]] = tl[ok]
+            code[down[ok]] = got[ok]
+            todo &= ~ok
+        return t, code

@@ -1,0 +1,518 @@
+"""Town layout: a straight main street along world +x with junctions, drawn from a seeded
+numpy ``Generator``.
+
+Cross-section of each side (right side y < 0, mirrored on the left), from the centre line:
+driving lanes (``lanes_per_direction`` x ``lane_width``), a bike lane, a parking strip
+(``parking_height`` above the road) or plain road, the kerb, the sidewalk
+(``curb_height``), then lots: buildings, or gardens of grass with fences, bushes and trees.
+Cross streets (road level, zebra crossings where the sidewalks cross them) interrupt the
+kerb every ``cross_street_spacing`` m or so. Right-hand traffic; the ego drives +x in the
+rightmost lane.
+
+Objects that get boxes ("things": vehicles, cyclists, pedestrians, parked two-wheelers)
+move on straight lines at constant speed (possibly 0) along lanes and sidewalks; all
+things in one lane share a speed, so they never overlap. Pedestrians walk along the
+sidewalks and cross the side streets on the zebra crossings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from models.synth import classes as cl
+from models.synth.config import SynthConfig
+from models.synth.ground import GroundMap
+from models.synth.primitives import BOX, CYLINDER, ELLIPSOID, Primitives
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+U32 = npt.NDArray[np.uint32]
+
+
+@dataclass(frozen=True)
+class Things:
+    """K boxed objects. ``label``: (K,) uint32 raw id written for the object (moving id when
+    it moves and the config asks for moving labels); ``base``: (K,) uint32 static class id;
+    ``instance``: (K,) uint32 (1..K, also the box track id); ``size``: (K, 3) float64 length, w, h
+    m; ``start``: (K, 3) float64 world x, y of the box centre and z of its bottom at t = 0;
+    ``yaw``: (K,) float64 heading rad; ``speed``: (K,) float64 m/s along the heading.
+    """
+
+    label: U32
+    base: U32
+    instance: U32
+    size: F64
+    start: F64
+    yaw: F64
+    speed: F64
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def positions(self, time: float) -> F64:
+        """(K, 2) float64 world x, y of every box centre at ``time`` s."""
+        step = self.speed * time
+        return (
+            self.start[:, :2]
+            + np.stack([np.cos(self.yaw), np.sin(self.yaw)], axis=1) * step[:, None]
+        )
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A generated street. ``parts``: the things' shapes in their local frames (x along the
+    heading, z from the world ground, i.e. ground height already added), ``owner``: (P,)
+    int64 thing index of every part; ``ego``: (F, 3) float64 world x, y, yaw of the LiDAR
+    per frame; ``static``: world shapes that never move."""
+
+    ground: GroundMap
+    static: Primitives
+    things: Things
+    parts: Primitives
+    owner: I64
+    ego: F64
+
+
+@dataclass
+class _Shapes:
+    """Accumulates shapes as rows before they become one :class:`Primitives`."""
+
+    rows: list[tuple[int, float, float, float, float, float, float, float, int, int]] = field(
+        default_factory=list
+    )
+
+    def add(
+        self,
+        kind: int,
+        center: tuple[float, float, float],
+        half: tuple[float, float, float],
+        yaw: float,
+        label: int,
+        instance: int = 0,
+    ) -> None:
+        self.rows.append((kind, *center, *half, yaw, label, instance))
+
+    def build(self) -> Primitives:
+        if not self.rows:
+            return Primitives.empty()
+        a = np.array(self.rows, dtype=np.float64)
+        label = a[:, 8].astype(np.uint32)
+        reflect = np.array(
+            [cl.OBJECT_REFLECTIVITY[cl.STATIC_ID.get(int(v), int(v))] for v in label],
+            dtype=np.float64,
+        )
+        return Primitives(
+            kind=a[:, 0].astype(np.int8),
+            center=a[:, 1:4].copy(),
+            half=a[:, 4:7].copy(),
+            yaw=a[:, 7].copy(),
+            label=label,
+            instance=a[:, 9].astype(np.uint32),
+            reflect=reflect,
+        )
+
+
+def ego_trajectory(cfg: SynthConfig, rng: np.random.Generator, frames: int, lane_y: float) -> F64:
+    """(F, 3) float64 x, y, yaw of the LiDAR: smooth speed changes within the ego speed
+    range, a gentle in-lane sway, heading along the velocity."""
+    dt = 1.0 / cfg.frame_rate
+    time = np.arange(frames) * dt
+    lo, hi = cfg.ego_speed_min, cfg.ego_speed_max
+    mid = rng.uniform(lo, hi)
+    amp = 0.5 * (hi - lo) * rng.uniform(0.3, 1.0)
+    speed = np.clip(
+        mid + amp * np.sin(2 * np.pi * time / rng.uniform(8, 20) + rng.uniform(0, 6.3)), lo, hi
+    )
+    x = np.concatenate([[0.0], np.cumsum(speed[:-1] * dt)])
+    period, phase = rng.uniform(6, 15), rng.uniform(0, 6.3)
+    y = lane_y + cfg.ego_sway * np.sin(2 * np.pi * time / period + phase)
+    vy = cfg.ego_sway * 2 * np.pi / period * np.cos(2 * np.pi * time / period + phase)
+    yaw = np.arctan2(vy, np.maximum(speed, 0.1))
+    return np.stack([x, y, yaw], axis=1)
+
+
+class _Street:
+    """Builds one scene; each method draws from ``rng`` in a fixed order (determinism)."""
+
+    def __init__(self, cfg: SynthConfig, rng: np.random.Generator, frames: int) -> None:
+        self.cfg, self.rng = cfg, rng
+        self.duration = max(frames - 1, 0) / cfg.frame_rate
+        self.lanes_edge = cfg.lanes_per_direction * cfg.lane_width
+        self.road_edge = self.lanes_edge + cfg.bike_lane_width
+        self.curb = self.road_edge + cfg.parking_width
+        self.lot = self.curb + cfg.sidewalk_width
+        self.ego = ego_trajectory(cfg, rng, frames, -(self.lanes_edge - 0.5 * cfg.lane_width))
+        margin = cfg.max_range + 20.0
+        self.x_lo = float(self.ego[:, 0].min()) - margin
+        self.x_hi = float(self.ego[:, 0].max()) + margin
+        y_half = min(self.lot + 40.0, cfg.max_range + 5.0)
+        n = (
+            int(np.ceil((self.x_hi - self.x_lo) / cfg.ground_cell)),
+            int(np.ceil(2 * y_half / cfg.ground_cell)),
+        )
+        self.ground = GroundMap(
+            region=np.full(n, cl.G_TERRAIN, dtype=np.uint8),
+            x0=self.x_lo,
+            y0=-y_half,
+            cell=cfg.ground_cell,
+            heights=cl.ground_heights(cfg),
+        )
+        self.y_half = y_half
+        self.static = _Shapes()
+        self.parts = _Shapes()
+        self.owner: list[int] = []
+        self.things: list[
+            tuple[int, int, float, float, float, float, float, float, float, float]
+        ] = []
+        self.junctions = self._junctions()
+
+    # ------------------------------------------------------------------ ground
+    def _junctions(self) -> F64:
+        sp = self.cfg.cross_street_spacing
+        xs, x = [], self.x_lo + sp * self.rng.uniform(0.2, 1.0)
+        while x < self.x_hi:
+            xs.append(x)
+            x += sp * self.rng.uniform(0.6, 1.4)
+        return np.array(xs)
+
+    def _junction_half(self) -> float:
+        return self.cfg.lane_width + 1.0
+
+    def in_junction(self, x: F64, pad: float) -> npt.NDArray[np.bool_]:
+        """True where x lies within a cross street (plus its sidewalks when ``pad`` > 0)."""
+        if not len(self.junctions):
+            return np.zeros(len(x), dtype=bool)
+        d = np.abs(x[:, None] - self.junctions[None, :]).min(axis=1)
+        inside: npt.NDArray[np.bool_] = d < self._junction_half() + pad
+        return inside
+
+    def paint_ground(self) -> None:
+        cfg, g = self.cfg, self.ground
+        big = self.y_half + 1
+        g.paint(self.x_lo, self.x_hi, -self.curb, self.curb, cl.G_ROAD)
+        for side in (-1.0, 1.0):
+            lo, hi = sorted((side * self.curb, side * self.lot))
+            g.paint(self.x_lo, self.x_hi, lo, hi, cl.G_SIDEWALK)
+            # Parking strips on random stretches of kerb.
+            x = self.x_lo
+            while x < self.x_hi:
+                length = self.rng.uniform(15, 45)
+                if cfg.parking_width > 0 and self.rng.random() < cfg.parking_fraction:
+                    plo, phi = sorted((side * self.road_edge, side * self.curb))
+                    g.paint(x, x + length, plo, phi, cl.G_PARKING)
+                x += length
+        # Lane markings: double centre line, dashed lane dividers, bike-lane lines.
+        g.paint(self.x_lo, self.x_hi, -0.2, -0.08, cl.G_MARKING)
+        g.paint(self.x_lo, self.x_hi, 0.08, 0.2, cl.G_MARKING)
+        for k in range(1, cfg.lanes_per_direction):
+            for x in np.arange(self.x_lo, self.x_hi, 9.0):
+                for side in (-1.0, 1.0):
+                    y = side * k * cfg.lane_width
+                    g.paint(x, x + 3.0, y - 0.07, y + 0.07, cl.G_MARKING)
+        if cfg.bike_lane_width > 0:
+            for side in (-1.0, 1.0):
+                y = side * self.lanes_edge
+                g.paint(self.x_lo, self.x_hi, y - 0.08, y + 0.08, cl.G_MARKING)
+        # Cross streets with sidewalks and zebra crossings where the main sidewalks cross.
+        jh = self._junction_half()
+        for xj in self.junctions:
+            for side in (-1.0, 1.0):
+                lo, hi = sorted((side * self.road_edge, side * big))
+                g.paint(
+                    xj - jh - cfg.sidewalk_width,
+                    xj + jh + cfg.sidewalk_width,
+                    lo,
+                    hi,
+                    cl.G_SIDEWALK,
+                )
+                g.paint(xj - jh, xj + jh, lo, hi, cl.G_ROAD)
+                for y0 in np.arange(self.curb, self.lot, 1.0):
+                    zlo, zhi = sorted((side * (y0 + 0.1), side * (y0 + 0.6)))
+                    g.paint(xj - jh + 0.3, xj + jh - 0.3, zlo, zhi, cl.G_MARKING)
+                # Keep the main road open across the junction.
+                g.paint(xj - jh, xj + jh, -self.road_edge, self.road_edge, cl.G_ROAD)
+
+    # ------------------------------------------------------------------ stuff
+    def _positions(self, density: float, lo: float, hi: float, min_gap: float, pad: float) -> F64:
+        """Sorted x positions along [lo, hi): Poisson count, min spacing, no junctions."""
+        count = self.rng.poisson(density * (hi - lo) / 100.0)
+        xs = np.sort(self.rng.uniform(lo, hi, count))
+        keep = np.ones(len(xs), dtype=bool)
+        keep[1:] = np.diff(xs) > min_gap
+        xs = xs[keep]
+        return xs[~self.in_junction(xs, pad)]
+
+    def tree(self, x: float, y: float, z: float, crown_min: float) -> None:
+        r = self.rng
+        trunk_r = r.uniform(0.12, 0.28)
+        crown_bottom = z + r.uniform(crown_min, crown_min + 1.5)
+        cr, cv = r.uniform(1.4, 3.0), r.uniform(1.2, 2.4)
+        top = crown_bottom + cv
+        self.static.add(
+            CYLINDER, (x, y, (z + top) / 2), (trunk_r, trunk_r, (top - z) / 2), 0.0, cl.TRUNK
+        )
+        self.static.add(ELLIPSOID, (x, y, top), (cr, cr, cv), 0.0, cl.VEGETATION)
+
+    def street_furniture(self) -> None:
+        cfg, r = self.cfg, self.rng
+        for side in (-1.0, 1.0):
+            h = cfg.curb_height
+            for x in self._positions(
+                cfg.tree_density, self.x_lo, self.x_hi, 4.0, cfg.sidewalk_width + 1
+            ):
+                y = side * (self.curb + min(0.8, 0.4 * cfg.sidewalk_width))
+                self.ground.paint(x - 0.6, x + 0.6, y - 0.6, y + 0.6, cl.G_TERRAIN)
+                # Street-tree crowns start high so trucks pass under them.
+                self.tree(float(x), y, h, 4.0)
+            for x in self._positions(cfg.pole_density, self.x_lo, self.x_hi, 3.0, 0.5):
+                x = float(x + 1.5)  # off the tree positions' grid
+                y = side * (self.curb + 0.3)
+                sign = r.random() < cfg.sign_fraction
+                height = r.uniform(2.6, 3.4) if sign and r.random() < 0.5 else r.uniform(4.5, 9.0)
+                rad = r.uniform(0.04, 0.07) if height < 4 else r.uniform(0.07, 0.14)
+                self.static.add(
+                    CYLINDER, (x, y, h + height / 2), (rad, rad, height / 2), 0.0, cl.POLE
+                )
+                if sign:
+                    zs = h + min(height - 0.4, r.uniform(2.2, 3.0))
+                    s = r.uniform(0.3, 0.45)
+                    self.static.add(BOX, (x, y, zs), (0.025, s, s), 0.0, cl.TRAFFIC_SIGN)
+
+    def lots(self) -> None:
+        cfg, r = self.cfg, self.rng
+        for side in (-1.0, 1.0):
+            x = self.x_lo
+            while x < self.x_hi:
+                length = r.uniform(10, 35)
+                x_end = x + length
+                mid = np.array([x + 0.5 * length])
+                if not self.in_junction(mid, cfg.sidewalk_width + 0.5 * length)[0]:
+                    if r.random() < cfg.building_fraction:
+                        self.building(side, x, x_end, r.uniform(0, 3))
+                    else:
+                        self.garden(side, x, x_end)
+                x = x_end + r.uniform(0, 4)
+
+    def building(self, side: float, x0: float, x1: float, setback: float) -> None:
+        r = self.rng
+        gap = r.uniform(0.3, 2.0)
+        depth, height = r.uniform(8, 16), r.uniform(4, 20)
+        y = side * (self.lot + setback + depth / 2)
+        cx, hl = (x0 + x1) / 2, max((x1 - x0) / 2 - gap, 1.0)
+        self.static.add(BOX, (cx, y, height / 2), (hl, depth / 2, height / 2), 0.0, cl.BUILDING)
+
+    def garden(self, side: float, x0: float, x1: float) -> None:
+        cfg, r = self.cfg, self.rng
+        z = cfg.terrain_height
+        if r.random() < 0.6:
+            fh = r.uniform(0.8, 1.8)
+            y = side * (self.lot + 0.3)
+            self.static.add(
+                BOX, ((x0 + x1) / 2, y, fh / 2), ((x1 - x0) / 2 - 0.3, 0.03, fh / 2), 0.0, cl.FENCE
+            )
+        for _ in range(r.integers(1, 5)):
+            br, bv = r.uniform(0.5, 1.5), r.uniform(0.4, 1.2)
+            bx = r.uniform(x0 + br, max(x1 - br, x0 + br + 0.1))
+            by = side * (self.lot + 1.0 + br + r.uniform(0, 6))
+            self.static.add(ELLIPSOID, (bx, by, z + 0.6 * bv), (br, br, bv), 0.0, cl.VEGETATION)
+        for _ in range(r.integers(0, 3)):
+            tx = r.uniform(x0 + 1, max(x1 - 1, x0 + 1.1))
+            self.tree(tx, side * (self.lot + r.uniform(5, 15)), z, 1.5)
+        if r.random() < 0.5:
+            self.building(side, x0, x1, r.uniform(12, 25))
+
+    # ------------------------------------------------------------------ things
+    def thing(
+        self,
+        base: int,
+        size: tuple[float, float, float],
+        x: float,
+        y: float,
+        z: float,
+        yaw: float,
+        speed: float,
+    ) -> int:
+        """Register a thing (box), return its instance id; its shapes follow via ``part``."""
+        label = cl.MOVING_ID[base] if speed > 0 and self.cfg.moving_labels else base
+        self.things.append((label, base, *size, x, y, z, yaw, speed))
+        return len(self.things)
+
+    def part(
+        self,
+        inst: int,
+        kind: int,
+        center: tuple[float, float, float],
+        half: tuple[float, float, float],
+    ) -> None:
+        label = self.things[inst - 1][0]
+        self.parts.add(kind, center, half, 0.0, label, inst)
+        self.owner.append(inst - 1)
+
+    def vehicle(self, x: float, y: float, z: float, yaw: float, speed: float, truck: bool) -> float:
+        """Place a car or truck with its box centre at x, y and bottom at z; returns its length."""
+        r = self.rng
+        if truck:
+            length, w, h = r.uniform(6.0, 9.5), r.uniform(2.3, 2.55), r.uniform(2.8, 3.6)
+            inst = self.thing(cl.TRUCK, (length, w, h), x, y, z, yaw, speed)
+            self.part(inst, BOX, (length / 2 - 1.0, 0.0, z + 0.4 * h), (1.0, w / 2 - 0.05, 0.4 * h))
+            cargo = (length - 2.2) / 2
+            self.part(inst, BOX, (-length / 2 + cargo, 0.0, z + h / 2), (cargo, w / 2, h / 2))
+        else:
+            length, w, h = r.uniform(3.7, 4.9), r.uniform(1.65, 1.95), r.uniform(1.4, 1.7)
+            hb = r.uniform(0.8, 0.95)
+            inst = self.thing(cl.CAR, (length, w, h), x, y, z, yaw, speed)
+            self.part(inst, BOX, (0.0, 0.0, z + hb / 2), (length / 2, w / 2, hb / 2))
+            self.part(
+                inst,
+                BOX,
+                (-0.08 * length, 0.0, z + (hb + h) / 2),
+                (0.28 * length, w / 2 - 0.08, (h - hb) / 2),
+            )
+        return length
+
+    def cyclist(self, x: float, y: float, z: float, yaw: float, speed: float) -> None:
+        s = self.rng.uniform(0.95, 1.08)
+        inst = self.thing(cl.BICYCLIST, (1.8, 0.6, 1.8 * s), x, y, z, yaw, speed)
+        self.part(inst, BOX, (0.0, 0.0, z + 0.5 * s), (0.85, 0.07, 0.5 * s))
+        self.part(inst, CYLINDER, (-0.1, 0.0, z + 1.325 * s), (0.2, 0.2, 0.475 * s))
+
+    def pedestrian(self, x: float, y: float, z: float, yaw: float, speed: float) -> None:
+        rad, h = self.rng.uniform(0.2, 0.3), self.rng.uniform(1.55, 1.9)
+        inst = self.thing(cl.PERSON, (2 * rad, 2 * rad, h), x, y, z, yaw, speed)
+        self.part(inst, CYLINDER, (0.0, 0.0, z + h / 2), (rad, rad, h / 2))
+
+    def two_wheeler(self, base: int, x: float, y: float, z: float, yaw: float) -> None:
+        length, w, h = (1.7, 0.14, 1.0) if base == cl.BICYCLE else (2.0, 0.7, 1.15)
+        self.things.append((base, base, length, w, h, x, y, z, yaw, 0.0))
+        inst = len(self.things)
+        self.part(inst, BOX, (0.0, 0.0, z + h / 2), (length / 2, w / 2, h / 2))
+
+    def parked(self) -> None:
+        cfg, r, g = self.cfg, self.rng, self.ground
+        if cfg.parking_width <= 0:
+            return
+        spacing = 100.0 / max(cfg.parked_car_density, 1e-6)
+        for side in (-1.0, 1.0):
+            y = side * (self.road_edge + cfg.parking_width / 2)
+            yaw = 0.0 if side < 0 else np.pi
+            x = self.x_lo + r.uniform(0, spacing)
+            while x < self.x_hi and cfg.parked_car_density > 0:
+                truck = r.random() < cfg.truck_fraction
+                length = self.vehicle(0.0, 0.0, 0.0, 0.0, 0.0, truck)  # sizes first, placed below
+                ends = np.array([x, x + length])
+                code = g.lookup(ends, np.array([y, y]))
+                if (code == cl.G_PARKING).all():
+                    self._place_last(x + length / 2, y, cfg.parking_height, yaw)
+                else:
+                    self._drop_last()
+                x += length + r.uniform(0.6, max(2 * (spacing - length), 1.0))
+            # Rare classes: motorcycles in parking gaps, bicycles along the lot edge.
+            for xm in self._positions(cfg.rare_object_density / 2, self.x_lo, self.x_hi, 5.0, 2.0):
+                if r.random() < 0.5:
+                    self.two_wheeler(
+                        cl.BICYCLE, float(xm), side * (self.lot - 0.3), cfg.curb_height, 0.0
+                    )
+                else:
+                    gap_x = float(xm)
+                    if self._parking_free(gap_x, y, 1.2):
+                        self.two_wheeler(cl.MOTORCYCLE, gap_x, y, cfg.parking_height, yaw)
+
+    def _parking_free(self, x: float, y: float, half: float) -> bool:
+        for t in self.things:
+            if abs(t[6] - y) < 1.5 and abs(t[5] - x) < t[2] / 2 + half:
+                return False
+        code = self.ground.lookup(np.array([x - half, x + half]), np.array([y, y]))
+        return bool((code == cl.G_PARKING).all())
+
+    def _place_last(self, x: float, y: float, z: float, yaw: float) -> None:
+        t = self.things[-1]
+        self.things[-1] = (t[0], t[1], t[2], t[3], t[4], x, y, z, yaw, t[9])
+        inst = len(self.things)
+        rows = self.parts.rows
+        for i in range(len(rows)):
+            if rows[i][9] == inst:
+                row = rows[i]
+                rows[i] = (row[0], row[1], row[2], row[3] + z, *row[4:])
+
+    def _drop_last(self) -> None:
+        inst = len(self.things)
+        self.things.pop()
+        keep = [i for i, row in enumerate(self.parts.rows) if row[9] != inst]
+        self.parts.rows = [self.parts.rows[i] for i in keep]
+        self.owner = [self.owner[i] for i in keep]
+
+    def traffic(self) -> None:
+        """Moving and stopped vehicles in every lane but the ego's, cyclists, pedestrians."""
+        cfg, r = self.cfg, self.rng
+        travel = 15.0 * self.duration + 30
+        lo, hi = self.x_lo - travel, self.x_hi + travel
+        for side in (-1.0, 1.0):
+            yaw = 0.0 if side < 0 else np.pi
+            for k in range(cfg.lanes_per_direction):
+                if side < 0 and k == cfg.lanes_per_direction - 1:
+                    continue  # the ego's lane
+                y = side * (k + 0.5) * cfg.lane_width
+                stopped = r.random() < cfg.stopped_car_fraction
+                speed = 0.0 if stopped else r.uniform(6, 14)
+                spacing = 100.0 / max(cfg.moving_car_density, 1e-6)
+                x = lo + r.uniform(0, spacing)
+                while x < hi and cfg.moving_car_density > 0:
+                    length = self.vehicle(x, y, 0.0, yaw, speed, r.random() < cfg.truck_fraction)
+                    x += length + r.uniform(4.0, max(2 * spacing, 8.0))
+            if cfg.bike_lane_width > 0 and cfg.cyclist_density > 0:
+                y = side * (self.lanes_edge + cfg.bike_lane_width / 2)
+                speed = r.uniform(3, 7)
+                spacing = 100.0 / cfg.cyclist_density
+                x = lo + r.uniform(0, spacing)
+                while x < hi:
+                    self.cyclist(x, y, 0.0, yaw, speed)
+                    x += 2.0 + r.uniform(1.0, 2 * spacing)
+            band_lo = self.curb + min(1.45, 0.5 * cfg.sidewalk_width)
+            band_hi = max(self.lot - 0.7, band_lo)
+            count = r.poisson(cfg.pedestrian_density * (hi - lo) / 100.0)
+            for _ in range(count):
+                standing = r.random() < cfg.standing_fraction
+                speed = 0.0 if standing else r.uniform(0.8, 1.8)
+                x = r.uniform(lo, hi) if not standing else r.uniform(self.x_lo, self.x_hi)
+                direction = 0.0 if r.random() < 0.5 else np.pi
+                self.pedestrian(
+                    x, side * r.uniform(band_lo, band_hi), cfg.curb_height, direction, speed
+                )
+
+    def build(self) -> Scene:
+        self.paint_ground()
+        self.street_furniture()
+        self.lots()
+        self.parked()
+        self.traffic()
+        t = self.things
+        if len(t) > 0xFFFF:
+            raise ValueError(
+                f"{len(t)} objects exceed the 16-bit instance id range; shorten the drive"
+            )
+        arr = np.array([row[2:] for row in t], dtype=np.float64).reshape(-1, 8)
+        things = Things(
+            label=np.array([row[0] for row in t], dtype=np.uint32),
+            base=np.array([row[1] for row in t], dtype=np.uint32),
+            instance=np.arange(1, len(t) + 1, dtype=np.uint32),
+            size=arr[:, 0:3].copy(),
+            start=arr[:, 3:6].copy(),
+            yaw=arr[:, 6].copy(),
+            speed=arr[:, 7].copy(),
+        )
+        return Scene(
+            ground=self.ground,
+            static=self.static.build(),
+            things=things,
+            parts=self.parts.build(),
+            owner=np.array(self.owner, dtype=np.int64),
+            ego=self.ego,
+        )
+
+
+def build_scene(cfg: SynthConfig, rng: np.random.Generator, frames: int) -> Scene:
+    """Draw one street and the ego drive of ``frames`` scans from ``rng``."""
+    return _Street(cfg, rng, frames).build()
