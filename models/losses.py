@@ -35,6 +35,11 @@ def _check_inputs(scores: Tensor, labels: Tensor, weights: Tensor | None, what: 
         raise DataError("weights", f"expected ({scores.shape[0]},), got shape {got}")
 
 
+def _at_least_float32(x: Tensor) -> Tensor:
+    """bf16/fp16 (autocast) -> float32 so sorting and cumulative sums stay exact enough."""
+    return x if x.dtype == torch.float64 else x.float()
+
+
 def lovasz_softmax(
     probs: Tensor,
     labels: Tensor,
@@ -50,7 +55,7 @@ def lovasz_softmax(
     """
     _check_inputs(probs, labels, weights, "probs")
     keep = labels != ignore_index
-    p = probs[keep].float()
+    p = _at_least_float32(probs[keep])
     y = labels[keep].long()
     if y.numel() == 0:
         return probs.sum() * 0.0
@@ -80,7 +85,9 @@ def weighted_cross_entropy(
     """``sum_i c_i CE_i / M`` over the M non-ignored points; ``logits: (N, K)`` float."""
     _check_inputs(logits, labels, weights, "logits")
     y = labels.long()
-    ce = nnf.cross_entropy(logits.float(), y, reduction="none", ignore_index=ignore_index)
+    ce = nnf.cross_entropy(
+        _at_least_float32(logits), y, reduction="none", ignore_index=ignore_index
+    )
     keep = y != ignore_index
     if weights is not None:
         ce = ce * weights.to(ce.dtype)
@@ -109,5 +116,5 @@ def student_loss(
     ce = weighted_cross_entropy(logits, labels, weights, ignore_index)
     if lovasz_weight == 0.0:
         return ce
-    probs = torch.softmax(logits.float(), dim=1)
+    probs = torch.softmax(_at_least_float32(logits), dim=1)
     return ce + lovasz_weight * lovasz_softmax(probs, labels, weights, ignore_index)
