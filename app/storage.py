@@ -99,6 +99,21 @@ class BlobStore:
         with open(path, "rb") as fh:
             return self.put_chunks(iter(lambda: fh.read(CHUNK), b""))
 
+    def adopt(self, path: str | Path, blob_id: str) -> str:
+        """Move a scratch file whose sha256 is ``blob_id`` into the store (fsync + rename).
+
+        ``path`` must be on the store's filesystem (e.g. in :meth:`scratch_dir`); the caller
+        vouches for the hash. A blob that already exists is left as is.
+        """
+        target = self.path(blob_id)
+        if target.is_file():
+            return blob_id
+        with open(path, "rb") as fh:
+            os.fsync(fh.fileno())
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, target)
+        return blob_id
+
     def put_array(self, array: npt.ArrayLike) -> str:
         """Store an array as ``.npy`` bytes (dtype and shape preserved); returns the id."""
         buf = io.BytesIO()
@@ -140,6 +155,15 @@ class BlobStore:
             yield d
         finally:
             shutil.rmtree(d, ignore_errors=True)
+
+
+def sha256_file(path: str | Path) -> str:
+    """sha256 hex of a file, read in chunks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(CHUNK), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def open_store(root: str | Path) -> BlobStore:

@@ -1,0 +1,223 @@
+"""Sequences: upload an archive (or create an empty one for frame-by-frame upload), list, get."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Header, Query, Request, Response, status
+from pydantic import ValidationError
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.auth import Principal
+from app.db.audit import record
+from app.db.tables import FrameRow, SequenceRow
+from app.deps import (
+    MAX_ID,
+    Annotator,
+    MetricsDep,
+    ProjectId,
+    SequenceId,
+    SessionDep,
+    SettingsDep,
+    StoreDep,
+    visible_project,
+)
+from app.problems import Problem, not_found
+from app.routes.projects import project_class_map
+from app.schemas import Name, Page, SequenceCreate, SequenceOut
+from app.upload import (
+    CONTENT_TYPES,
+    Limits,
+    archive_kind,
+    check_declared_length,
+    check_idempotency_key,
+    receive_body,
+    store_sequence,
+    unpack,
+    validate_unpacked,
+)
+
+router = APIRouter(tags=["sequences"])
+
+_BINARY = {"schema": {"type": "string", "format": "binary"}}
+UPLOAD_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "description": (
+            "Either a .tar, .tar.gz or .zip of one SemanticKITTI sequence folder (velodyne/, "
+            "optional labels/, poses.txt, calib.txt, optional times.txt), streamed; or JSON "
+            '`{"name": ...}` to create an empty sequence for frame-by-frame upload.'
+        ),
+        "content": {
+            **{ct: _BINARY for ct in CONTENT_TYPES},
+            "application/json": {"schema": SequenceCreate.model_json_schema()},
+        },
+    }
+}
+
+
+def labeled_counts(session: Session, ids: list[int]) -> dict[int, int]:
+    if not ids:
+        return {}
+    rows = session.execute(
+        select(FrameRow.sequence_id, func.count())
+        .where(FrameRow.sequence_id.in_(ids), FrameRow.label_blob.is_not(None))
+        .group_by(FrameRow.sequence_id)
+    ).all()
+    return {int(s): int(n) for s, n in rows}
+
+
+def sequence_out(s: SequenceRow, labeled: int) -> SequenceOut:
+    return SequenceOut(
+        id=s.id,
+        project_id=s.project_id,
+        name=s.name,
+        frame_count=s.frame_count,
+        content_hash=s.content_hash,
+        source=s.source,
+        labeled_frames=labeled,
+        created_at=s.created_at,
+    )
+
+
+def visible_sequence(session: Session, principal: Principal, sequence_id: int) -> SequenceRow:
+    """The sequence if the key may see its project; 404 otherwise."""
+    s = session.get(SequenceRow, sequence_id)
+    if s is None or not principal.can_see(s.project_id):
+        raise not_found("sequence", sequence_id)
+    return s
+
+
+@router.post(
+    "/projects/{project_id}/sequences",
+    status_code=status.HTTP_201_CREATED,
+    response_model=SequenceOut,
+    openapi_extra=UPLOAD_BODY,
+    summary="Upload a sequence archive (or create an empty sequence)",
+    responses={
+        200: {
+            "description": "A repeat of an earlier upload: the existing sequence",
+            "model": SequenceOut,
+        },
+        409: {"description": "Idempotency-Key reused for different content"},
+        413: {"description": "Body or unpacked archive over the size/ratio limits"},
+        415: {"description": "Not a tar, tar.gz or zip"},
+        422: {"description": "Invalid sequence; `member` names the file, `reason` says why"},
+    },
+)
+async def upload_sequence(
+    project_id: ProjectId,
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    store: StoreDep,
+    settings: SettingsDep,
+    metrics: MetricsDep,
+    principal: Annotator,
+    name: Annotated[
+        Name | None, Query(description="Sequence name (default: its folder name)")
+    ] = None,
+    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
+) -> SequenceOut:
+    project = visible_project(session, principal, project_id)
+    cmap = project_class_map(project)
+    key = check_idempotency_key(idempotency_key)
+    content_type = request.headers.get("content-type", "")
+    if content_type.split(";")[0].strip().lower() == "application/json":
+        return await _create_empty(request, response, session, principal, project_id)
+    declared = archive_kind(content_type)
+    check_declared_length(request.headers.get("content-length"), settings.max_upload_bytes)
+    limits = Limits(
+        settings.max_upload_bytes,
+        settings.max_expanded_bytes,
+        settings.max_expansion_ratio,
+        settings.max_archive_members,
+    )
+    # End the read transaction before the long part: on SQLite it holds the write lock.
+    session.commit()
+    try:
+        with store.scratch_dir() as scratch:
+            received = await receive_body(
+                request.stream(), scratch / "body", limits.max_upload_bytes
+            )
+            metrics.upload_bytes.labels("archive").inc(received.size)
+            dest = scratch / "x"
+            dest.mkdir()
+            root = unpack(received, declared, dest, limits)
+            report = validate_unpacked(root, dest, cmap)
+            seq_name = name or (root.name if root != dest else f"upload-{received.sha256[:8]}")
+            stored = store_sequence(session, store, project_id, root, report, seq_name, key)
+            if stored.created:
+                record(
+                    session,
+                    principal.key_id,
+                    "sequence.upload",
+                    "sequence",
+                    stored.sequence.id,
+                    frames=stored.sequence.frame_count,
+                    bytes=received.size,
+                )
+            session.commit()
+    except Problem:
+        metrics.uploads.labels("archive", "rejected").inc()
+        raise
+    metrics.uploads.labels("archive", "stored" if stored.created else "duplicate").inc()
+    if not stored.created:
+        response.status_code = status.HTTP_200_OK
+    seq = stored.sequence
+    return sequence_out(seq, labeled_counts(session, [seq.id]).get(seq.id, 0))
+
+
+async def _create_empty(
+    request: Request, response: Response, session: Session, principal: Principal, project_id: int
+) -> SequenceOut:
+    raw = await request.body()
+    if len(raw) > 64 * 1024:
+        raise Problem(413, "too-large", "JSON body over 64 KiB")
+    try:
+        body = SequenceCreate.model_validate_json(raw)
+    except ValidationError as exc:
+        errors = [
+            {"field": ".".join(str(x) for x in e["loc"]) or "body", "reason": e["msg"]}
+            for e in exc.errors()
+        ]
+        raise Problem(
+            422,
+            "validation",
+            "; ".join(f"{e['field']}: {e['reason']}" for e in errors),
+            errors=errors,
+        ) from None
+    seq = SequenceRow(project_id=project_id, name=body.name, frame_count=0, source="frames")
+    session.add(seq)
+    session.flush()
+    record(session, principal.key_id, "sequence.create", "sequence", seq.id, name=body.name)
+    return sequence_out(seq, 0)
+
+
+@router.get("/projects/{project_id}/sequences", response_model=Page[SequenceOut])
+def list_sequences(
+    project_id: ProjectId,
+    session: SessionDep,
+    principal: Annotator,
+    cursor: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> Page[SequenceOut]:
+    visible_project(session, principal, project_id)
+    q = select(SequenceRow).where(SequenceRow.project_id == project_id)
+    if cursor is not None:
+        q = q.where(SequenceRow.id > cursor)
+    rows = list(session.scalars(q.order_by(SequenceRow.id).limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    counts = labeled_counts(session, [s.id for s in rows])
+    return Page[SequenceOut](
+        items=[sequence_out(s, counts.get(s.id, 0)) for s in rows],
+        next_cursor=rows[-1].id if more else None,
+    )
+
+
+@router.get("/sequences/{sequence_id}", response_model=SequenceOut)
+def get_sequence(sequence_id: SequenceId, session: SessionDep, principal: Annotator) -> SequenceOut:
+    s = visible_sequence(session, principal, sequence_id)
+    return sequence_out(s, labeled_counts(session, [s.id]).get(s.id, 0))
