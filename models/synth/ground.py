@@ -71,12 +71,33 @@ class GroundMap:
         c, s = np.cos(yaw), np.sin(yaw)
         wx, wy = c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]
         todo = np.ones(len(down), dtype=bool)
+        t_above = np.zeros(len(down))  # range at which the ray was last seen above ground
         for level in np.unique(self.heights)[::-1]:
             tl = (level - origin[2]) / d[:, 2]
             x, y = origin[0] + tl * wx, origin[1] + tl * wy
             got = self.lookup(x, y)
             ok = todo & (self.heights[got] >= level - 1e-9)
+            face = ok & (self.heights[got] > level + 1e-9)
+            if face.any():
+                tl[face], got[face] = self._face(
+                    origin, d[face], wx[face], wy[face], t_above[face], tl[face]
+                )
             t[down[ok]] = tl[ok]
             code[down[ok]] = got[ok]
+            t_above = np.where(todo, tl, t_above)
             todo &= ~ok
         return t, code
+
+    def _face(
+        self, origin: F64, d: F64, wx: F64, wy: F64, lo: F64, hi: F64
+    ) -> tuple[F64, npt.NDArray[np.uint8]]:
+        """Bisect for a kerb face: the ray is above ground at ``lo`` and below it at ``hi``.
+
+        Returns the range just past the face and the code of the region it belongs to."""
+        for _ in range(10):
+            mid = 0.5 * (lo + hi)
+            got = self.lookup(origin[0] + mid * wx, origin[1] + mid * wy)
+            below = self.heights[got] >= origin[2] + mid * d[:, 2]
+            hi = np.where(below, mid, hi)
+            lo = np.where(below, lo, mid)
+        return hi, self.lookup(origin[0] + hi * wx, origin[1] + hi * wy)

@@ -1,0 +1,316 @@
+"""The synthetic LiDAR world: determinism, SemanticKITTI validity, label/box consistency,
+the ray caster against brute force and closed-form hits, and ``concord synth``."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+from typer.testing import CliRunner
+
+from app.cli import cli
+from models.classmap import ClassMap
+from models.formats.boxes import points_in_box, read_boxes
+from models.formats.semantickitti import read_bin, read_label, read_tr, split_label
+from models.sequence import Sequence
+from models.synth import SynthConfig, generate_dataset, generate_sequence
+from models.synth import classes as cl
+from models.synth.generate import Renderer, _rng
+from models.synth.ground import GroundMap
+from models.synth.lidar import Lidar
+from models.synth.primitives import BOX, CYLINDER, ELLIPSOID, Primitives, intersect
+from models.synth.scene import build_scene
+from models.validation import examine_sequence
+
+TINY = SynthConfig(beams=16, columns=256)
+CAR_IDS = {cl.CAR, cl.MOVING_ID[cl.CAR]}
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    """Relative path -> sha256 of every file under ``root``."""
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+# ---------------------------------------------------------------------------- determinism
+def test_same_seed_gives_byte_identical_dataset(tmp_path: Path) -> None:
+    generate_dataset(tmp_path / "a", sequences=2, frames=4, seed=7, config=TINY)
+    generate_dataset(tmp_path / "b", sequences=2, frames=4, seed=7, config=TINY)
+    a, b = tree_digest(tmp_path / "a"), tree_digest(tmp_path / "b")
+    assert len(a) == 1 + 2 * (4 * 3 + 3)  # synth.json; per sequence bin/label/boxes + 3 txt
+    assert a == b
+
+
+def test_other_seed_or_sequence_differs(tmp_path: Path) -> None:
+    generate_dataset(tmp_path / "a", sequences=2, frames=2, seed=1, config=TINY)
+    generate_dataset(tmp_path / "b", sequences=1, frames=2, seed=2, config=TINY)
+    s00 = (tmp_path / "a/sequences/00/velodyne/000000.bin").read_bytes()
+    s01 = (tmp_path / "a/sequences/01/velodyne/000000.bin").read_bytes()
+    other = (tmp_path / "b/sequences/00/velodyne/000000.bin").read_bytes()
+    assert s00 != s01
+    assert s00 != other
+
+
+def test_progress_counts_every_scan(tmp_path: Path) -> None:
+    seen: list[tuple[int, int]] = []
+    generate_dataset(tmp_path, 2, 3, seed=0, config=TINY, progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(i, 6) for i in range(1, 7)]
+
+
+# ---------------------------------------------------------------------------- layout
+def test_output_is_a_valid_semantickitti_sequence(tmp_path: Path) -> None:
+    cfg = TINY.model_copy(update={"moving_labels": True})
+    generate_dataset(tmp_path, 1, 6, seed=3, config=cfg)
+    root = tmp_path / "sequences" / "00"
+    report = examine_sequence(root, ClassMap.builtin("semantic-kitti-all"))
+    assert report.problems == []
+    seq = Sequence(root)
+    assert len(seq) == 6
+    assert seq.poses is not None and seq.times is not None
+    np.testing.assert_allclose(seq.times, np.arange(6) * 0.1)
+    cam = np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)
+    np.testing.assert_allclose(cam[0], np.eye(4)[:3], atol=1e-12)
+    tr = read_tr(root / "calib.txt")
+    np.testing.assert_allclose(tr[:3, :3] @ np.array([1.0, 0, 0]), [0, 0, 1])  # x -> cam z
+    steps = np.linalg.norm(np.diff(seq.poses[:, :3, 3], axis=0), axis=1) * cfg.frame_rate
+    assert ((steps >= cfg.ego_speed_min - 0.1) & (steps <= cfg.ego_speed_max + 0.1)).all()
+    for i in range(len(seq)):
+        pts, lab = read_bin(seq.scan_path(i)), read_label(seq.label_path(i))
+        assert len(pts) == len(lab) > 500
+        assert np.isfinite(pts).all()
+        r = np.linalg.norm(pts[:, :3], axis=1)
+        assert r.min() >= cfg.min_range - 0.1 and r.max() <= cfg.max_range
+        assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 1
+        assert len(read_boxes(root / "boxes" / f"{i:06d}.txt")) > 0
+    assert (tmp_path / "synth.json").is_file()
+
+
+def test_refuses_to_overwrite_and_leaves_no_temp_folders(tmp_path: Path) -> None:
+    generate_dataset(tmp_path, 1, 1, seed=0, config=TINY)
+    with pytest.raises(FileExistsError, match="sequences/00"):
+        generate_dataset(tmp_path, 1, 1, seed=0, config=TINY)
+    with pytest.raises(FileExistsError):
+        generate_sequence(tmp_path / "sequences" / "00", 1, 0, config=TINY)
+    assert [p.name for p in (tmp_path / "sequences").iterdir()] == ["00"]
+
+
+def test_failed_generation_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def boom(self: Renderer, i: int) -> None:
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(Renderer, "render", boom)
+    with pytest.raises(RuntimeError):
+        generate_sequence(tmp_path / "07", 2, 0, config=TINY)
+    assert list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------- labels
+def _frames(cfg: SynthConfig, seed: int, frames: int) -> tuple[Renderer, list[int]]:
+    scene = build_scene(cfg, _rng(seed, 0, 0), frames)
+    return Renderer(scene, cfg, seed, 0), list(range(frames))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.02])
+def test_points_inside_car_boxes_are_labeled_that_car(noise: float) -> None:
+    cfg = SynthConfig(beams=32, columns=512, range_noise=noise, dropout=0.0, far_dropout=0.0)
+    # Range noise can push a neighbouring point across a face; allow 5 sigma at the boundary.
+    margin = 5 * noise + 1e-4
+    renderer, frames = _frames(cfg, seed=11, frames=3)
+    checked = 0
+    for i in frames:
+        fr = renderer.render(i)
+        sem, inst = split_label(fr.labels)
+        for box in fr.boxes:
+            inside = points_in_box(fr.points[:, :3], box, margin=margin)
+            assert (inst[inside] == box.track_id).all(), box
+            if box.type == "Car":
+                assert np.isin(sem[inside], list(CAR_IDS)).all()
+                checked += int(inside.sum())
+            # ... and every point of the object lies in its box (up to the boundary).
+            mine = inst == box.track_id
+            assert points_in_box(fr.points[mine, :3], box, margin=-margin).all(), box
+    assert checked > 200
+
+
+def test_moving_objects_get_moving_ids_only_when_asked() -> None:
+    ids = {}
+    for moving in (False, True):
+        cfg = TINY.model_copy(update={"moving_labels": moving, "beams": 32, "columns": 512})
+        renderer, _ = _frames(cfg, seed=5, frames=2)
+        sem, _inst = split_label(renderer.render(0).labels)
+        ids[moving] = set(np.unique(sem).tolist())
+    assert max(ids[False]) < 252
+    assert cl.MOVING_ID[cl.CAR] in ids[True]
+    assert cl.CAR in ids[True]  # parked cars stay static
+    ClassMap.builtin("semantic-kitti").to_train(np.array(sorted(ids[True]), dtype=np.uint32))
+
+
+def test_street_classes_all_appear() -> None:
+    cfg = SynthConfig(beams=32, columns=1024)
+    renderer, _ = _frames(cfg, seed=2, frames=1)
+    sem, _ = split_label(renderer.render(0).labels)
+    wanted = {
+        cl.ROAD, cl.PARKING, cl.SIDEWALK, cl.BUILDING, cl.LANE_MARKING, cl.TERRAIN,
+        cl.VEGETATION, cl.TRUNK, cl.POLE, cl.CAR, cl.PERSON,
+    }  # fmt: skip
+    assert wanted <= set(np.unique(sem).tolist())
+
+
+def test_static_objects_stay_put_in_the_world_and_moving_ones_move(tmp_path: Path) -> None:
+    cfg = TINY.model_copy(update={"beams": 32, "columns": 512})
+    generate_dataset(tmp_path, 1, 5, seed=4, config=cfg)
+    seq = Sequence(tmp_path / "sequences" / "00")
+    assert seq.poses is not None
+    tracks: dict[int, list[np.ndarray]] = {}
+    for i in range(len(seq)):
+        for b in read_boxes(seq.root / "boxes" / f"{i:06d}.txt"):
+            world = seq.poses[i] @ np.array([*b.center, 1.0])
+            tracks.setdefault(b.track_id, []).append(world[:3])
+    speeds = []
+    for centers in tracks.values():
+        if len(centers) == len(seq):
+            steps = np.linalg.norm(np.diff(np.array(centers), axis=0), axis=1)
+            assert np.ptp(steps) < 1e-3  # straight lines at constant speed
+            speeds.append(steps.mean() * cfg.frame_rate)
+    speeds_arr = np.array(speeds)
+    assert (speeds_arr < 1e-4).sum() >= 3  # parked / standing things do not drift
+    assert (speeds_arr > 2.0).sum() >= 1  # moving traffic
+
+
+# ---------------------------------------------------------------------------- ray caster
+def _prims(
+    rows: list[tuple[int, tuple[float, float, float], tuple[float, float, float], float]],
+) -> Primitives:
+    n = len(rows)
+    return Primitives(
+        kind=np.array([r[0] for r in rows], dtype=np.int8),
+        center=np.array([r[1] for r in rows], dtype=np.float64),
+        half=np.array([r[2] for r in rows], dtype=np.float64),
+        yaw=np.array([r[3] for r in rows], dtype=np.float64),
+        label=np.arange(1, n + 1, dtype=np.uint32),
+        instance=np.zeros(n, dtype=np.uint32),
+        reflect=np.full(n, 0.5),
+    )
+
+
+def test_closed_form_hits() -> None:
+    prims = _prims(
+        [
+            (BOX, (10.0, 0.0, 0.0), (1.0, 2.0, 1.0), 0.0),
+            (BOX, (0.0, 10.0, 0.0), (1.0, 2.0, 1.0), np.pi / 2),  # yawed: long side faces us
+            (CYLINDER, (0.0, -6.0, 0.0), (0.5, 0.5, 2.0), 0.0),
+            (ELLIPSOID, (-8.0, 0.0, 0.0), (2.0, 2.0, 1.0), 0.0),
+            (CYLINDER, (3.0, 0.0, -3.5), (0.5, 0.5, 0.5), 0.0),  # top cap from above
+        ]
+    )
+    s2 = np.sqrt(0.5)
+    dirs = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [-1.0, 0, 0], [s2, 0, -s2]])
+    t, cos = intersect(prims, np.arange(5, dtype=np.int64), dirs)
+    np.testing.assert_allclose(t, [9.0, 9.0, 5.5, 6.0, 3.0 * np.sqrt(2)], atol=1e-9)
+    np.testing.assert_allclose(cos, [1, 1, 1, 1, s2], atol=1e-9)
+    miss = intersect(prims, np.array([0], dtype=np.int64), np.array([[0.0, 1.0, 0.0]]))[0]
+    assert np.isinf(miss).all()
+
+
+def test_nearer_shape_occludes_farther() -> None:
+    cfg = SynthConfig(beams=8, columns=360, fov_up_deg=2.0, fov_down_deg=-2.0)
+    lidar = Lidar(cfg)
+    prims = _prims(
+        [
+            (BOX, (20.0, 0.0, 0.0), (1.0, 3.0, 3.0), 0.0),
+            (BOX, (10.0, 0.0, 0.0), (0.5, 0.5, 3.0), 0.0),
+        ]
+    )
+    hits = lidar.cast(prims)
+    front = np.abs(np.arctan2(lidar.dirs[:, 1], lidar.dirs[:, 0])) < 0.02
+    assert front.any()
+    assert (hits.shape[front] == 1).all()
+    assert np.isclose(hits.t[front] * np.abs(lidar.dirs[front, 0]), 9.5).all()
+
+
+def test_culled_cast_equals_brute_force() -> None:
+    cfg = SynthConfig(beams=24, columns=360, max_range=60.0)
+    lidar = Lidar(cfg)
+    scene = build_scene(cfg, _rng(9, 0, 0), 2)
+    renderer = Renderer(scene, cfg, 9, 0)
+    world, _ = renderer.world_shapes(0.0)
+    ex, ey, eyaw = scene.ego[0]
+    n = len(world)
+    local = world.moved(np.full((n, 2), [-ex, -ey]), np.zeros(n)).moved(
+        np.zeros((n, 2)), np.full(n, -eyaw), dz=-cfg.sensor_height
+    )
+    near = np.hypot(local.center[:, 0], local.center[:, 1]) < 40
+    local = local.take(near)
+    hits = lidar.cast(local)
+    rays = np.repeat(np.arange(lidar.num_rays), len(local))
+    shapes = np.tile(np.arange(len(local), dtype=np.int64), lidar.num_rays)
+    t, _ = intersect(local, shapes, lidar.dirs[rays])
+    brute = t.reshape(lidar.num_rays, len(local)).min(axis=1)
+    brute[brute > cfg.max_range + 30] = np.inf  # the caster may skip shapes beyond range
+    keep = np.isfinite(brute) & (brute <= cfg.max_range)
+    assert keep.sum() > 500
+    np.testing.assert_allclose(hits.t[keep], brute[keep], rtol=0, atol=1e-9)
+
+
+def test_ground_kerb_step() -> None:
+    g = GroundMap(
+        region=np.full((100, 100), cl.G_ROAD, dtype=np.uint8),
+        x0=0.0,
+        y0=-5.0,
+        cell=0.1,
+        heights=np.array([0.1, 0.0, 0.0, 0.03, 0.12]),
+    )
+    g.paint(5.0, 10.0, -5.0, 5.0, cl.G_SIDEWALK)  # kerb at x = 5
+    down = np.array([[1.0, 0.0, -0.15], [1.0, 0.0, -0.5], [1.0, 0.0, -0.02], [1.0, 0.0, -0.19]])
+    dirs = down / np.linalg.norm(down, axis=1, keepdims=True)
+    t, code = g.cast(dirs, np.array([0.0, 0.0, 1.0]), 0.0)
+    hit = dirs * t[:, None] + [0.0, 0.0, 1.0]
+    assert code[0] == cl.G_SIDEWALK and np.isclose(hit[0, 2], 0.12)  # top of the sidewalk
+    assert code[1] == cl.G_ROAD and np.isclose(hit[1, 2], 0.0)  # road before the kerb
+    assert code[2] == cl.G_TERRAIN  # beyond the map: terrain
+    assert (hit[0, 0] >= 5.0) and (hit[1, 0] < 5.0)
+    # Crossing road level inside the sidewalk: the ray met the kerb's vertical face.
+    assert code[3] == cl.G_SIDEWALK
+    assert abs(hit[3, 0] - 5.0) < 0.01 and 0.0 < hit[3, 2] < 0.12
+
+
+# ---------------------------------------------------------------------------- config & CLI
+def test_config_rejects_bad_knobs() -> None:
+    with pytest.raises(ValidationError, match="fov_down_deg"):
+        SynthConfig(fov_up_deg=-30.0)
+    with pytest.raises(ValidationError, match="extra"):
+        SynthConfig.model_validate({"beamz": 3})
+    with pytest.raises(ValidationError):
+        SynthConfig(dropout=1.5)
+
+
+def test_cli_writes_dataset_and_reports_errors(tmp_path: Path) -> None:
+    runner = CliRunner()
+    out = tmp_path / "ds"
+    args = ["synth", str(out), "--sequences", "1", "--frames", "2", "--seed", "1"]
+    args += ["--beams", "16", "--columns", "256", "--class-map", "semantic-kitti-all", "--quiet"]
+    res = runner.invoke(cli, [*args, "--set", "dropout=0.2"])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (out / "sequences" / "00").iterdir()) == [
+        "boxes", "calib.txt", "labels", "poses.txt", "times.txt", "velodyne",
+    ]  # fmt: skip
+    again = runner.invoke(cli, args)
+    assert again.exit_code == 2 and "already exists" in again.output
+    bad = runner.invoke(cli, ["synth", str(tmp_path / "x"), "--set", "nope=1", "--quiet"])
+    assert bad.exit_code == 2 and "nope" in bad.output
+    cfg = tmp_path / "knobs.json"
+    cfg.write_text('{"beams": 16, "columns": 256, "dropout": 2}')
+    bad = runner.invoke(cli, ["synth", str(tmp_path / "y"), "--config", str(cfg), "--quiet"])
+    assert bad.exit_code == 2 and "knobs.json" in bad.output and "dropout" in bad.output
+    cfg.write_text('{"beams": 16, "columns": 256}')
+    ok = runner.invoke(
+        cli, ["synth", str(tmp_path / "z"), "--config", str(cfg), "--frames", "1", "--quiet"]
+    )
+    assert ok.exit_code == 0, ok.output
+    assert len(read_bin(tmp_path / "z/sequences/00/velodyne/000000.bin")) > 300
