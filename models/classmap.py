@@ -20,6 +20,8 @@ from models.errors import DataError, UnknownLabelError
 BUILTIN_MAPS = ("semantic-kitti", "semantic-kitti-all")
 IGNORE_ID = 0
 _REQUIRED_KEYS = ("labels", "learning_map", "learning_map_inv")
+# libyaml's safe loader when present: ~10x faster than the pure-Python one, same semantics.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 @dataclass(frozen=True)
@@ -71,7 +73,7 @@ class ClassMap:
     def from_yaml_text(cls, text: str, name: str = "custom", path: str = "<yaml>") -> ClassMap:
         """Parse YAML text; raises :class:`DataError` naming ``path`` on any problem."""
         try:
-            doc = yaml.safe_load(text)
+            doc = yaml.load(text, Loader=_YAML_LOADER)
         except yaml.YAMLError as exc:
             raise DataError(path, f"not valid YAML: {exc}") from exc
         if not isinstance(doc, dict):

@@ -26,6 +26,7 @@ from models.validation import (
     check_scan,
     examine_sequence,
     find_sequence_dirs,
+    semantic_histogram,
 )
 
 
@@ -206,9 +207,7 @@ def summarize_scan(path: str | Path, class_map: ClassMap | None = None) -> ScanS
     finite = pts[np.isfinite(pts).all(axis=1)]
     has_pts = len(finite) > 0
     hist = (
-        np.bincount(labels & np.uint32(0xFFFF), minlength=N_SEMANTIC)
-        if labels is not None
-        else np.zeros(N_SEMANTIC, dtype=np.int64)
+        semantic_histogram(labels) if labels is not None else np.zeros(N_SEMANTIC, dtype=np.int64)
     )
     return ScanSummary(
         path=str(p),

@@ -176,11 +176,7 @@ class Sequence:
             if f == i or poses is None:
                 points[lo:hi] = scan
             else:
-                # Relative transform in float64, applied in float32: < 1e-5 m error at 100 m.
-                rel = (ref_inv @ poses[f]).astype(np.float32)
-                np.matmul(scan[:, :3], rel[:3, :3].T, out=points[lo:hi, :3])
-                points[lo:hi, :3] += rel[:3, 3]
-                points[lo:hi, 3] = scan[:, 3]
+                _transform_into(scan, ref_inv @ poses[f], points[lo:hi])
             lab = self.labels(f)
             if lab is not None:
                 if len(lab) != len(scan):
@@ -198,6 +194,27 @@ class Sequence:
             labels=labels if labeled_frames.any() else None,
             labeled=np.repeat(labeled_frames, sizes),
         )
+
+
+def _transform_into(scan: F32, rel: F64, out: F32) -> None:
+    """``out[:, :3] = R @ xyz + t`` and ``out[:, 3] = intensity`` for ``(N, 4)`` float32 arrays.
+
+    Written as 9 vectorised multiply-adds rather than ``matmul``: an (N, 4) x (4, 4) BLAS call
+    is fast single-threaded but ~100x slower when BLAS threads compete for busy cores, and
+    these column passes need no BLAS at all. The relative transform is computed in float64 and
+    applied in float32 (< 1e-5 m error at 100 m).
+    """
+    rot = rel[:3, :3].astype(np.float32)
+    trans = rel[:3, 3].astype(np.float32)
+    tmp = np.empty(len(scan), dtype=np.float32)
+    for r in range(3):
+        dst = out[:, r]
+        np.multiply(scan[:, 0], rot[r, 0], out=dst)
+        for c in (1, 2):
+            np.multiply(scan[:, c], rot[r, c], out=tmp)
+            dst += tmp
+        dst += trans[r]
+    out[:, 3] = scan[:, 3]
 
 
 def find_sequences(path: str | Path) -> list[Sequence]:

@@ -86,6 +86,13 @@ class SequenceReport:
         return int((self.label_counts >= 0).sum())
 
 
+def semantic_histogram(raw: npt.ArrayLike) -> I64:
+    """``(N,) uint32`` raw labels -> ``(65536,) int64`` points per semantic id (low 16 bits)."""
+    sem = (np.asarray(raw, dtype=np.uint32) & np.uint32(0xFFFF)).astype(np.intp)
+    # bincount converts uint32 input itself about 4x slower than this explicit cast
+    return np.bincount(sem, minlength=N_SEMANTIC).astype(np.int64, copy=False)
+
+
 def _unknown_ids(hist: I64, known: npt.NDArray[np.bool_]) -> list[int]:
     """Semantic ids with points in ``hist`` (65536,) that ``known`` (65536,) lacks."""
     return np.flatnonzero((hist > 0) & ~known).tolist()
@@ -143,7 +150,7 @@ def _frame_labels(
     raw = np.fromfile(path, dtype=np.uint32)
     if n_points >= 0 and len(raw) != n_points:
         problems.append(LabelCountError(path, f"{len(raw)} labels for {n_points} points"))
-    frame_hist = np.bincount(raw & np.uint32(0xFFFF), minlength=N_SEMANTIC)
+    frame_hist = semantic_histogram(raw)
     hist += frame_hist
     unknown = _unknown_ids(frame_hist, known)
     if unknown:
@@ -287,9 +294,7 @@ def check_scan(
             problems.append(
                 LabelCountError(lpath, f"{len(labels)} labels for {len(points)} points")
             )
-        hist = np.bincount(
-            np.asarray(labels, dtype=np.uint32) & np.uint32(0xFFFF), minlength=N_SEMANTIC
-        )
+        hist = semantic_histogram(labels)
         unknown = _unknown_ids(hist, cmap.known_mask())
         if unknown:
             problems.append(_unknown_error(lpath, unknown, cmap))
