@@ -43,13 +43,13 @@ class SynthConfig(BaseModel):
 
     # ---------------------------------------------------------------- street layout
     lanes_per_direction: int = Field(2, ge=1, le=3, description="Driving lanes each way.")
-    lane_width: float = Field(3.3, ge=2.5, le=5)
+    lane_width: float = Field(3.3, ge=2.5, le=5, description="Driving lane width.")
     bike_lane_width: float = Field(
         1.5, ge=0, le=3, description="0 disables bike lanes/cyclists lane."
     )
     parking_width: float = Field(2.4, ge=0, le=5, description="Parking strip width (0: none).")
     parking_fraction: float = Field(0.7, ge=0, le=1, description="Share of the kerb with parking.")
-    sidewalk_width: float = Field(3.0, ge=0.5, le=10)
+    sidewalk_width: float = Field(3.0, ge=0.5, le=10, description="Sidewalk width.")
     cross_street_spacing: float = Field(
         110.0, ge=30, description="Mean distance between junctions."
     )
@@ -78,7 +78,7 @@ class SynthConfig(BaseModel):
     )
     moving_car_density: float = Field(3.0, ge=0, le=20, description="Moving cars /100 m /lane.")
     stopped_car_fraction: float = Field(
-        0.15, ge=0, le=1, description="Share of in-lane cars standing still (static label)."
+        0.15, ge=0, le=1, description="Chance a lane's traffic is a standing queue (static ids)."
     )
     cyclist_density: float = Field(1.0, ge=0, le=20, description="Cyclists /100 m /bike lane.")
     pedestrian_density: float = Field(4.0, ge=0, le=40, description="Pedestrians /100 m /sidewalk.")

@@ -50,8 +50,10 @@ class GroundMap:
         i, j = self.index(x, y)
         nx, ny = self.region.shape
         inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
-        out = np.full(len(x), G_TERRAIN, dtype=np.uint8)
-        out[inside] = self.region[i[inside], j[inside]]
+        flat = np.clip(i, 0, nx - 1) * ny + np.clip(j, 0, ny - 1)
+        out: npt.NDArray[np.uint8] = np.where(
+            inside, np.take(self.region.reshape(-1), flat), np.uint8(G_TERRAIN)
+        )
         return out
 
     def cast(self, dirs: F64, origin: F64, yaw: float) -> tuple[F64, npt.NDArray[np.uint8]]:
@@ -70,13 +72,12 @@ class GroundMap:
         d = dirs[down]
         c, s = np.cos(yaw), np.sin(yaw)
         wx, wy = c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]
-        todo = np.ones(len(down), dtype=bool)
         t_above = np.zeros(len(down))  # range at which the ray was last seen above ground
         for level in np.unique(self.heights)[::-1]:
+            # Only rays still above ground are followed down to the next level.
             tl = (level - origin[2]) / d[:, 2]
-            x, y = origin[0] + tl * wx, origin[1] + tl * wy
-            got = self.lookup(x, y)
-            ok = todo & (self.heights[got] >= level - 1e-9)
+            got = self.lookup(origin[0] + tl * wx, origin[1] + tl * wy)
+            ok = self.heights[got] >= level - 1e-9
             face = ok & (self.heights[got] > level + 1e-9)
             if face.any():
                 tl[face], got[face] = self._face(
@@ -84,8 +85,8 @@ class GroundMap:
                 )
             t[down[ok]] = tl[ok]
             code[down[ok]] = got[ok]
-            t_above = np.where(todo, tl, t_above)
-            todo &= ~ok
+            rest = ~ok
+            down, d, wx, wy, t_above = down[rest], d[rest], wx[rest], wy[rest], tl[rest]
         return t, code
 
     def _face(
