@@ -31,7 +31,7 @@ from models.validation import (
     validate_scan,
     validate_sequence,
 )
-from tests.support.lidar import make_sequence
+from tests.support.lidar import REAL_CALIB, REAL_POSES, make_sequence
 
 
 def _seq(tmp_path: Path) -> Path:
@@ -242,3 +242,14 @@ def test_bin_scan_checks_sibling_labels(tmp_path: Path) -> None:
     (root / "odd.bin").write_bytes(b"\x00" * 20)
     (p,) = validate_path(root / "odd.bin")
     assert isinstance(p, ScanSizeError) and p.path == str(root / "odd.bin")
+
+
+def test_real_layout_metadata_and_no_labels_is_valid(tmp_path: Path) -> None:
+    # Like a SemanticKITTI test sequence: real calib/poses text, no labels/ folder.
+    root = make_sequence(tmp_path / "sequences" / "11", frames=2, points=16, labeled=False).root
+    (root / "calib.txt").write_text(REAL_CALIB)
+    (root / "poses.txt").write_text(REAL_POSES)
+    report = examine_sequence(root)
+    assert report.problems == []
+    assert report.labeled_frames == 0
+    assert report.poses_lidar is not None and report.poses_lidar.shape == (2, 4, 4)
