@@ -164,7 +164,7 @@ def cancel_job(job_id: JobId, session: SessionDep, principal: Admin) -> JobOut:
     """
     job = _visible_job(session, principal, job_id)
     if job.status in ("succeeded", "failed"):
-        raise conflict(f"job {job_id} already {job.status}", status=job.status)
+        raise conflict(f"job {job_id} already {job.status}", job_status=job.status)
     session.execute(
         update(Job)
         .where(Job.id == job_id, Job.status.in_(("queued", "running")))
@@ -173,7 +173,7 @@ def cancel_job(job_id: JobId, session: SessionDep, principal: Admin) -> JobOut:
     session.commit()
     session.refresh(job)
     if job.status != "cancelled":  # finished between the read and the update
-        raise conflict(f"job {job_id} already {job.status}", status=job.status)
+        raise conflict(f"job {job_id} already {job.status}", job_status=job.status)
     return job_out(job)
 
 

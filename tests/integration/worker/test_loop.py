@@ -1,0 +1,134 @@
+"""End to end: upload -> train (tiny) -> pseudo-label -> review -> policy retrain -> download.
+
+Runs against real uvicorn + a real Celery worker + beat, twice: PostgreSQL with Redis
+(a private redis-server), and the embedded default (SQLite + filesystem broker).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from bench.client import Api
+from tests.integration.worker.conftest import RedisServer, stack
+from tests.support.servers import create_key
+
+pytestmark = pytest.mark.slow
+
+
+def setup_project(api: Api, data: Path, name: str, **settings: Any) -> tuple[int, int, int]:
+    """Project with sequence 00 (25 % labeled) and 01 (all validation)."""
+    p = api.create_project(name, teacher_ranges=[1, 2], student_past=1, theta=0.6, **settings)
+    s0 = api.upload_sequence(p["id"], data / "00")
+    s1 = api.upload_sequence(p["id"], data / "01")
+    api.set_split(p["id"], {"labeled_percent": 25, "sequence_ids": [s0["id"]]})
+    frames = [{"sequence_id": s1["id"], "index": i, "split": "validation"} for i in range(4)]
+    api.set_split(p["id"], {"frames": frames})
+    return p["id"], s0["id"], s1["id"]
+
+
+def run_loop(st: Any, data: Path) -> None:
+    api = st.api()
+    pid, s0, _s1 = setup_project(api, data, "loop", retrain_after_n_accepted=2)
+
+    # --- train teachers: both ranges registered and (first time) promoted
+    job = api.start_job(pid, "train_teachers")
+    assert job["status"] == "queued"
+    done = api.wait_job(job["id"], timeout_s=300)
+    assert done["attempts"] == 1 and done["progress"]["stage"] == "done"
+    teachers = done["result"]["teachers"]
+    assert len(teachers) == 2
+    promo = done["result"]["promotion"]["teacher"]
+    assert promo["promote"] is True and promo["incumbent_miou"] is None
+
+    # --- pseudo-label D^u (6 frames of sequence 00)
+    pl = api.wait_job(api.start_job(pid, "pseudo_label")["id"], timeout_s=300)
+    assert pl["result"]["frames"] == 6
+    queue = list(api.review_queue(pid, limit=4))  # two pages
+    assert len(queue) == 6
+    prios = [it["priority"] for it in queue]
+    assert prios == sorted(prios, reverse=True)
+    assert len({it["id"] for it in queue}) == 6
+    first = queue[0]
+    for k in ("mean_confidence", "disagreement", "rare_fraction", "coverage"):
+        assert 0.0 <= first["stats"][k] <= 1.0
+    scan = api.get(first["links"]["scan"])
+    labels = np.frombuffer(api.get(first["links"]["pseudo_labels"]), dtype="<u4")
+    assert len(scan) == 16 * len(labels) and len(labels) > 0
+
+    # --- lease conflict: a second reviewer gets 409 until the lease is released
+    other = Api(st.base_url, create_key(st.env, "annotator", pid))
+    a, b, c = queue[0]["id"], queue[1]["id"], queue[2]["id"]
+    api.post(f"/api/v1/review-items/{a}/claim")
+    r = other.http.post(f"/api/v1/review-items/{a}/claim")
+    assert r.status_code == 409 and r.headers["content-type"].startswith("application/problem+json")
+    assert other.http.post(f"/api/v1/review-items/{a}/accept").status_code == 409
+    api.post(f"/api/v1/review-items/{a}/release")
+    other.post(f"/api/v1/review-items/{a}/claim")
+    other.post(f"/api/v1/review-items/{a}/release")
+
+    # --- decisions: accept, reject, correct (with the ground truth), each idempotent
+    acc = api.decide(a, "accept")
+    assert (
+        acc["decision"] == "accept" and api.decide(a, "accept")["decided_at"] == acc["decided_at"]
+    )
+    api.decide(b, "reject")
+    assert api.http.post(f"/api/v1/review-items/{b}/accept").status_code == 409
+    frame_c = queue[2]
+    gt = (data / "00" / "labels" / f"{frame_c['frame_name']}.label").read_bytes()
+    bad = api.http.post(
+        f"/api/v1/review-items/{c}/correct",
+        files={"file": ("x.label", gt[:-4], "application/octet-stream")},
+    )
+    assert bad.status_code == 422 and "labels for" in bad.json()["detail"]
+    api.decide(c, "correct", gt)
+    api.decide(c, "correct", gt)  # idempotent repeat
+    remaining = {it["id"] for it in api.review_queue(pid)}
+    assert not remaining & {a, b, c} and len(remaining) == 3
+
+    # accepted and corrected frames joined D^l; the rejected one stayed in D^u
+    frames = {f["name"]: f for f in api.get(f"/api/v1/sequences/{s0}/frames")["items"]}
+    assert frames[queue[0]["frame_name"]]["split"] == "labeled"
+    assert frames[queue[0]["frame_name"]]["review_status"] == "accepted"
+    assert frames[queue[1]["frame_name"]]["split"] == "unlabeled"
+    assert frames[queue[1]["frame_name"]]["review_status"] == "rejected"
+    assert frames[frame_c["frame_name"]]["review_status"] == "corrected"
+
+    # --- the policy (2 accepted/corrected) started exactly one retraining
+    retrains = api.jobs(pid, type="retrain")
+    assert len(retrains) == 1 and retrains[0]["params"]["trigger"] == "count"
+    rt = api.wait_job(retrains[0]["id"], timeout_s=600)
+    res = rt["result"]
+    assert res["labeled_frames"] == 4  # 2 initial + accepted + corrected
+    for role in ("teacher", "student"):
+        dec = res["promotion"][role]
+        assert isinstance(dec["promote"], bool) and isinstance(dec["candidate_miou"], float)
+        assert "reason" in dec
+    assert res["promotion"]["teacher"]["incumbent_miou"] is not None
+    assert len(api.jobs(pid, type="retrain")) == 1  # no second run from the beat tick
+
+    # --- download: export zip of the latest pseudo-labels
+    ex = api.wait_job(api.start_job(pid, "export")["id"], timeout_s=120)
+    assert ex["result"]["frames"] == 4  # D^u after retraining: 6 - accepted - corrected
+
+    # --- job list filters and cancel semantics
+    assert {j["type"] for j in api.jobs(pid, status="succeeded")} >= {"train_teachers", "retrain"}
+    r = api.http.post(f"/api/v1/jobs/{ex['id']}/cancel")
+    assert r.status_code == 409
+    assert httpx.get(f"{st.base_url}/api/v1/jobs/{ex['id']}").status_code == 401
+
+
+def test_loop_postgres_redis(
+    tmp_path: Path, pg_url: str, private_redis: RedisServer, tiny_dataset: Path
+) -> None:
+    with stack(tmp_path, pg_url, private_redis.url) as st:
+        run_loop(st, tiny_dataset)
+
+
+def test_loop_embedded_default(tmp_path: Path, sqlite_db: str, tiny_dataset: Path) -> None:
+    with stack(tmp_path, sqlite_db, "filesystem://") as st:
+        run_loop(st, tiny_dataset)
