@@ -52,7 +52,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     problems.install(app)
     for router, prefix in routers(API_PREFIX):
         app.include_router(router, prefix=prefix)
-    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.add_middleware(MetricsMiddleware, metrics=metrics, api_prefix=API_PREFIX)
     logging.getLogger("concord").setLevel(settings.log_level)
     return app
 

@@ -56,9 +56,10 @@ class Metrics:
 class MetricsMiddleware:
     """Pure ASGI middleware (no response buffering, so streamed downloads stay streamed)."""
 
-    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+    def __init__(self, app: ASGIApp, metrics: Metrics, api_prefix: str = "") -> None:
         self.app = app
         self.metrics = metrics
+        self.api_prefix = api_prefix
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -78,6 +79,11 @@ class MetricsMiddleware:
             route: Any = scope.get("route")
             # The template (/sequences/{sequence_id}), never the raw path: bounded label set.
             name = getattr(route, "path", None) or "unmatched"
+            # Some FastAPI versions report the template without the include prefix.
+            path = str(scope.get("path", ""))
+            if self.api_prefix and path.startswith(self.api_prefix + "/") and name[:1] == "/":
+                if not name.startswith(self.api_prefix + "/"):
+                    name = self.api_prefix + name
             method = scope.get("method", "")
             self.metrics.requests.labels(name, method, str(status["code"])).inc()
             self.metrics.duration.labels(name, method).observe(time.perf_counter() - start)

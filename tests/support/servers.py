@@ -135,9 +135,15 @@ def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> None
 
 @contextlib.contextmanager
 def start_server(
-    data_dir: str | Path, database_url: str, extra_env: Mapping[str, str] | None = None
+    data_dir: str | Path,
+    database_url: str,
+    extra_env: Mapping[str, str] | None = None,
+    args: tuple[str, ...] = (),
 ) -> Iterator[ServerHandle]:
-    """Run ``concord serve`` (migrations run at start) on a free port until the block exits."""
+    """Run ``concord serve`` (migrations run at start) on a free port until the block exits.
+
+    ``args`` are extra ``concord serve`` options (e.g. ``("--no-migrate",)``).
+    """
     data = Path(data_dir)
     data.mkdir(parents=True, exist_ok=True)
     port = free_port()
@@ -145,7 +151,7 @@ def start_server(
     log_path = data / f"server-{port}.log"
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
-            [CONCORD, "serve", "--host", "127.0.0.1", "--port", str(port)],
+            [CONCORD, "serve", "--host", "127.0.0.1", "--port", str(port), *args],
             env=env,
             cwd=REPO,
             stdout=log,
