@@ -23,7 +23,6 @@ ordered by angle around their centroid (the intersection of convex sets is conve
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -31,6 +30,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from models.concordance import agreement_confidence, below_threshold, check_lambda, vote_stats
 from models.errors import DataError
 
 IGNORE_ID = 0
@@ -216,19 +216,6 @@ class BoxPseudoLabels:
         )
 
 
-def _theta_per_cluster(
-    theta: float | NDArray[np.float32] | None, label: NDArray[np.int64], K: int
-) -> NDArray[np.float32]:
-    if theta is None:
-        return np.full(label.shape, -np.inf, dtype=np.float32)
-    th = np.asarray(theta, dtype=np.float32)
-    if th.ndim == 0 and np.isfinite(th):
-        return np.full(label.shape, th, dtype=np.float32)
-    if th.ndim == 1 and th.shape[0] == K and np.isfinite(th).all():
-        return th[label]
-    raise DataError("theta", f"must be a finite number or a ({K},) array, got shape {th.shape}")
-
-
 def box_concordance(
     teachers: Sequence[Boxes],
     lam: float = 0.1,
@@ -245,8 +232,7 @@ def box_concordance(
     T = len(teachers)
     if not 1 <= T <= MAX_TEACHERS:
         raise DataError("teachers", f"needs 1..{MAX_TEACHERS} teachers, got {T}")
-    if not (math.isfinite(lam) and lam >= 0):
-        raise DataError("lambda", f"must be a finite number >= 0, got {lam}")
+    lam = check_lambda(lam)
     if not 0 <= iou_threshold < 1:
         raise DataError("iou_threshold", f"must lie in [0, 1), got {iou_threshold}")
     if iou_kind not in ("bev", "3d"):
@@ -290,23 +276,19 @@ def box_concordance(
     label = choice[seeds].astype(np.int64)
     has = best_pool >= 0
     voted = np.where(has, choice[np.where(has, best_pool, 0)], -1)
-    agree = voted == label[:, None]
-    votes = agree.sum(axis=1).astype(np.uint8)
-    bits = np.left_shift(np.uint64(1), np.arange(T, dtype=np.uint64))
-    agreement = np.bitwise_or.reduce(np.where(agree, bits[None, :], np.uint64(0)), axis=1)
-    y_star = strength[seeds].astype(np.float32)
-    conf = np.minimum(np.float32(1), y_star + np.float32(lam) * (votes.astype(np.float32) - 1))
-    th = _theta_per_cluster(theta, label, K)
+    votes, agreement = vote_stats(voted.T, label)
+    conf = agreement_confidence(strength[seeds], votes, lam)
+    below = np.zeros(M, dtype=bool) if theta is None else below_threshold(conf, label, theta, K)
     return BoxPseudoLabels(
         center=pool.center[seeds],
         size=pool.size[seeds],
         yaw=pool.yaw[seeds],
         label=label,
-        confidence=conf.astype(np.float32),
+        confidence=conf,
         votes=votes,
-        agreement=np.asarray(agreement, dtype=np.uint64).reshape(M),
+        agreement=agreement,
         strongest=teacher[seeds].astype(np.int16),
         source=local[seeds],
         members=np.where(has, local[np.where(has, best_pool, 0)], -1),
-        kept=np.asarray(conf >= th),
+        kept=~below,
     )

@@ -87,7 +87,8 @@ def _check_range(lo: NDArray[np.float32], hi: NDArray[np.float32], what: str) ->
         raise DataError(what, f"probabilities must lie in [0, 1], got [{lo.min()}, {hi.max()}]")
 
 
-def _check_lam(lam: float) -> float:
+def check_lambda(lam: float) -> float:
+    """``lam`` as float; :class:`DataError` unless finite and >= 0."""
     if not (math.isfinite(lam) and lam >= 0):
         raise DataError("lambda", f"must be a finite number >= 0, got {lam}")
     return float(lam)
@@ -109,15 +110,25 @@ def _vote_entropy(choice: NDArray[np.int64]) -> NDArray[np.float32]:
     return out
 
 
-def _votes_for(choice: NDArray[np.int64], label: NDArray[np.int64]) -> tuple[
+def vote_stats(choice: NDArray[np.int64], label: NDArray[np.int64]) -> tuple[
     NDArray[np.uint8], NDArray[np.uint64]
 ]:
-    """Votes and agreement bitmask of ``choice: (T, P)`` for ``label: (P,)``."""
+    """Votes ``(P,) uint8`` and agreement bitmask ``(P,) uint64`` of ``choice: (T, P)``
+    teacher labels (-1 = no vote) for ``label: (P,)``."""
     agree = choice == label[None, :]
     votes = agree.sum(axis=0).astype(np.uint8)
     bits = np.left_shift(np.uint64(1), np.arange(choice.shape[0], dtype=np.uint64))
     mask = np.bitwise_or.reduce(np.where(agree, bits[:, None], np.uint64(0)), axis=0)
     return votes, np.asarray(mask, dtype=np.uint64)
+
+
+def agreement_confidence(
+    y_star: NDArray[np.float32], votes: NDArray[np.uint8], lam: float
+) -> NDArray[np.float32]:
+    """``c = min(1, y* + lam * (votes - 1))`` in float32; ``votes`` counts T* itself."""
+    y = np.asarray(y_star, dtype=np.float32)
+    c = np.minimum(np.float32(1), y + np.float32(lam) * (votes.astype(np.float32) - 1))
+    return c.astype(np.float32)
 
 
 # ---------------------------------------------------------------------------- numpy backend
@@ -130,11 +141,10 @@ def _concordance_numpy(probs: NDArray[np.float32], lam: float) -> PseudoLabels:
     cols = np.arange(P)
     label = choice[strongest, cols].astype(np.int64)
     y_star = top[strongest, cols]
-    votes, agreement = _votes_for(choice, label)
-    conf = np.minimum(np.float32(1), y_star + np.float32(lam) * (votes.astype(np.float32) - 1))
+    votes, agreement = vote_stats(choice, label)
     return PseudoLabels(
         label=label,
-        confidence=conf.astype(np.float32),
+        confidence=agreement_confidence(y_star, votes, lam),
         votes=votes,
         agreement=agreement,
         entropy=_vote_entropy(choice),
@@ -267,13 +277,40 @@ def concordance(
     T = arr.shape[0]
     if not 1 <= T <= MAX_TEACHERS:
         raise DataError("probs", f"needs 1..{MAX_TEACHERS} teachers, got T={T}")
-    lam = _check_lam(lam)
+    lam = check_lambda(lam)
     if backend == "numba" and _get_kernel() is None:
         raise RuntimeError("backend='numba' requested but numba is not installed")
     pl = _concordance_numba(arr, lam) if backend != "numpy" else None
     if pl is None:
         pl = _concordance_numpy(arr, lam)
     return pl if theta is None else apply_threshold(pl, theta, ignore_id, num_classes=arr.shape[2])
+
+
+def below_threshold(
+    confidence: NDArray[np.float32],
+    label: NDArray[np.int64],
+    theta: float | NDArray[np.float32],
+    num_classes: int | None = None,
+) -> NDArray[np.bool_]:
+    """``(P,) bool``: ``confidence < theta`` (a float, or ``(K,)`` per class indexed by
+    ``label``); :class:`DataError` naming ``theta`` when it is malformed."""
+    th = np.asarray(theta, dtype=np.float32)
+    if th.ndim == 0:
+        if not np.isfinite(th):
+            raise DataError("theta", f"must be finite, got {float(th)}")
+        return np.asarray(confidence < th)
+    if th.ndim != 1:
+        raise DataError("theta", f"must be a number or a (K,) array, got shape {th.shape}")
+    if num_classes is not None and th.shape[0] != num_classes:
+        raise DataError(
+            "theta", f"per-class theta has {th.shape[0]} entries, expected K={num_classes}"
+        )
+    if label.size and int(label.max()) >= th.shape[0]:
+        top = int(label.max())
+        raise DataError("theta", f"per-class theta: {th.shape[0]} entries, label {top} occurs")
+    if not np.isfinite(th).all():
+        raise DataError("theta", "per-class thresholds must be finite")
+    return np.asarray(confidence < th[label])
 
 
 def apply_threshold(
@@ -287,24 +324,7 @@ def apply_threshold(
     ``theta``: a float, or a ``(K,)`` float array of per-class thresholds indexed by the
     point's label (``num_classes``, when given, is checked against K).
     """
-    th = np.asarray(theta, dtype=np.float32)
-    if th.ndim == 0:
-        if not np.isfinite(th):
-            raise DataError("theta", f"must be finite, got {float(th)}")
-        below = pl.confidence < th
-    elif th.ndim == 1:
-        if num_classes is not None and th.shape[0] != num_classes:
-            raise DataError(
-                "theta", f"per-class theta has {th.shape[0]} entries, expected K={num_classes}"
-            )
-        if pl.num_points and int(pl.label.max()) >= th.shape[0]:
-            top = int(pl.label.max())
-            raise DataError("theta", f"per-class theta: {th.shape[0]} entries, label {top} occurs")
-        if not np.isfinite(th).all():
-            raise DataError("theta", "per-class thresholds must be finite")
-        below = pl.confidence < th[pl.label]
-    else:
-        raise DataError("theta", f"must be a number or a (K,) array, got shape {th.shape}")
+    below = below_threshold(pl.confidence, pl.label, theta, num_classes)
     return replace(pl, label=np.where(below, np.int64(ignore_id), pl.label).astype(np.int64))
 
 
@@ -332,7 +352,7 @@ def ensemble(
     mean = arr.mean(axis=0, dtype=np.float32)
     base = concordance(mean[None], lam=0.0)
     choice = arr.argmax(axis=2)
-    votes, agreement = _votes_for(choice, base.label)
+    votes, agreement = vote_stats(choice, base.label)
     idx = np.broadcast_to(base.label[None, :, None], (T, arr.shape[1], 1))
     on_label = np.take_along_axis(arr, idx, axis=2)
     pl = PseudoLabels(
