@@ -1,1 +1,1 @@
-"""Readers and writers for the file formats LiDAR teams have (SemanticKITTI, PCD, PLY, KITTI boxes)."""
+"""Readers and writers for the formats LiDAR teams have: SemanticKITTI, PCD, PLY, KITTI boxes."""

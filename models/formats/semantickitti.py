@@ -16,6 +16,7 @@ from models.atomic import atomic_open, atomic_write_text
 from models.errors import (
     CalibrationError,
     DataError,
+    LabelCountError,
     NonFiniteError,
     ScanSizeError,
     UnreadableFileError,
@@ -26,6 +27,9 @@ F64 = npt.NDArray[np.float64]
 U32 = npt.NDArray[np.uint32]
 
 POINT_BYTES = 16  # 4 x float32
+# The files are little-endian whatever the host (native on every machine KITTI tools run on).
+_F32_LE = np.dtype("<f4")
+_U32_LE = np.dtype("<u4")
 
 
 # ---------------------------------------------------------------------------- scans
@@ -39,6 +43,8 @@ def read_bin(path: str | Path, mmap: bool = True, check_finite: bool = False) ->
         size = p.stat().st_size
     except OSError as exc:
         raise UnreadableFileError(p, f"cannot read scan: {exc.strerror}") from exc
+    if not p.is_file():
+        raise UnreadableFileError(p, "cannot read scan: not a regular file")
     if size % POINT_BYTES:
         raise ScanSizeError(
             p, f"size {size} bytes is not a multiple of {POINT_BYTES} (x,y,z,i float32)"
@@ -46,9 +52,9 @@ def read_bin(path: str | Path, mmap: bool = True, check_finite: bool = False) ->
     if size == 0:
         pts: F32 = np.zeros((0, 4), dtype=np.float32)
     elif mmap:
-        pts = np.memmap(p, dtype=np.float32, mode="r", shape=(size // POINT_BYTES, 4))
+        pts = np.memmap(p, dtype=_F32_LE, mode="r", shape=(size // POINT_BYTES, 4))
     else:
-        pts = np.fromfile(p, dtype=np.float32).reshape(-1, 4)
+        pts = np.fromfile(p, dtype=_F32_LE).reshape(-1, 4)
     if check_finite and not np.isfinite(pts).all():
         bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
         raise NonFiniteError(p, f"point {bad} has a NaN or infinite value")
@@ -57,11 +63,11 @@ def read_bin(path: str | Path, mmap: bool = True, check_finite: bool = False) ->
 
 def write_bin(path: str | Path, points: npt.ArrayLike) -> None:
     """Write ``(N, 4)`` points (cast to float32) atomically."""
-    arr = np.ascontiguousarray(points, dtype=np.float32)
+    arr = np.ascontiguousarray(points, dtype=_F32_LE)
     if arr.ndim != 2 or arr.shape[1] != 4:
         raise ValueError(f"points must be (N, 4), got {arr.shape}")
     with atomic_open(path) as fh:
-        fh.write(arr.tobytes())
+        fh.write(arr.reshape(-1).view(np.uint8).data)  # no copy of the array
 
 
 # ---------------------------------------------------------------------------- labels
@@ -73,15 +79,15 @@ def read_label(path: str | Path) -> U32:
     except OSError as exc:
         raise UnreadableFileError(p, f"cannot read labels: {exc.strerror}") from exc
     if size % 4:
-        raise ScanSizeError(p, f"size {size} bytes is not a multiple of 4 (uint32 labels)")
-    return np.fromfile(p, dtype=np.uint32)
+        raise LabelCountError(p, f"size {size} bytes is not a multiple of 4 (uint32 labels)")
+    return np.fromfile(p, dtype=_U32_LE)
 
 
 def write_label(path: str | Path, labels: npt.ArrayLike) -> None:
     """Write ``(N,)`` labels as uint32 atomically."""
-    arr = np.ascontiguousarray(labels, dtype=np.uint32).reshape(-1)
+    arr = np.ascontiguousarray(labels, dtype=_U32_LE).reshape(-1)
     with atomic_open(path) as fh:
-        fh.write(arr.tobytes())
+        fh.write(arr.reshape(-1).view(np.uint8).data)  # no copy of the array
 
 
 def split_label(raw: U32) -> tuple[U32, U32]:

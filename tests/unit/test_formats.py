@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from models.classmap import ClassMap
-from models.errors import CalibrationError, DataError, NonFiniteError, UnknownLabelError
+from models.errors import (
+    CalibrationError,
+    DataError,
+    LabelCountError,
+    NonFiniteError,
+    ScanSizeError,
+    UnknownLabelError,
+    UnreadableFileError,
+)
 from models.formats.semantickitti import (
     camera_to_lidar_poses,
     join_label,
@@ -183,3 +191,20 @@ def test_bad_class_map_yaml_names_file(tmp_path: Path) -> None:
     (tmp_path / "bad.yaml").write_text("labels: {0: unlabeled}\n")
     with pytest.raises(DataError, match=r"bad\.yaml: class map lacks required keys"):
         ClassMap.load(tmp_path / "bad.yaml")
+
+
+def test_bad_sizes_and_paths_name_the_file(tmp_path: Path) -> None:
+    (tmp_path / "a.label").write_bytes(b"\x00" * 7)
+    with pytest.raises(LabelCountError, match=r"a\.label: size 7 bytes is not a multiple of 4"):
+        read_label(tmp_path / "a.label")
+    (tmp_path / "a.bin").write_bytes(b"\x00" * 20)
+    with pytest.raises(ScanSizeError, match=r"a\.bin: size 20 bytes is not a multiple of 16"):
+        read_bin(tmp_path / "a.bin")
+    (tmp_path / "dir.bin").mkdir()
+    with pytest.raises(UnreadableFileError, match=r"dir\.bin: cannot read scan"):
+        read_bin(tmp_path / "dir.bin")
+    with pytest.raises(UnreadableFileError, match=r"gone\.bin: cannot read scan"):
+        read_bin(tmp_path / "gone.bin")
+    (tmp_path / "poses.txt").write_bytes(b"\xff\xfe\x00binary")
+    with pytest.raises(UnreadableFileError, match=r"poses\.txt: poses is not a text file"):
+        read_poses(tmp_path / "poses.txt")
