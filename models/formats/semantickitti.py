@@ -15,7 +15,6 @@ import numpy.typing as npt
 from models.atomic import atomic_open, atomic_write_text
 from models.errors import (
     CalibrationError,
-    DataError,
     LabelCountError,
     NonFiniteError,
     ScanSizeError,
@@ -124,9 +123,9 @@ def _read_matrices(path: Path, what: str) -> F64:
         try:
             vals = [float(v) for v in line.split()]
         except ValueError as exc:
-            raise DataError(path, f"line {lineno}: not a number ({exc})") from exc
+            raise UnreadableFileError(path, f"line {lineno}: not a number ({exc})") from exc
         if len(vals) != 12:
-            raise DataError(
+            raise UnreadableFileError(
                 path, f"line {lineno}: expected 12 numbers (3x4 matrix), got {len(vals)}"
             )
         rows.append(vals)
@@ -202,11 +201,13 @@ def read_times(path: str | Path) -> F64:
         if not fields:
             continue
         if len(fields) != 1:
-            raise DataError(p, f"line {lineno}: expected one time in seconds, got {len(fields)}")
+            raise UnreadableFileError(
+                p, f"line {lineno}: expected one time in seconds, got {len(fields)}"
+            )
         try:
             vals.append(float(fields[0]))
         except ValueError as exc:
-            raise DataError(p, f"line {lineno}: not a number ({fields[0]!r})") from exc
+            raise UnreadableFileError(p, f"line {lineno}: not a number ({fields[0]!r})") from exc
     out = np.asarray(vals, dtype=np.float64)
     if not np.isfinite(out).all():
         raise NonFiniteError(

@@ -126,7 +126,7 @@ CASES: list[tuple[Callable[[Path], str], type[DataError], str]] = [
     (_no_tr, CalibrationError, "no 'Tr:' line"),
     (_times, TimesCountError, "2 times for 4 scans"),
     (_orphan, LayoutError, "label file has no scan velodyne/000009.bin"),
-    (_bad_pose_text, DataError, "line 1: expected 12 numbers"),
+    (_bad_pose_text, UnreadableFileError, "line 1: expected 12 numbers"),
 ]
 
 
