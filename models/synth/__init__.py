@@ -40,16 +40,18 @@ Knobs (:class:`SynthConfig`, default in brackets; metres, degrees, m/s):
   foliage), ``frame_rate`` [10];
 - ego: ``ego_speed_min`` [5], ``ego_speed_max`` [14] (smoothly varying speed),
   ``ego_sway`` [0.3] (in-lane lateral drift amplitude);
-- street: ``lanes_per_direction`` [2], ``lane_width`` [3.3], ``bike_lane_width`` [1.5]
+- street: ``lanes_per_direction`` [1], ``lane_width`` [3.2], ``bike_lane_width`` [1.5]
   (0: no bike lanes, no cyclists), ``parking_width`` [2.4], ``parking_fraction`` [0.7],
-  ``sidewalk_width`` [3.0], ``cross_street_spacing`` [110], ``building_fraction`` [0.6];
+  ``verge_fraction`` [0.6] (kerb stretches without parking that are grass verges with
+  shrubs), ``sidewalk_width`` [3.0], ``cross_street_spacing`` [110],
+  ``building_fraction`` [0.5];
 - look-alike ground: ``curb_height`` [0.12], ``parking_height`` [0.03], ``terrain_height``
   [0.10], ``terrain_roughness`` [0.04], ``road_intensity`` [0.18], ``ground_contrast``
   [0.04] (reflectivity step road -> parking -> sidewalk), ``terrain_vegetation_contrast``
   [0.03];
-- objects (per 100 m): ``parked_car_density`` [9 /side], ``truck_fraction`` [0.12],
-  ``moving_car_density`` [3 /lane], ``stopped_car_fraction`` [0.15] (chance a lane is a
-  standing queue: static ids), ``cyclist_density`` [1 /bike lane], ``pedestrian_density``
+- objects (per 100 m): ``parked_car_density`` [7 /side], ``truck_fraction`` [0.12],
+  ``moving_car_density`` [3 /lane; every lane but the ego's], ``stopped_car_fraction``
+  [0.15] (chance a lane is a standing queue: static ids), ``cyclist_density`` [1 /bike lane], ``pedestrian_density``
   [4 /sidewalk], ``standing_fraction`` [0.3], ``tree_density`` [6 /side],
   ``pole_density`` [4 /side], ``sign_fraction`` [0.4], ``rare_object_density`` [0.8 /side];
 - labels/boxes: ``moving_labels`` [False], ``box_min_points`` [1];

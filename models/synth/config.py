@@ -42,18 +42,21 @@ class SynthConfig(BaseModel):
     ego_sway: float = Field(0.3, ge=0, le=1.5, description="Amplitude of lateral in-lane drift.")
 
     # ---------------------------------------------------------------- street layout
-    lanes_per_direction: int = Field(2, ge=1, le=3, description="Driving lanes each way.")
-    lane_width: float = Field(3.3, ge=2.5, le=5, description="Driving lane width.")
+    lanes_per_direction: int = Field(1, ge=1, le=3, description="Driving lanes each way.")
+    lane_width: float = Field(3.2, ge=2.5, le=5, description="Driving lane width.")
     bike_lane_width: float = Field(
         1.5, ge=0, le=3, description="0 disables bike lanes/cyclists lane."
     )
     parking_width: float = Field(2.4, ge=0, le=5, description="Parking strip width (0: none).")
     parking_fraction: float = Field(0.7, ge=0, le=1, description="Share of the kerb with parking.")
+    verge_fraction: float = Field(
+        0.6, ge=0, le=1, description="Share of kerb without parking that is a grass verge."
+    )
     sidewalk_width: float = Field(3.0, ge=0.5, le=10, description="Sidewalk width.")
     cross_street_spacing: float = Field(
         110.0, ge=30, description="Mean distance between junctions."
     )
-    building_fraction: float = Field(0.6, ge=0, le=1, description="Share of lots with a building.")
+    building_fraction: float = Field(0.5, ge=0, le=1, description="Share of lots with a building.")
 
     # ------------------------------------------------- look-alike difficulty knobs
     curb_height: float = Field(0.12, ge=0, le=0.5, description="Sidewalk step above the road.")
@@ -72,7 +75,7 @@ class SynthConfig(BaseModel):
     )
 
     # ---------------------------------------------------------------- objects
-    parked_car_density: float = Field(9.0, ge=0, le=30, description="Parked cars /100 m /side.")
+    parked_car_density: float = Field(7.0, ge=0, le=30, description="Parked cars /100 m /side.")
     truck_fraction: float = Field(
         0.12, ge=0, le=1, description="Share of vehicles that are trucks."
     )

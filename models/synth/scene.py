@@ -168,6 +168,7 @@ class _Street:
             tuple[int, int, float, float, float, float, float, float, float, float]
         ] = []
         self.junctions = self._junctions()
+        self.verges: list[tuple[float, float, float]] = []  # side, x0, x1 of grass verges
 
     # ------------------------------------------------------------------ ground
     def _junctions(self) -> F64:
@@ -196,13 +197,17 @@ class _Street:
         for side in (-1.0, 1.0):
             lo, hi = sorted((side * self.curb, side * self.lot))
             g.paint(self.x_lo, self.x_hi, lo, hi, cl.G_SIDEWALK)
-            # Parking strips on random stretches of kerb.
+            # Parking strips on random stretches of kerb, grass verges on some others.
             x = self.x_lo
+            plo, phi = sorted((side * self.road_edge, side * self.curb))
             while x < self.x_hi:
                 length = self.rng.uniform(15, 45)
-                if cfg.parking_width > 0 and self.rng.random() < cfg.parking_fraction:
-                    plo, phi = sorted((side * self.road_edge, side * self.curb))
+                use = self.rng.random()
+                if cfg.parking_width > 0 and use < cfg.parking_fraction:
                     g.paint(x, x + length, plo, phi, cl.G_PARKING)
+                elif cfg.parking_width > 0 and self.rng.random() < cfg.verge_fraction:
+                    g.paint(x, x + length, plo, phi, cl.G_TERRAIN)
+                    self.verges.append((side, x, x + length))
                 x += length
         # Lane markings: double centre line, dashed lane dividers, bike-lane lines.
         g.paint(self.x_lo, self.x_hi, -0.2, -0.08, cl.G_MARKING)
@@ -236,14 +241,17 @@ class _Street:
                 g.paint(xj - jh, xj + jh, -self.road_edge, self.road_edge, cl.G_ROAD)
 
     # ------------------------------------------------------------------ stuff
-    def _positions(self, density: float, lo: float, hi: float, min_gap: float, pad: float) -> F64:
-        """Sorted x positions along [lo, hi): Poisson count, min spacing, no junctions."""
+    def _positions(
+        self, density: float, lo: float, hi: float, min_gap: float, pad: float | None
+    ) -> F64:
+        """Sorted x positions along [lo, hi): Poisson count (``density`` per 100 m), gaps
+        above ``min_gap``, none within ``pad`` m of a cross street (``None``: anywhere)."""
         count = self.rng.poisson(density * (hi - lo) / 100.0)
         xs = np.sort(self.rng.uniform(lo, hi, count))
         keep = np.ones(len(xs), dtype=bool)
         keep[1:] = np.diff(xs) > min_gap
         xs = xs[keep]
-        return xs[~self.in_junction(xs, pad)]
+        return xs if pad is None else xs[~self.in_junction(xs, pad)]
 
     def tree(self, x: float, y: float, z: float, crown_min: float) -> None:
         r = self.rng
@@ -281,6 +289,20 @@ class _Street:
                     s = r.uniform(0.3, 0.45)
                     self.static.add(BOX, (x, y, zs), (0.025, s, s), 0.0, cl.TRAFFIC_SIGN)
 
+        # Low shrubs on the grass verges: foliage next to grass, near the road.
+        for side, x0, x1 in self.verges:
+            for x in self._positions(cfg.tree_density * 1.5, x0 + 1, x1 - 1, 3.0, 0.0):
+                br = r.uniform(0.3, 0.8)
+                y = side * (self.road_edge + cfg.parking_width / 2)
+                h = min(br, cfg.parking_width / 2 - 0.1)
+                self.static.add(
+                    ELLIPSOID,
+                    (float(x), y, cfg.terrain_height + 0.5 * br),
+                    (h, h, br),
+                    0.0,
+                    cl.VEGETATION,
+                )
+
     def lots(self) -> None:
         cfg, r = self.cfg, self.rng
         for side in (-1.0, 1.0):
@@ -291,7 +313,7 @@ class _Street:
                 mid = np.array([x + 0.5 * length])
                 if not self.in_junction(mid, cfg.sidewalk_width + 0.5 * length)[0]:
                     if r.random() < cfg.building_fraction:
-                        self.building(side, x, x_end, r.uniform(0, 3))
+                        self.building(side, x, x_end, r.uniform(0, 6))
                     else:
                         self.garden(side, x, x_end)
                 x = x_end + r.uniform(0, 4)
@@ -303,24 +325,39 @@ class _Street:
         y = side * (self.lot + setback + depth / 2)
         cx, hl = (x0 + x1) / 2, max((x1 - x0) / 2 - gap, 1.0)
         self.static.add(BOX, (cx, y, height / 2), (hl, depth / 2, height / 2), 0.0, cl.BUILDING)
+        if 2.0 < setback < 10.0 and r.random() < 0.7:
+            self.bushes(side, x0, x1, 0.4, setback - 0.4, int(r.integers(1, 4)))
+
+    def bushes(self, side: float, x0: float, x1: float, y0: float, y1: float, n: int) -> None:
+        """``n`` bushes on grass between ``y0`` and ``y1`` m beyond the sidewalk."""
+        r, z = self.rng, self.cfg.terrain_height
+        for _ in range(n):
+            br, bv = r.uniform(0.4, 1.4), r.uniform(0.4, 1.1)
+            bx = r.uniform(x0 + br, max(x1 - br, x0 + br + 0.1))
+            depth = max(y1 - y0 - 2 * br, 0.0)
+            by = side * (self.lot + y0 + br + r.uniform(0, depth))
+            self.static.add(ELLIPSOID, (bx, by, z + 0.6 * bv), (br, br, bv), 0.0, cl.VEGETATION)
 
     def garden(self, side: float, x0: float, x1: float) -> None:
         cfg, r = self.cfg, self.rng
         z = cfg.terrain_height
-        if r.random() < 0.6:
+        edge = r.random()
+        length = (x1 - x0) / 2 - 0.3
+        if edge < 0.5:
             fh = r.uniform(0.8, 1.8)
             y = side * (self.lot + 0.3)
+            self.static.add(BOX, ((x0 + x1) / 2, y, fh / 2), (length, 0.03, fh / 2), 0.0, cl.FENCE)
+        elif edge < 0.85:
+            # A hedge: box-shaped foliage along the sidewalk.
+            hh, hd = r.uniform(0.8, 1.8), r.uniform(0.6, 1.2)
+            y = side * (self.lot + 0.2 + hd / 2)
             self.static.add(
-                BOX, ((x0 + x1) / 2, y, fh / 2), ((x1 - x0) / 2 - 0.3, 0.03, fh / 2), 0.0, cl.FENCE
+                BOX, ((x0 + x1) / 2, y, z + hh / 2), (length, hd / 2, hh / 2), 0.0, cl.VEGETATION
             )
-        for _ in range(r.integers(1, 5)):
-            br, bv = r.uniform(0.5, 1.5), r.uniform(0.4, 1.2)
-            bx = r.uniform(x0 + br, max(x1 - br, x0 + br + 0.1))
-            by = side * (self.lot + 1.0 + br + r.uniform(0, 6))
-            self.static.add(ELLIPSOID, (bx, by, z + 0.6 * bv), (br, br, bv), 0.0, cl.VEGETATION)
+        self.bushes(side, x0, x1, 1.5, 9.0, int(r.integers(3, 9)))
         for _ in range(r.integers(0, 3)):
             tx = r.uniform(x0 + 1, max(x1 - 1, x0 + 1.1))
-            self.tree(tx, side * (self.lot + r.uniform(5, 15)), z, 1.5)
+            self.tree(tx, side * (self.lot + r.uniform(3, 9)), z, 1.5)
         if r.random() < 0.5:
             self.building(side, x0, x1, r.uniform(12, 25))
 
@@ -470,17 +507,25 @@ class _Street:
                 while x < hi:
                     self.cyclist(x, y, 0.0, yaw, speed)
                     x += 2.0 + r.uniform(1.0, 2 * spacing)
-            band_lo = self.curb + min(1.45, 0.5 * cfg.sidewalk_width)
-            band_hi = max(self.lot - 0.7, band_lo)
-            count = r.poisson(cfg.pedestrian_density * (hi - lo) / 100.0)
-            for _ in range(count):
-                standing = r.random() < cfg.standing_fraction
-                speed = 0.0 if standing else r.uniform(0.8, 1.8)
-                x = r.uniform(lo, hi) if not standing else r.uniform(self.x_lo, self.x_hi)
-                direction = 0.0 if r.random() < 0.5 else np.pi
-                self.pedestrian(
-                    x, side * r.uniform(band_lo, band_hi), cfg.curb_height, direction, speed
-                )
+            self.walkers(side, lo, hi)
+
+    def walkers(self, side: float, lo: float, hi: float) -> None:
+        """Pedestrians in walking lanes 0.7 m apart; one speed and direction per lane (0 for
+        a lane of people standing), at least 1 m apart, so nobody walks through anybody."""
+        cfg, r = self.cfg, self.rng
+        band_lo = self.curb + min(1.45, 0.5 * cfg.sidewalk_width)
+        band_hi = max(self.lot - 0.7, band_lo)
+        slots = band_lo + 0.7 * np.arange(int((band_hi - band_lo) / 0.7) + 1)
+        for y in slots:
+            standing = r.random() < cfg.standing_fraction
+            speed = 0.0 if standing else r.uniform(0.8, 1.8)
+            direction = 0.0 if r.random() < 0.5 else np.pi
+            # Standing people stay off the cross streets; walkers cross them.
+            x_lo, x_hi = (self.x_lo, self.x_hi) if standing else (lo, hi)
+            density = cfg.pedestrian_density / len(slots)
+            pad = 0.5 if standing else None
+            for x in self._positions(density, x_lo, x_hi, 1.0, pad):
+                self.pedestrian(float(x), side * float(y), cfg.curb_height, direction, speed)
 
     def build(self) -> Scene:
         self.paint_ground()

@@ -314,3 +314,38 @@ def test_cli_writes_dataset_and_reports_errors(tmp_path: Path) -> None:
     )
     assert ok.exit_code == 0, ok.output
     assert len(read_bin(tmp_path / "z/sequences/00/velodyne/000000.bin")) > 300
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_things_never_overlap(seed: int) -> None:
+    cfg = SynthConfig(beams=16, columns=256)
+    scene = build_scene(cfg, _rng(seed, 0, 0), 40)
+    th = scene.things
+    assert len(th) > 50
+    # Every thing heads along +-x, so footprints are axis-aligned rectangles.
+    assert np.allclose(np.sin(th.yaw), 0.0)
+    pairs = np.triu(np.ones((len(th), len(th)), dtype=bool), 1)
+    for time in (0.0, 2.0, 3.9):
+        xy = th.positions(time)
+        dx = np.abs(xy[:, None, 0] - xy[None, :, 0])
+        dy = np.abs(xy[:, None, 1] - xy[None, :, 1])
+        reach_x = (th.size[:, None, 0] + th.size[None, :, 0]) / 2
+        reach_y = (th.size[:, None, 1] + th.size[None, :, 1]) / 2
+        overlap = (dx < reach_x) & (dy < reach_y) & pairs
+        assert not overlap.any(), np.argwhere(overlap)[:3]
+
+
+def test_package_docstring_documents_every_knob_and_default() -> None:
+    import re
+
+    import models.synth as synth
+
+    doc = synth.__doc__ or ""
+    for name, field in SynthConfig.model_fields.items():
+        found = re.search(rf"``{name}``\s*\[([^\]\s;/]+)", doc)
+        assert found, f"knob {name} is not documented"
+        shown, default = found.group(1), field.default
+        if isinstance(default, bool):
+            assert shown == str(default), name
+        else:
+            assert float(shown) == pytest.approx(float(default)), name
