@@ -11,11 +11,12 @@ Tie rule (same as ``np.argmax``): the lowest class index wins among equal probab
 the lowest teacher index wins among equal maxima. NaN or values outside ``[0, 1]`` are
 rejected with :class:`DataError`.
 
-Speed: the hot path is a single fused pass over ``(T, P, K)`` compiled with numba, because
-every NumPy formulation needs a reduction along the short, innermost K axis, which alone
-costs ~10x a contiguous ``max(axis=0)`` pass (measured: bench/concordance_speed.py). The
-NumPy formulation is kept as ``backend="numpy"`` (and as fallback when numba is missing);
-both give bit-identical results.
+Speed: the hot path is a single fused pass over ``(T, P, K)`` compiled with numba (about
+2x a contiguous ``probs.max(axis=0)``, see bench/concordance_speed.py), because every NumPy
+formulation needs reductions along the short innermost K axis: ``argmax(axis=2)`` alone
+costs ~10x that pass and the NumPy backend as a whole ~20x. The NumPy formulation is kept as
+``backend="numpy"`` (and as the fallback when numba is missing or the input needs the exact
+float path); both give bit-identical results (tested).
 """
 
 from __future__ import annotations
