@@ -13,6 +13,17 @@ from pathlib import Path
 from typing import IO
 
 
+def _umask() -> int:
+    """The process umask (reading it requires setting it; restored at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+# Read once at import (umask is process-wide; re-reading per write would race threads).
+_UMASK = _umask()
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[bytes]]:
     """Open ``path`` for writing; on clean exit the file appears atomically, else not at all."""
@@ -20,6 +31,9 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[bytes]]:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=target.parent)
     try:
+        # mkstemp creates 0600 files; give the result the mode a plain open() would have, so
+        # datasets stay readable by other users and containers sharing the volume.
+        os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, mode) as fh:
             yield fh
             fh.flush()

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import re
+import stat
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from models.atomic import atomic_open
 from models.classmap import ClassMap
 from models.errors import (
     CalibrationError,
@@ -208,3 +211,20 @@ def test_bad_sizes_and_paths_name_the_file(tmp_path: Path) -> None:
     (tmp_path / "poses.txt").write_bytes(b"\xff\xfe\x00binary")
     with pytest.raises(UnreadableFileError, match=r"poses\.txt: poses is not a text file"):
         read_poses(tmp_path / "poses.txt")
+
+
+def test_atomic_writes_leave_nothing_on_failure(tmp_path: Path) -> None:
+    target = tmp_path / "out" / "000000.bin"
+    with pytest.raises(RuntimeError), atomic_open(target) as fh:
+        fh.write(b"\x00" * 16)
+        raise RuntimeError("crash mid-write")
+    assert list((tmp_path / "out").iterdir()) == []
+    write_bin(target, np.zeros((1, 4)))
+    mode = stat.S_IMODE(target.stat().st_mode)
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert mode == 0o666 & ~umask  # like open(), not mkstemp's 0600
+    with pytest.raises(ValueError), atomic_open(target) as fh:
+        fh.write(b"partial")
+        raise ValueError("second write fails")
+    assert target.read_bytes() == b"\x00" * 16  # old content intact
