@@ -84,7 +84,9 @@ def main() -> None:
         "points_per_scan_median": int(np.median(points)),
         "boxes_per_scan_median": float(np.median(boxes)),
         "target_render_s": 0.3,
-        "meets_target": bool(np.median(per_scan) < 0.3),
+        "meets_target_cpu": bool(np.median(cpu) < 0.3),
+        "meets_target_wall": bool(np.median(per_scan) < 0.3),
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "threads": 1,
         "machine": f"{platform.machine()}, {os.cpu_count()} cpus, pinned to 1",
         "command": "python -m bench.synth_speed "
