@@ -8,9 +8,6 @@ a window reads only the frames it needs.
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 from collections.abc import Sequence as SequenceOf
 from dataclasses import dataclass
 from functools import cached_property
@@ -19,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from models.atomic import atomic_directory
 from models.checks import check_sequence_arrays
 from models.errors import LabelCountError, LayoutError, PoseCountError
 from models.formats.semantickitti import (
@@ -275,14 +273,8 @@ def write_sequence(
     if out.exists():
         _write_sequence_files(out, scans, labels, poses, trm, tms)
         return
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
-    try:
+    with atomic_directory(out) as tmp:
         _write_sequence_files(tmp, scans, labels, poses, trm, tms)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _write_sequence_files(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -36,8 +37,11 @@ def test_write_sequence_layout(tmp_path: Path) -> None:
     cam = read_poses(root / "poses.txt")
     np.testing.assert_allclose(cam, hm.tr @ hm.poses_lidar @ np.linalg.inv(hm.tr), atol=1e-8)
     np.testing.assert_allclose(read_times(root / "times.txt"), [0.0, 0.1, 0.2])
-    # no temp folders left beside the sequence
+    # no temp folders left beside the sequence, and it has a plain mkdir's mode (not 0700)
     assert os.listdir(root.parent) == ["04"]
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert stat.S_IMODE(root.stat().st_mode) == 0o777 & ~umask
 
 
 def test_sequence_reads_back_what_was_written(tmp_path: Path) -> None:
