@@ -33,6 +33,9 @@ from models.errors import DataError
 
 IGNORE_ID = 0
 MAX_TEACHERS = 64  # the agreement bitmask is a uint64
+# Below this many probabilities NumPy is fast enough and "auto" skips numba's one-off
+# import/JIT-cache load (~0.5-2 s per process).
+AUTO_NUMBA_MIN_SIZE = 1 << 18
 _RANGE_TOL = 1e-3  # softmax outputs may overshoot 1 by rounding
 
 Backend = Literal["auto", "numba", "numpy"]
@@ -272,7 +275,8 @@ def concordance(
     ``probs``: ``(T, P, K)`` float32 softmax outputs (any float dtype is cast), T <= 64.
     ``lam``: agreement bonus per agreeing other teacher (>= 0). ``theta``: ``None`` (no
     threshold), a float, or a ``(K,)`` per-class array indexed by k*; points with
-    ``c < theta`` get ``ignore_id``. Returns :class:`PseudoLabels` of ``(P,)`` arrays.
+    ``c < theta`` get ``ignore_id``. ``backend``: ``"auto"`` (numba for large inputs),
+    ``"numba"`` or ``"numpy"``; all give the same result. Returns :class:`PseudoLabels`.
     """
     arr = _as_probs(probs, 3, "probs")
     T = arr.shape[0]
@@ -281,7 +285,8 @@ def concordance(
     lam = check_lambda(lam)
     if backend == "numba" and _get_kernel() is None:
         raise RuntimeError("backend='numba' requested but numba is not installed")
-    pl = _concordance_numba(arr, lam) if backend != "numpy" else None
+    use_numba = backend == "numba" or (backend == "auto" and arr.size >= AUTO_NUMBA_MIN_SIZE)
+    pl = _concordance_numba(arr, lam) if use_numba else None
     if pl is None:
         pl = _concordance_numpy(arr, lam)
     return pl if theta is None else apply_threshold(pl, theta, ignore_id, num_classes=arr.shape[2])

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from models.concordance import (
+    AUTO_NUMBA_MIN_SIZE,
     PseudoLabels,
     apply_threshold,
     concordance,
@@ -140,10 +141,13 @@ def test_backends_agree_on_continuous_values(raw, lam):
 def test_larger_random_array_backends_identical():
     rng = np.random.default_rng(3)
     probs = normalise(rng.random((3, 5000, 20)))
+    assert probs.size >= AUTO_NUMBA_MIN_SIZE
     a = concordance(probs, backend="numba")
     b = concordance(probs, backend="numpy")
+    auto = concordance(probs)  # large enough for "auto" to take the numba path
     for name in ("label", "confidence", "votes", "agreement", "entropy", "strongest"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        np.testing.assert_array_equal(getattr(auto, name), getattr(b, name))
     # invariants of the rule
     assert (a.confidence <= 1).all() and (a.confidence > 0).all()
     assert ((a.votes >= 1) & (a.votes <= 3)).all()
