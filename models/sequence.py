@@ -263,7 +263,9 @@ def write_sequence(
     (``P0..P3`` and ``Tr``) and ``times.txt``.
 
     Every input is checked before anything is written; a new ``root`` is built in a temporary
-    sibling folder and renamed into place, so a failure leaves no half-written sequence.
+    sibling folder and renamed into place, so a failure leaves no half-written sequence. An
+    existing ``root`` is written into (each file atomically) only while it holds no scans or
+    labels yet: mixing in frames of an older sequence raises :class:`LayoutError`.
     """
     out = Path(root)
     poses = np.asarray(poses_lidar, dtype=np.float64)
@@ -271,6 +273,9 @@ def write_sequence(
     tms = np.asarray(times, dtype=np.float64).reshape(-1)
     check_sequence_arrays(out, scans, labels, poses, trm, tms)
     if out.exists():
+        for sub in ("velodyne", "labels"):
+            if (out / sub).is_dir() and any((out / sub).iterdir()):
+                raise LayoutError(out / sub, "already holds frames; write to a new folder")
         _write_sequence_files(out, scans, labels, poses, trm, tms)
         return
     with atomic_directory(out) as tmp:

@@ -206,3 +206,14 @@ def test_write_sequence_checks_everything_first(
     with pytest.raises(error, match=match):
         write_sequence(tmp_path / "seq", **args)  # type: ignore[arg-type]
     assert list(tmp_path.iterdir()) == []  # nothing half-written
+
+
+def test_write_sequence_into_existing_folder(tmp_path: Path) -> None:
+    (tmp_path / "seq").mkdir()
+    (tmp_path / "seq" / "README").write_text("kept")
+    write_sequence(tmp_path / "seq", **_arrays())  # type: ignore[arg-type]
+    assert len(Sequence(tmp_path / "seq")) == 3
+    assert (tmp_path / "seq" / "README").read_text() == "kept"
+    with pytest.raises(LayoutError, match=r"seq/velodyne: already holds frames"):
+        write_sequence(tmp_path / "seq", **_arrays(n=2))  # type: ignore[arg-type]
+    assert len(Sequence(tmp_path / "seq")) == 3
