@@ -256,7 +256,7 @@ def _unpack_zip(path: Path, dest: Path, limits: Limits, budget: _Budget) -> list
                 raise _unsafe(info.filename, "symbolic link in archive")
             if info.is_dir():
                 continue
-            if mode and not stat.S_ISREG(mode):
+            if stat.S_IFMT(mode) not in (0, stat.S_IFREG):  # many zips set no type bits
                 raise _unsafe(info.filename, "special file in archive")
             if info.flag_bits & 0x1:
                 raise _unsafe(info.filename, "encrypted member")
