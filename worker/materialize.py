@@ -67,7 +67,11 @@ class ProjectView:
 
 def _link(src: Path, dst: Path) -> None:
     """Hard link ``src`` at ``dst`` (replacing it); symlink or copy where links fail."""
-    tmp = dst.with_name(f".tmp-{dst.name}")
+    with contextlib.suppress(OSError):
+        if dst.exists() and os.path.samefile(src, dst):
+            return  # already linked (a re-run); rename() onto the same inode is a no-op
+    # The temporary name must not end in .bin/.label: readers glob for those.
+    tmp = dst.with_name(f".{dst.name}.tmp")
     with contextlib.suppress(FileNotFoundError):
         tmp.unlink()
     try:
@@ -78,6 +82,8 @@ def _link(src: Path, dst: Path) -> None:
         except OSError:
             shutil.copyfile(src, tmp)
     os.replace(tmp, dst)
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
 
 
 def sequence_folder_name(seq: SequenceRow) -> str:
