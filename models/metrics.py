@@ -65,12 +65,18 @@ class IoUResult:
     fp: NDArray[np.int64] = field(repr=False)
     fn: NDArray[np.int64] = field(repr=False)
 
+    def _keys(self) -> list[str]:
+        """Names of the evaluated classes, made unique (``name-id``) if a map repeats one."""
+        names = [self.class_names[i] for i in self.evaluated]
+        pairs = zip(names, self.evaluated, strict=True)
+        return [n if names.count(n) == 1 else f"{n}-{i}" for n, i in pairs]
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: ``miou``, ``accuracy``, ``iou`` per evaluated class name, counts."""
         return {
             "miou": self.miou,
             "accuracy": self.accuracy,
-            "iou": {self.class_names[i]: float(self.iou[i]) for i in self.evaluated},
+            "iou": dict(zip(self._keys(), self.iou[self.evaluated].tolist(), strict=True)),
             "evaluated": list(self.evaluated),
             "tp": [int(self.tp[i]) for i in self.evaluated],
             "fp": [int(self.fp[i]) for i in self.evaluated],

@@ -236,3 +236,10 @@ def test_precision_coverage_bad_input():
     with pytest.raises(DataError, match="training ids"):
         precision_coverage(np.array([5]), np.zeros(1, np.float32), np.array([1]), [0.5],
                            num_classes=3)
+
+
+def test_repeated_class_names_stay_distinct_in_the_dict():
+    res = iou(confusion_matrix(np.array([1, 2]), np.array([1, 2]), 3), class_names=["x", "a", "a"])
+    assert res.to_dict()["iou"] == {"a-1": 1.0, "a-2": 1.0}
+    res = iou(confusion_matrix(np.array([1, 2]), np.array([1, 1]), 3), class_names=["x", "a", "b"])
+    assert res.to_dict()["iou"] == {"a": 0.5, "b": 0.0}
