@@ -48,12 +48,13 @@ Knobs (:class:`SynthConfig`, default in brackets; metres, degrees, m/s):
 - look-alike ground: ``curb_height`` [0.12], ``parking_height`` [0.03], ``terrain_height``
   [0.10], ``terrain_roughness`` [0.04], ``road_intensity`` [0.18], ``ground_contrast``
   [0.04] (reflectivity step road -> parking -> sidewalk), ``terrain_vegetation_contrast``
-  [0.03];
+  [0.03], ``pole_trunk_contrast`` [0.03];
 - objects (per 100 m): ``parked_car_density`` [7 /side], ``truck_fraction`` [0.12],
   ``moving_car_density`` [3 /lane; every lane but the ego's], ``stopped_car_fraction``
-  [0.15] (chance a lane is a standing queue: static ids), ``cyclist_density`` [1 /bike lane], ``pedestrian_density``
-  [4 /sidewalk], ``standing_fraction`` [0.3], ``tree_density`` [6 /side],
-  ``pole_density`` [4 /side], ``sign_fraction`` [0.4], ``rare_object_density`` [0.8 /side];
+  [0.15] (chance a lane is a standing queue: static ids), ``cyclist_density``
+  [1 /bike lane], ``pedestrian_density`` [4 /sidewalk], ``standing_fraction`` [0.3],
+  ``tree_density`` [6 /side], ``pole_density`` [4 /side], ``sign_fraction`` [0.4],
+  ``rare_object_density`` [0.8 /side];
 - labels/boxes: ``moving_labels`` [False], ``box_min_points`` [1];
 - raster: ``ground_cell`` [0.1].
 

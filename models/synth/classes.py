@@ -56,6 +56,15 @@ OBJECT_REFLECTIVITY: Final[dict[int, float]] = {
 }
 
 
+def object_reflectivity(cfg: SynthConfig) -> dict[int, float]:
+    """Raw id (static or moving) -> surface reflectivity; poles sit ``pole_trunk_contrast``
+    above trunks (a small gap keeps them look-alikes)."""
+    table = dict(OBJECT_REFLECTIVITY)
+    table[POLE] = min(table[TRUNK] + cfg.pole_trunk_contrast, 1.0)
+    table.update({moving: table[static] for static, moving in MOVING_ID.items()})
+    return table
+
+
 def ground_heights(cfg: SynthConfig) -> npt.NDArray[np.float64]:
     """(5,) float64 surface height (m above road) of each ground region code."""
     return np.array(

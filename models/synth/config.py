@@ -74,6 +74,10 @@ class SynthConfig(BaseModel):
         0.03, ge=0, le=0.5, description="Reflectivity gap between grass and foliage."
     )
 
+    pole_trunk_contrast: float = Field(
+        0.03, ge=-0.3, le=0.7, description="Reflectivity of poles minus that of tree trunks."
+    )
+
     # ---------------------------------------------------------------- objects
     parked_car_density: float = Field(7.0, ge=0, le=30, description="Parked cars /100 m /side.")
     truck_fraction: float = Field(

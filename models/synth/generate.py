@@ -218,6 +218,8 @@ def generate_dataset(
     ``out/synth.json`` (the config and seed). Sequence ``k`` uses streams (seed, k), so any
     sequence can be regenerated alone. Refuses to overwrite existing sequence folders.
 
+    All sequences are built in a temporary folder under ``out`` and moved into place only
+    when every one succeeded, so a failure leaves no sequence behind.
     ``progress(done, total)`` counts scans over all sequences.
     """
     cfg = config or SynthConfig()
@@ -226,18 +228,25 @@ def generate_dataset(
     if sequences > 100:
         raise ValueError(f"at most 100 sequences (two-digit folder names), got {sequences}")
     root = Path(out) / "sequences"
-    targets = [root / f"{k:02d}" for k in range(sequences)]
-    clash = [str(t) for t in targets if t.exists()]
+    names = [f"{k:02d}" for k in range(sequences)]
+    clash = [str(root / n) for n in names if (root / n).exists()]
     if clash:
         raise FileExistsError(f"{clash[0]}: already exists; choose an empty output folder")
     total = sequences * frames
-    for k, target in enumerate(targets):
-        done = k * frames
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-synth-", dir=root))
+    try:
+        for k, name in enumerate(names):
+            done = k * frames
 
-        def step(i: int, _n: int, done: int = done) -> None:
-            if progress is not None:
-                progress(done + i, total)
+            def step(i: int, _n: int, done: int = done) -> None:
+                if progress is not None:
+                    progress(done + i, total)
 
-        generate_sequence(target, frames, seed, k, cfg, step)
+            generate_sequence(tmp / name, frames, seed, k, cfg, step)
+        for name in names:
+            os.replace(tmp / name, root / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     meta = {"seed": seed, "sequences": sequences, "frames": frames, "config": cfg.model_dump()}
     atomic_write_text(Path(out) / "synth.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")

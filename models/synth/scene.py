@@ -95,15 +95,13 @@ class _Shapes:
     ) -> None:
         self.rows.append((kind, *center, *half, yaw, label, instance))
 
-    def build(self) -> Primitives:
+    def build(self, reflectivity: dict[int, float]) -> Primitives:
+        """The table; ``reflectivity`` maps every raw id used to its surface reflectivity."""
         if not self.rows:
             return Primitives.empty()
         a = np.array(self.rows, dtype=np.float64)
         label = a[:, 8].astype(np.uint32)
-        reflect = np.array(
-            [cl.OBJECT_REFLECTIVITY[cl.STATIC_ID.get(int(v), int(v))] for v in label],
-            dtype=np.float64,
-        )
+        reflect = np.array([reflectivity[int(v)] for v in label], dtype=np.float64)
         return Primitives(
             kind=a[:, 0].astype(np.int8),
             center=a[:, 1:4].copy(),
@@ -539,6 +537,7 @@ class _Street:
                 f"{len(t)} objects exceed the 16-bit instance id range; shorten the drive"
             )
         arr = np.array([row[2:] for row in t], dtype=np.float64).reshape(-1, 8)
+        table = cl.object_reflectivity(self.cfg)
         things = Things(
             label=np.array([row[0] for row in t], dtype=np.uint32),
             base=np.array([row[1] for row in t], dtype=np.uint32),
@@ -550,9 +549,9 @@ class _Street:
         )
         return Scene(
             ground=self.ground,
-            static=self.static.build(),
+            static=self.static.build(table),
             things=things,
-            parts=self.parts.build(),
+            parts=self.parts.build(table),
             owner=np.array(self.owner, dtype=np.int64),
             ego=self.ego,
         )

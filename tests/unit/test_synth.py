@@ -101,13 +101,22 @@ def test_refuses_to_overwrite_and_leaves_no_temp_folders(tmp_path: Path) -> None
 
 
 def test_failed_generation_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    def boom(self: Renderer, i: int) -> None:
-        raise RuntimeError("disk on fire")
+    real = Renderer.render
 
-    monkeypatch.setattr(Renderer, "render", boom)
+    def flaky(self: Renderer, i: int) -> object:
+        if self.sequence == 1:
+            raise RuntimeError("disk on fire")
+        return real(self, i)
+
+    monkeypatch.setattr(Renderer, "render", flaky)
     with pytest.raises(RuntimeError):
-        generate_sequence(tmp_path / "07", 2, 0, config=TINY)
+        generate_sequence(tmp_path / "07", 2, 0, sequence=1, config=TINY)
     assert list(tmp_path.iterdir()) == []
+    # Sequence 00 succeeded, 01 failed: the dataset keeps neither and no synth.json.
+    with pytest.raises(RuntimeError):
+        generate_dataset(tmp_path / "ds", 2, 2, seed=0, config=TINY)
+    assert list((tmp_path / "ds" / "sequences").iterdir()) == []
+    assert not (tmp_path / "ds" / "synth.json").exists()
 
 
 # ---------------------------------------------------------------------------- labels
