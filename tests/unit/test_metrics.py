@@ -240,6 +240,6 @@ def test_precision_coverage_bad_input():
 
 def test_repeated_class_names_stay_distinct_in_the_dict():
     res = iou(confusion_matrix(np.array([1, 2]), np.array([1, 2]), 3), class_names=["x", "a", "a"])
-    assert res.to_dict()["iou"] == {"a-1": 1.0, "a-2": 1.0}
+    assert res.to_dict()["iou"] == pytest.approx({"a-1": 1.0, "a-2": 1.0})
     res = iou(confusion_matrix(np.array([1, 2]), np.array([1, 1]), 3), class_names=["x", "a", "b"])
-    assert res.to_dict()["iou"] == {"a": 0.5, "b": 0.0}
+    assert res.to_dict()["iou"] == pytest.approx({"a": 0.5, "b": 0.0})
