@@ -244,6 +244,7 @@ def inspect_path(
     dirs = find_sequence_dirs(p)
     if not dirs:
         raise LayoutError(p, "no sequences found (expected sequences/SS/velodyne/*.bin)")
-    kind: Literal["dataset", "sequence"] = "sequence" if dirs == [p] else "dataset"
+    one = dirs in ([p], [p.parent])  # a sequence folder, or its velodyne/ folder
+    kind: Literal["dataset", "sequence"] = "sequence" if one else "dataset"
     seqs = [summarize_sequence(d, cmap, check_points, rigid_tol) for d in dirs]
     return Inspection(str(p), kind, cmap.name, sequences=seqs)

@@ -265,6 +265,8 @@ def find_sequence_dirs(path: str | Path) -> list[Path]:
     p = Path(path)
     if (p / "velodyne").is_dir():
         return [p]
+    if p.name == "velodyne" and p.is_dir():  # pointed at the scans folder itself
+        return [p.parent]
     base = p / "sequences" if (p / "sequences").is_dir() else p
     if not base.is_dir():
         return []

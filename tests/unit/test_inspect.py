@@ -166,3 +166,9 @@ def test_inspect_path_is_pure(dataset: Path) -> None:
     result = inspect_path(dataset)
     assert result.ok and result.kind == "dataset" and len(result.sequences) == 2
     json.dumps(result.to_dict())  # JSON-ready
+
+
+def test_inspect_velodyne_folder_means_its_sequence(dataset: Path) -> None:
+    result = inspect_path(dataset / "sequences" / "00" / "velodyne")
+    assert result.kind == "sequence"
+    assert [s.name for s in result.sequences] == ["00"]
