@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from plyfile import PlyData, PlyElement
 
 from models.errors import LabelCountError, ScanSizeError, UnreadableFileError
@@ -156,3 +159,31 @@ def test_read_scan_bin_uses_sibling_label(tmp_path: Path) -> None:
     np.testing.assert_array_equal(got, pts)
     assert got_labels is not None
     np.testing.assert_array_equal(got_labels, labels)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    n=st.integers(0, 40),
+    seed=st.integers(0, 2**31 - 1),
+    fmt=st.sampled_from(["pcd-binary", "pcd-ascii", "pcd-binary_compressed", "ply-bin", "ply-txt"]),
+    with_labels=st.booleans(),
+)
+def test_any_scan_round_trips(n: int, seed: int, fmt: str, with_labels: bool) -> None:
+    rng = np.random.default_rng(seed)
+    pts = (rng.normal(size=(n, 4)) * rng.choice([1e-3, 1.0, 150.0])).astype(np.float32)
+    labels = rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32) if with_labels else None
+    with tempfile.TemporaryDirectory() as d:
+        kind, _, variant = fmt.partition("-")
+        path = Path(d) / f"scan.{kind}"
+        if kind == "pcd":
+            write_pcd(path, pts, labels, encoding=variant)  # type: ignore[arg-type]
+        else:
+            write_ply(path, pts, labels, binary=variant == "bin")
+        back, back_labels = read_scan(path)
+    # ascii writers print shortest round-trip reprs, so every variant is exact
+    np.testing.assert_array_equal(back, pts)
+    if labels is None:
+        assert back_labels is None
+    else:
+        assert back_labels is not None
+        np.testing.assert_array_equal(back_labels, labels)
