@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from models.atomic import atomic_write_text  # noqa: E402
 from models.synth import SynthConfig, generate_sequence  # noqa: E402
-from models.synth.generate import Renderer, _rng  # noqa: E402
+from models.synth.generate import Renderer, rng_stream  # noqa: E402
 from models.synth.scene import build_scene  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -47,7 +47,7 @@ def main() -> None:
     cfg = SynthConfig(beams=args.beams, columns=args.columns)
 
     t0 = time.perf_counter()
-    scene = build_scene(cfg, _rng(args.seed, 0, 0), args.scans)
+    scene = build_scene(cfg, rng_stream(args.seed, 0, 0), args.scans)
     scene_s = time.perf_counter() - t0
     renderer = Renderer(scene, cfg, args.seed, 0)
     renderer.render(0)  # warm-up (first-touch allocations)

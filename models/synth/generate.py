@@ -51,7 +51,8 @@ class Frame:
     boxes: list[Box3D]
 
 
-def _rng(seed: int, *stream: int) -> np.random.Generator:
+def rng_stream(seed: int, *stream: int) -> np.random.Generator:
+    """The generator of one random stream: scene ``(seed, k, 0)``, scan ``(seed, k, 1, i)``."""
     return np.random.default_rng(np.random.SeedSequence([seed, *stream]))
 
 
@@ -86,7 +87,7 @@ class Renderer:
     def render(self, i: int) -> Frame:
         """Scan ``i``: first hits of every ray, noise, dropout, labels and boxes."""
         cfg, sc = self.cfg, self.scene
-        rng = _rng(self.seed, self.sequence, 1, i)
+        rng = rng_stream(self.seed, self.sequence, 1, i)
         ex, ey, eyaw = (float(v) for v in sc.ego[i])
         time = i / cfg.frame_rate
         world, pos = self.world_shapes(time)
@@ -182,7 +183,7 @@ def generate_sequence(
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out}: already exists; choose an empty output folder")
-    scene = build_scene(cfg, _rng(seed, sequence, 0), frames)
+    scene = build_scene(cfg, rng_stream(seed, sequence, 0), frames)
     renderer = Renderer(scene, cfg, seed, sequence)
     scans, labels, boxes = [], [], []
     for i in range(frames):

@@ -18,7 +18,7 @@ from models.formats.semantickitti import read_bin, read_label, read_tr, split_la
 from models.sequence import Sequence
 from models.synth import SynthConfig, generate_dataset, generate_sequence
 from models.synth import classes as cl
-from models.synth.generate import Renderer, _rng
+from models.synth.generate import Renderer, rng_stream
 from models.synth.ground import GroundMap
 from models.synth.lidar import Lidar
 from models.synth.primitives import BOX, CYLINDER, ELLIPSOID, Primitives, intersect
@@ -121,7 +121,7 @@ def test_failed_generation_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Mo
 
 # ---------------------------------------------------------------------------- labels
 def _frames(cfg: SynthConfig, seed: int, frames: int) -> tuple[Renderer, list[int]]:
-    scene = build_scene(cfg, _rng(seed, 0, 0), frames)
+    scene = build_scene(cfg, rng_stream(seed, 0, 0), frames)
     return Renderer(scene, cfg, seed, 0), list(range(frames))
 
 
@@ -246,7 +246,7 @@ def test_nearer_shape_occludes_farther() -> None:
 def test_culled_cast_equals_brute_force() -> None:
     cfg = SynthConfig(beams=24, columns=360, max_range=60.0)
     lidar = Lidar(cfg)
-    scene = build_scene(cfg, _rng(9, 0, 0), 2)
+    scene = build_scene(cfg, rng_stream(9, 0, 0), 2)
     renderer = Renderer(scene, cfg, 9, 0)
     world, _ = renderer.world_shapes(0.0)
     ex, ey, eyaw = scene.ego[0]
@@ -301,6 +301,8 @@ def test_config_rejects_bad_knobs() -> None:
 
 def test_cli_writes_dataset_and_reports_errors(tmp_path: Path) -> None:
     runner = CliRunner()
+    helped = runner.invoke(cli, ["synth", "--help"])
+    assert helped.exit_code == 0 and "--class-map" in helped.output and "--set" in helped.output
     out = tmp_path / "ds"
     args = ["synth", str(out), "--sequences", "1", "--frames", "2", "--seed", "1"]
     args += ["--beams", "16", "--columns", "256", "--class-map", "semantic-kitti-all", "--quiet"]
@@ -328,7 +330,7 @@ def test_cli_writes_dataset_and_reports_errors(tmp_path: Path) -> None:
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_things_never_overlap(seed: int) -> None:
     cfg = SynthConfig(beams=16, columns=256)
-    scene = build_scene(cfg, _rng(seed, 0, 0), 40)
+    scene = build_scene(cfg, rng_stream(seed, 0, 0), 40)
     th = scene.things
     assert len(th) > 50
     # Every thing heads along +-x, so footprints are axis-aligned rectangles.
@@ -358,3 +360,36 @@ def test_package_docstring_documents_every_knob_and_default() -> None:
             assert shown == str(default), name
         else:
             assert float(shown) == pytest.approx(float(default)), name
+
+
+def test_objects_get_denser_as_the_ego_approaches() -> None:
+    cfg = SynthConfig(beams=32, columns=512, dropout=0.0)
+    renderer, frames = _frames(cfg, seed=6, frames=25)
+    first, last = renderer.render(frames[0]), renderer.render(frames[-1])
+    closer = 0
+    denser = 0
+    for box in first.boxes:
+        later = [b for b in last.boxes if b.track_id == box.track_id]
+        if not later or box.center[0] < 15:  # only things well ahead of the ego
+            continue
+        d0, d1 = np.hypot(*box.center[:2]), np.hypot(*later[0].center[:2])
+        if d1 < d0 - 5:
+            closer += 1
+            n0 = int((split_label(first.labels)[1] == box.track_id).sum())
+            n1 = int((split_label(last.labels)[1] == box.track_id).sum())
+            denser += n1 > n0
+    assert closer >= 3
+    assert denser >= 0.75 * closer
+
+
+def test_intensity_follows_material() -> None:
+    cfg = SynthConfig(beams=32, columns=1024, intensity_noise=0.0)
+    renderer, _ = _frames(cfg, seed=2, frames=1)
+    fr = renderer.render(0)
+    sem, _ = split_label(fr.labels)
+    mean = {c: float(fr.points[sem == c, 3].mean()) for c in (cl.ROAD, cl.LANE_MARKING, cl.CAR)}
+    assert mean[cl.LANE_MARKING] > 2 * mean[cl.ROAD]
+    refl = cl.ground_reflectivity(cfg)
+    assert refl[cl.G_ROAD] < refl[cl.G_PARKING] < refl[cl.G_SIDEWALK]
+    flat = cl.ground_reflectivity(cfg.model_copy(update={"ground_contrast": 0.0}))
+    assert flat[cl.G_ROAD] == flat[cl.G_PARKING] == flat[cl.G_SIDEWALK]
