@@ -92,15 +92,18 @@ class Sequence:
 
     @property
     def name(self) -> str:
+        """Folder name, e.g. ``00``."""
         return self.root.name
 
     def __len__(self) -> int:
         return len(self.frame_names)
 
     def scan_path(self, i: int) -> Path:
+        """``velodyne/<name>.bin`` of frame ``i``."""
         return self.root / "velodyne" / f"{self.frame_names[i]}.bin"
 
     def label_path(self, i: int) -> Path:
+        """``labels/<name>.label`` of frame ``i`` (may not exist)."""
         return self.root / "labels" / f"{self.frame_names[i]}.label"
 
     def scan(self, i: int) -> F32:
@@ -112,6 +115,7 @@ class Sequence:
         return self.scan_path(i).stat().st_size // POINT_BYTES
 
     def has_labels(self, i: int) -> bool:
+        """True when frame ``i`` has a label file."""
         return self.label_path(i).is_file()
 
     def labels(self, i: int) -> npt.NDArray[np.uint32] | None:
@@ -146,6 +150,8 @@ class Sequence:
         """Frame indices of the window around ``i``, reference first, clipped at the ends."""
         if not 0 <= i < len(self):
             raise IndexError(f"frame {i} outside 0..{len(self) - 1}")
+        if past < 0 or future < 0:
+            raise ValueError(f"past and future must be >= 0, got ({past}, {future})")
         lo, hi = max(0, i - past), min(len(self) - 1, i + future)
         return [i, *range(lo, i), *range(i + 1, hi + 1)]
 

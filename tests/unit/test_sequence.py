@@ -109,6 +109,8 @@ def test_window_layout_clipping_and_labels(tmp_path: Path) -> None:
     np.testing.assert_array_equal(w.labels[30:60], hm.labels[1])
     with pytest.raises(IndexError):
         seq.window(5)
+    with pytest.raises(ValueError, match="past and future must be >= 0"):
+        seq.window(2, -1, 0)
 
 
 def test_window_with_some_unlabeled_frames(tmp_path: Path) -> None:
