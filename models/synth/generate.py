@@ -56,15 +56,19 @@ def rng_stream(seed: int, *stream: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, *stream]))
 
 
-def lidar_poses(ego: F64, sensor_height: float) -> F64:
+def lidar_poses(ego: F64) -> F64:
     """(F, 4, 4) float64 LiDAR -> world poses relative to the first scan (so the first
-    written pose is the identity, as in SemanticKITTI). ``ego``: (F, 3) x, y, yaw."""
-    n = len(ego)
-    world = np.tile(np.eye(4), (n, 1, 1))
-    c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
-    world[:, 0, 0], world[:, 0, 1], world[:, 1, 0], world[:, 1, 1] = c, -s, s, c
-    world[:, 0, 3], world[:, 1, 3], world[:, 2, 3] = ego[:, 0], ego[:, 1], sensor_height
-    return np.linalg.inv(world[0])[None] @ world
+    written pose is the identity, as in SemanticKITTI). ``ego``: (F, 3) x, y, yaw; the
+    sensor height is constant, so relative poses have no z motion."""
+    c0, s0 = np.cos(ego[0, 2]), np.sin(ego[0, 2])
+    dx, dy = ego[:, 0] - ego[0, 0], ego[:, 1] - ego[0, 1]
+    yaw = ego[:, 2] - ego[0, 2]
+    c, s = np.cos(yaw), np.sin(yaw)
+    poses = np.tile(np.eye(4), (len(ego), 1, 1))
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
+    poses[:, 0, 3] = c0 * dx + s0 * dy
+    poses[:, 1, 3] = -s0 * dx + c0 * dy
+    return poses
 
 
 class Renderer:
@@ -198,7 +202,7 @@ def generate_sequence(
     try:
         seq_dir = tmp / "seq"
         times = np.arange(frames, dtype=np.float64) / cfg.frame_rate
-        poses = lidar_poses(scene.ego, cfg.sensor_height)
+        poses = lidar_poses(scene.ego)
         write_sequence(seq_dir, scans, labels, poses, TR_LIDAR_TO_CAMERA, times)
         for i, bx in enumerate(boxes):
             write_boxes(seq_dir / "boxes" / f"{i:06d}.txt", bx)

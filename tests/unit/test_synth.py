@@ -393,3 +393,34 @@ def test_intensity_follows_material() -> None:
     assert refl[cl.G_ROAD] < refl[cl.G_PARKING] < refl[cl.G_SIDEWALK]
     flat = cl.ground_reflectivity(cfg.model_copy(update={"ground_contrast": 0.0}))
     assert flat[cl.G_ROAD] == flat[cl.G_PARKING] == flat[cl.G_SIDEWALK]
+
+
+def test_written_points_lie_on_the_scene_through_poses(tmp_path: Path) -> None:
+    """End to end through the files: building points of every scan, moved by poses.txt and
+    calib.txt's Tr into frame 0, lie on the faces of the scene's building boxes."""
+    cfg = SynthConfig(beams=32, columns=512, range_noise=0.0)
+    generate_dataset(tmp_path, 1, 4, seed=8, config=cfg)
+    seq = Sequence(tmp_path / "sequences" / "00")
+    scene = build_scene(cfg, rng_stream(8, 0, 0), 4)
+    ex, ey, eyaw = scene.ego[0]
+    st = scene.static.take(scene.static.label == cl.BUILDING)
+    n = len(st)
+    boxes = st.moved(np.full((n, 2), [-ex, -ey]), np.zeros(n)).moved(
+        np.zeros((n, 2)), np.full(n, -eyaw), dz=-cfg.sensor_height
+    )
+    assert seq.poses is not None
+    checked = 0
+    for i in range(len(seq)):
+        sem, _ = split_label(read_label(seq.label_path(i)))
+        pts = np.asarray(seq.scan(i)[sem == cl.BUILDING, :3], dtype=np.float64)
+        p0 = pts @ seq.poses[i][:3, :3].T + seq.poses[i][:3, 3]
+        rel = p0[:, None, :] - boxes.center[None]
+        c, s = np.cos(boxes.yaw)[None], np.sin(boxes.yaw)[None]
+        local = np.stack(
+            [c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1
+        )
+        q = np.abs(local) - boxes.half[None]
+        dist = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(axis=-1), 0)
+        assert np.abs(dist).min(axis=1).max() < 2e-3
+        checked += len(pts)
+    assert checked > 1000
