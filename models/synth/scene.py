@@ -386,18 +386,33 @@ class _Street:
         self.parts.add(kind, center, half, 0.0, label, inst)
         self.owner.append(inst - 1)
 
-    def vehicle(self, x: float, y: float, z: float, yaw: float, speed: float, truck: bool) -> float:
-        """Place a car or truck with its box centre at x, y and bottom at z; returns its length."""
+    def vehicle_size(self, truck: bool) -> tuple[float, float, float, float]:
+        """Length, width, height and (cars) body height of a new vehicle, m."""
         r = self.rng
         if truck:
-            length, w, h = r.uniform(6.0, 9.5), r.uniform(2.3, 2.55), r.uniform(2.8, 3.6)
+            return r.uniform(6.0, 9.5), r.uniform(2.3, 2.55), r.uniform(2.8, 3.6), 0.0
+        return r.uniform(3.7, 4.9), r.uniform(1.65, 1.95), r.uniform(1.4, 1.7), r.uniform(0.8, 0.95)
+
+    def vehicle(
+        self,
+        x: float,
+        y: float,
+        z: float,
+        yaw: float,
+        speed: float,
+        truck: bool,
+        size: tuple[float, float, float, float] | None = None,
+    ) -> float:
+        """Place a car (body + cabin) or truck (cab + cargo box) with its box centre at x, y
+        and bottom at z; ``size`` from :meth:`vehicle_size` (drawn when None). Returns the
+        length."""
+        length, w, h, hb = size or self.vehicle_size(truck)
+        if truck:
             inst = self.thing(cl.TRUCK, (length, w, h), x, y, z, yaw, speed)
             self.part(inst, BOX, (length / 2 - 1.0, 0.0, z + 0.4 * h), (1.0, w / 2 - 0.05, 0.4 * h))
             cargo = (length - 2.2) / 2
             self.part(inst, BOX, (-length / 2 + cargo, 0.0, z + h / 2), (cargo, w / 2, h / 2))
         else:
-            length, w, h = r.uniform(3.7, 4.9), r.uniform(1.65, 1.95), r.uniform(1.4, 1.7)
-            hb = r.uniform(0.8, 0.95)
             inst = self.thing(cl.CAR, (length, w, h), x, y, z, yaw, speed)
             self.part(inst, BOX, (0.0, 0.0, z + hb / 2), (length / 2, w / 2, hb / 2))
             self.part(
@@ -436,13 +451,12 @@ class _Street:
             x = self.x_lo + r.uniform(0, spacing)
             while x < self.x_hi and cfg.parked_car_density > 0:
                 truck = r.random() < cfg.truck_fraction
-                length = self.vehicle(0.0, 0.0, 0.0, 0.0, 0.0, truck)  # sizes first, placed below
-                ends = np.array([x, x + length])
-                code = g.lookup(ends, np.array([y, y]))
+                size = self.vehicle_size(truck)
+                length = size[0]
+                # Park only where the whole car is on the parking strip.
+                code = g.lookup(np.array([x, x + length]), np.array([y, y]))
                 if (code == cl.G_PARKING).all():
-                    self._place_last(x + length / 2, y, cfg.parking_height, yaw)
-                else:
-                    self._drop_last()
+                    self.vehicle(x + length / 2, y, cfg.parking_height, yaw, 0.0, truck, size)
                 x += length + r.uniform(0.6, max(2 * (spacing - length), 1.0))
             # Rare classes: motorcycles in parking gaps, bicycles along the lot edge.
             for xm in self._positions(cfg.rare_object_density / 2, self.x_lo, self.x_hi, 5.0, 2.0):
@@ -461,23 +475,6 @@ class _Street:
                 return False
         code = self.ground.lookup(np.array([x - half, x + half]), np.array([y, y]))
         return bool((code == cl.G_PARKING).all())
-
-    def _place_last(self, x: float, y: float, z: float, yaw: float) -> None:
-        t = self.things[-1]
-        self.things[-1] = (t[0], t[1], t[2], t[3], t[4], x, y, z, yaw, t[9])
-        inst = len(self.things)
-        rows = self.parts.rows
-        for i in range(len(rows)):
-            if rows[i][9] == inst:
-                row = rows[i]
-                rows[i] = (row[0], row[1], row[2], row[3] + z, *row[4:])
-
-    def _drop_last(self) -> None:
-        inst = len(self.things)
-        self.things.pop()
-        keep = [i for i, row in enumerate(self.parts.rows) if row[9] != inst]
-        self.parts.rows = [self.parts.rows[i] for i in keep]
-        self.owner = [self.owner[i] for i in keep]
 
     def traffic(self) -> None:
         """Moving and stopped vehicles in every lane but the ego's, cyclists, pedestrians."""
