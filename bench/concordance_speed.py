@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 import tracemalloc
@@ -104,8 +105,13 @@ def run(teachers: int, points: int, classes: int, repeats: int) -> dict[str, Any
         "goal_ratio": GOAL_RATIO,
         "meets_goal": bool(ratio <= GOAL_RATIO),
         "input_mb": probs.nbytes / 2**20,
-        "machine": {"python": platform.python_version(), "numpy": np.__version__,
-                    "processor": platform.processor() or platform.machine()},
+        "machine": {
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "load_avg_1min": os.getloadavg()[0],  # other processes share the cores
+        },
     }
 
 
@@ -116,7 +122,8 @@ def to_markdown(res: dict[str, Any]) -> str:
         "",
         f"Input: {T} x {P:,} x {K} float32 probabilities ({res['input_mb']:.1f} MiB); "
         f"baseline `{res['baseline']}` median {res['baseline_median_ms']:.2f} ms; "
-        f"{res['repeats']} interleaved repeats.",
+        f"{res['repeats']} interleaved repeats; {res['machine']['cpus']} CPUs, load average "
+        f"{res['machine']['load_avg_1min']:.1f} during the run.",
         "",
         f"**concordance / baseline = {res['ratio']:.2f}x** (goal <= {res['goal_ratio']:.0f}x: "
         f"{'met' if res['meets_goal'] else 'NOT met'})",
