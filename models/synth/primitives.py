@@ -115,29 +115,38 @@ def intersect(prims: Primitives, shape: I64, dirs: F64) -> tuple[F64, F64]:
     for kind, fn in ((BOX, _boxes), (CYLINDER, _cylinders), (ELLIPSOID, _ellipsoids)):
         sel = np.flatnonzero(kinds == kind)
         if len(sel):
-            s = shape[sel]
-            t[sel], cos[sel] = fn(prims.center[s], prims.half[s], prims.yaw[s], dirs[sel])
+            t[sel], cos[sel] = fn(prims, shape[sel], dirs[sel])
     return t, cos
 
 
-def _boxes(c: F64, h: F64, yaw: F64, d: F64) -> tuple[F64, F64]:
-    # Slab test in each box's frame; the ray origin there is -R^T c.
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    dl = np.stack([cy * d[:, 0] + sy * d[:, 1], -sy * d[:, 0] + cy * d[:, 1], d[:, 2]], axis=1)
-    ol = np.stack([-(cy * c[:, 0] + sy * c[:, 1]), sy * c[:, 0] - cy * c[:, 1], -c[:, 2]], axis=1)
-    dl = np.where(np.abs(dl) < _EPS, _EPS, dl)
-    inv = 1.0 / dl
-    t1, t2 = (-h - ol) * inv, (h - ol) * inv
-    tlo, thi = np.minimum(t1, t2), np.maximum(t1, t2)
-    tmin, tmax = tlo.max(axis=1), thi.min(axis=1)
+def _boxes(prims: Primitives, s: I64, d: F64) -> tuple[F64, F64]:
+    # Slab test in each box's frame. Per-box terms (rotation, the origin -R^T c in box
+    # coordinates) are computed once per box, then gathered per ray.
+    cyb, syb = np.cos(prims.yaw), np.sin(prims.yaw)
+    c = prims.center
+    oxb, oyb = -(cyb * c[:, 0] + syb * c[:, 1]), syb * c[:, 0] - cyb * c[:, 1]
+    cy, sy = cyb[s], syb[s]
+    local = (cy * d[:, 0] + sy * d[:, 1], cy * d[:, 1] - sy * d[:, 0], d[:, 2])
+    origin = (oxb[s], oyb[s], -c[s, 2])
+    tmin = np.full(len(s), -np.inf)
+    tmax = np.full(len(s), np.inf)
+    cos = np.zeros(len(s))
+    for axis in range(3):
+        da = local[axis]
+        inv = 1.0 / np.where(np.abs(da) < _EPS, _EPS, da)
+        mid, span = -origin[axis] * inv, prims.half[s, axis] * np.abs(inv)
+        near = mid - span
+        # The entry face is the axis with the latest near crossing; its |cos| is |d_axis|.
+        later = near > tmin
+        cos = np.where(later, np.abs(da), cos)
+        tmin = np.maximum(tmin, near)
+        tmax = np.minimum(tmax, mid + span)
     hit = (tmin <= tmax) & (tmin > 0)
-    face = tlo.argmax(axis=1)
-    cos = np.abs(np.take_along_axis(dl, face[:, None], axis=1)[:, 0])
     return np.where(hit, tmin, np.inf), cos
 
 
-def _cylinders(c: F64, h: F64, yaw: F64, d: F64) -> tuple[F64, F64]:
-    del yaw  # vertical cylinders are rotation invariant
+def _cylinders(prims: Primitives, s: I64, d: F64) -> tuple[F64, F64]:
+    c, h = prims.center[s], prims.half[s]  # vertical cylinders ignore yaw
     r, z0, z1 = h[:, 0], c[:, 2] - h[:, 2], c[:, 2] + h[:, 2]
     a = np.maximum(d[:, 0] ** 2 + d[:, 1] ** 2, _EPS)
     b = -(d[:, 0] * c[:, 0] + d[:, 1] * c[:, 1])
@@ -158,8 +167,8 @@ def _cylinders(c: F64, h: F64, yaw: F64, d: F64) -> tuple[F64, F64]:
     return t, np.clip(cos, 0.0, 1.0)
 
 
-def _ellipsoids(c: F64, h: F64, yaw: F64, d: F64) -> tuple[F64, F64]:
-    del yaw  # equal horizontal radii: rotation invariant
+def _ellipsoids(prims: Primitives, s: I64, d: F64) -> tuple[F64, F64]:
+    c, h = prims.center[s], prims.half[s]  # equal horizontal radii: yaw does not matter
     o = -c / h
     ds = d / h
     a = (ds * ds).sum(axis=1)
