@@ -17,16 +17,16 @@ Pseudo-label quality vs. ``theta`` (precision, coverage, mIoU of the kept points
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from models.classmap import ClassMap
-from models.errors import DataError, LabelCountError, LayoutError
+from models.errors import DataError, LabelCountError, LayoutError, UnreadableFileError
 from models.formats.semantickitti import read_label
 
 EPS = 1e-15  # the official evaluator's epsilon in the IoU and accuracy denominators
@@ -174,6 +174,7 @@ def evaluate_folders(
     classmap: ClassMap,
     sequences: list[str] | None = None,
     only_predicted: bool = False,
+    thetas: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """Official-style evaluation of ``PRED/sequences/SS/predictions/*.label`` against
     ``DATA/sequences/SS/labels/*.label`` (both raw uint32 ids, mapped by ``classmap``).
@@ -182,7 +183,10 @@ def evaluate_folders(
     tool does); ``None`` = every sequence with a ``predictions`` folder in ``pred_root``.
     Files are paired by name; unless ``only_predicted``, every label file needs a
     prediction (the official tool asserts equal counts). Returns the
-    :meth:`SegmentationEvaluator.result` dict plus ``sequences``.
+    :meth:`SegmentationEvaluator.result` dict plus ``sequences``. With ``thetas`` the
+    per-point confidences ``PRED/sequences/SS/confidence/NNNNNN.npy`` (as written by
+    pseudo-labeling) are read too and ``precision_coverage`` holds
+    :meth:`PrecisionCoverage.result` as lists.
     """
     data_root, pred_root = Path(data_root), Path(pred_root)
     for root in (data_root, pred_root):
@@ -195,6 +199,7 @@ def evaluate_folders(
     else:
         seqs = [f"{int(s):02d}" if s.isdigit() else s for s in sequences]
     ev = SegmentationEvaluator(classmap.num_classes, sorted(classmap.ignore))
+    cov = None if thetas is None else PrecisionCoverage(list(thetas), classmap.num_classes)
     for seq in seqs:
         for gt_path, pr_path in _sequence_pairs(data_root, pred_root, seq, only_predicted):
             gt = classmap.to_train(read_label(gt_path), gt_path)
@@ -204,9 +209,107 @@ def evaluate_folders(
                     pr_path, f"{pr.size} predictions but {gt.size} labels in {gt_path}"
                 )
             ev.add(pr, gt)
+            if cov is not None:
+                cov.add(pr, read_confidence(pr_path, pr.size), gt)
     out = ev.result(classmap)
     out["sequences"] = seqs
+    if cov is not None:
+        # NaN (nothing kept) -> None so that the dict stays strict JSON
+        out["precision_coverage"] = {
+            k: [None if x != x else x for x in v.tolist()] for k, v in cov.result().items()
+        }
     return out
+
+
+def read_confidence(pred_path: Path, n_points: int) -> NDArray[np.float32]:
+    """``(N,) float32`` confidences beside a prediction: ``../confidence/NNNNNN.npy``."""
+    path = pred_path.parent.parent / "confidence" / f"{pred_path.stem}.npy"
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise UnreadableFileError(path, f"cannot read confidences: {exc}") from exc
+    if arr.shape != (n_points,) or not np.issubdtype(arr.dtype, np.floating):
+        raise LabelCountError(
+            path, f"expected ({n_points},) float confidences, got {arr.dtype} {arr.shape}"
+        )
+    return np.asarray(arr, dtype=np.float32)
+
+
+class PrecisionCoverage:
+    """Accumulates pseudo-label quality over scans for a fixed set of thresholds.
+
+    For each theta the *kept* points have ``confidence >= theta``, a non-ignored prediction
+    and a non-ignored ground truth. One ``(J + 1, K, K)`` histogram over (threshold bin,
+    prediction, ground truth) holds everything, so memory does not grow with the scans.
+    """
+
+    def __init__(self, thetas: ArrayLike, num_classes: int, ignore_id: int = IGNORE_ID) -> None:
+        th = np.atleast_1d(np.asarray(thetas, dtype=np.float32)).reshape(-1)
+        if not np.isfinite(th).all():
+            raise DataError("thetas", "thresholds must be finite")
+        self.thetas = th
+        self.num_classes = int(num_classes)
+        self.ignore_id = ignore_id
+        self._order = np.argsort(th, kind="stable")
+        self._sorted = th[self._order]
+        K = self.num_classes
+        self._hist = np.zeros((th.shape[0] + 1) * K * K, dtype=np.int64)
+        self._gt_counts = np.zeros(K, dtype=np.int64)
+
+    def add(
+        self,
+        pred: NDArray[np.integer[Any]],
+        confidence: NDArray[np.floating[Any]],
+        gt: NDArray[np.integer[Any]],
+    ) -> None:
+        """One scan: ``(P,)`` predicted training ids, float32 confidences, ground truth."""
+        p = np.asarray(pred, dtype=np.int64).reshape(-1)
+        g = np.asarray(gt, dtype=np.int64).reshape(-1)
+        c = np.asarray(confidence, dtype=np.float32).reshape(-1)
+        if not (p.shape == g.shape == c.shape):
+            raise DataError("pred", f"pred {p.shape}, confidence {c.shape} and gt {g.shape} differ")
+        K = self.num_classes
+        if p.size and (min(p.min(), g.min()) < 0 or max(p.max(), g.max()) >= K):
+            raise DataError("pred", f"training ids must lie in [0, {K - 1}]")
+        # bin b = number of thetas <= c: a point is kept for sorted theta j iff b > j, so a
+        # reversed cumulative sum over bins gives the confusion matrix of every theta
+        b = np.searchsorted(self._sorted, c, side="right")
+        valid = (g != self.ignore_id) & (p != self.ignore_id)
+        flat = (b[valid] * K + p[valid]) * K + g[valid]
+        self._hist += np.bincount(flat, minlength=self._hist.size)
+        self._gt_counts += np.bincount(g, minlength=K)
+
+    def confusion(self) -> NDArray[np.int64]:
+        """``(J, K, K)`` confusion matrix (rows = prediction) of the kept points per theta."""
+        J, K = self.thetas.shape[0], self.num_classes
+        hist = self._hist.reshape(J + 1, K, K)
+        by_sorted = np.cumsum(hist[::-1], axis=0)[::-1][1:]  # row j: bins > j
+        out = np.empty_like(by_sorted)
+        out[self._order] = by_sorted
+        return out
+
+    def result(self) -> dict[str, NDArray[Any]]:
+        """``(J,)`` arrays: ``theta``; ``coverage`` = kept / points with non-ignored ground
+        truth; ``precision`` = accuracy of the kept points (NaN when none is kept); ``miou``
+        = official-style mIoU of the kept points over the classes present in the ground
+        truth (absent classes would add the same 0 to every method); ``kept`` counts."""
+        confs = self.confusion()
+        gt_counts = self._gt_counts.copy()
+        gt_counts[self.ignore_id] = 0
+        absent = [k for k in range(self.num_classes) if gt_counts[k] == 0] + [self.ignore_id]
+        kept = confs.sum(axis=(1, 2))
+        correct = np.trace(confs, axis1=1, axis2=2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            precision = np.where(kept > 0, correct / np.maximum(kept, 1), np.nan)
+        present = bool(gt_counts.any())
+        miou = [iou(m, absent).miou if present else 0.0 for m in confs]
+        return {
+            "theta": self.thetas,
+            "coverage": (kept / max(int(gt_counts.sum()), 1)).astype(np.float64),
+            "precision": precision.astype(np.float64),
+            "miou": np.asarray(miou, dtype=np.float64),
+            "kept": kept.astype(np.int64),
+        }
 
 
 def precision_coverage(
@@ -217,50 +320,15 @@ def precision_coverage(
     ignore_id: int = IGNORE_ID,
     num_classes: int | None = None,
 ) -> dict[str, NDArray[Any]]:
-    """Pseudo-label quality as a function of the threshold.
+    """Pseudo-label quality of one set of points as a function of the threshold.
 
     ``pred``, ``gt``: ``(P,)`` training ids (``pred`` before or after thresholding);
-    ``confidence``: ``(P,)`` float32; ``thetas``: ``(J,)``. For each theta the *kept*
-    points have ``confidence >= theta``, a non-ignored prediction and a non-ignored ground
-    truth. Returns ``(J,)`` arrays: ``theta``; ``coverage`` = kept / points with non-ignored
-    ground truth; ``precision`` = accuracy of the kept points (NaN when none is kept);
-    ``miou`` = official-style mIoU of the kept points over the classes present in ``gt``
-    (absent classes would add the same 0 to every method); ``kept`` counts.
+    ``confidence``: ``(P,)`` float32; ``thetas``: ``(J,)``; ``num_classes`` defaults to
+    the largest id + 1. Returns :meth:`PrecisionCoverage.result`.
     """
-    p = np.asarray(pred, dtype=np.int64).reshape(-1)
-    g = np.asarray(gt, dtype=np.int64).reshape(-1)
-    c = np.asarray(confidence, dtype=np.float32).reshape(-1)
-    th = np.atleast_1d(np.asarray(thetas, dtype=np.float32)).reshape(-1)
-    if not (p.shape == g.shape == c.shape):
-        raise DataError("pred", f"pred {p.shape}, confidence {c.shape} and gt {g.shape} differ")
+    p, g = np.asarray(pred).reshape(-1), np.asarray(gt).reshape(-1)
     top = max(int(p.max(initial=0)), int(g.max(initial=0))) + 1
-    K = int(num_classes) if num_classes is not None else top
-    if top > K or min(int(p.min(initial=0)), int(g.min(initial=0))) < 0:
-        raise DataError("pred", f"training ids must lie in [0, {K - 1}]")
-    J = th.shape[0]
-    order = np.argsort(th, kind="stable")
-    th_sorted = th[order]
-    # bin b = number of thetas <= c: a point is kept for sorted theta j iff b > j, so one
-    # 3-D histogram and a reversed cumulative sum give the confusion matrix of every theta
-    b = np.searchsorted(th_sorted, c, side="right")
-    valid = (g != ignore_id) & (p != ignore_id)
-    flat = (b[valid] * K + p[valid]) * K + g[valid]
-    hist = np.bincount(flat, minlength=(J + 1) * K * K).reshape(J + 1, K, K)
-    conf_sorted = np.cumsum(hist[::-1], axis=0)[::-1][1:]  # (J, K, K), row j: b > j
-    confs = np.empty_like(conf_sorted)
-    confs[order] = conf_sorted
-    present = set(np.unique(g[g != ignore_id]).tolist())
-    absent = [k for k in range(K) if k not in present] + [ignore_id]
-    kept = confs.sum(axis=(1, 2))
-    correct = np.trace(confs, axis1=1, axis2=2)
-    n_gt = int((g != ignore_id).sum())
-    with np.errstate(invalid="ignore", divide="ignore"):
-        precision = np.where(kept > 0, correct / np.maximum(kept, 1), np.nan)
-    miou = np.array([iou(confs[j], absent).miou if present else 0.0 for j in range(J)])
-    return {
-        "theta": th,
-        "coverage": (kept / max(n_gt, 1)).astype(np.float64),
-        "precision": precision.astype(np.float64),
-        "miou": miou.astype(np.float64),
-        "kept": kept.astype(np.int64),
-    }
+    K = num_classes if num_classes is not None else top
+    acc = PrecisionCoverage(thetas, K, ignore_id)
+    acc.add(p, confidence, g)
+    return acc.result()

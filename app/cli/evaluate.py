@@ -30,6 +30,18 @@ def _parse_sequences(spec: str | None) -> list[str] | None:
     return seqs
 
 
+def _parse_thetas(spec: str | None) -> list[float] | None:
+    if spec is None:
+        return None
+    try:
+        values = [float(s) for s in spec.split(",") if s.strip()]
+    except ValueError:
+        raise fail(f"--thetas: not a comma-separated list of numbers: {spec!r}") from None
+    if not values:
+        raise fail("--thetas: give thresholds such as 0.5,0.7,0.9")
+    return values
+
+
 @one_line_errors
 def evaluate_cmd(
     data: Annotated[Path, typer.Argument(help="Dataset root with sequences/SS/labels.")],
@@ -57,6 +69,14 @@ def evaluate_cmd(
             "covering the unlabeled frames); by default every label file needs one.",
         ),
     ] = False,
+    thetas: Annotated[
+        str | None,
+        typer.Option(
+            "--thetas",
+            help="Comma-separated confidence thresholds: also report pseudo-label precision, "
+            "coverage and mIoU per threshold from PRED/sequences/SS/confidence/*.npy.",
+        ),
+    ] = None,
 ) -> None:
     """Confusion matrix, per-class IoU, mIoU and accuracy, computed like evaluate_semantics.py."""
     from models.classmap import ClassMap
@@ -64,7 +84,12 @@ def evaluate_cmd(
 
     cmap = ClassMap.resolve(class_map)
     result = evaluate_folders(
-        data, pred, cmap, sequences=_parse_sequences(sequences), only_predicted=only_predicted
+        data,
+        pred,
+        cmap,
+        sequences=_parse_sequences(sequences),
+        only_predicted=only_predicted,
+        thetas=_parse_thetas(thetas),
     )
     result["class_map"] = cmap.name
     if as_json:
@@ -88,12 +113,18 @@ def render(result: dict[str, Any]) -> str:
         result["evaluated"], names, result["tp"], result["fp"], result["fn"], strict=True
     ):
         value = result["iou"][name]
-        lines.append(
-            f"{cls_id:>3}  {name:<{width}}  {value:6.3f}  {tp:>10,}  {fp:>10,}  {fn:>10,}"
-        )
+        lines.append(f"{cls_id:>3}  {name:<{width}}  {value:6.3f}  {tp:>10,}  {fp:>10,}  {fn:>10,}")
     lines += [
         "",
         f"mIoU      {result['miou']:.3f}  ({100 * result['miou']:.1f}%)",
         f"accuracy  {result['accuracy']:.3f}  ({100 * result['accuracy']:.1f}%)",
     ]
+    pc = result.get("precision_coverage")
+    if pc:
+        lines += ["", f"{'theta':>6}  {'coverage':>8}  {'precision':>9}  {'mIoU':>6}  {'kept':>12}"]
+        for th, cov, prec, miou, kept in zip(
+            pc["theta"], pc["coverage"], pc["precision"], pc["miou"], pc["kept"], strict=True
+        ):
+            shown = "-" if prec is None else f"{prec:.3f}"
+            lines.append(f"{th:6.3f}  {cov:8.3f}  {shown:>9}  {miou:6.3f}  {kept:>12,}")
     return "\n".join(lines)

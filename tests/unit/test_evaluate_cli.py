@@ -126,3 +126,22 @@ def test_point_count_mismatch_through_the_real_command(tmp_path):
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1
     assert "000001.label: 9 predictions but 10 labels" in err[0]
+
+
+def test_thetas_table_and_json(tmp_path):
+    data, pred, _, _ = _dataset(tmp_path)
+    for seq in ("00", "08"):
+        for frame in range(2):
+            path = pred / "sequences" / seq / "confidence" / f"{frame:06d}.npy"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.save(path, np.linspace(0, 1, 10, dtype=np.float32))
+    res = RUNNER.invoke(cli, ["evaluate", str(data), str(pred), "--thetas", "0,0.5,1.5", "--json"])
+    assert res.exit_code == 0, res.output
+    pc = json.loads(res.stdout)["precision_coverage"]
+    # per frame 9 points have valid gt (the last is unlabeled); no prediction is ignored
+    assert pc["kept"] == [36, 16, 0] and pc["precision"][2] is None  # c >= 0.5: 5 of 10, 1 ignored
+    assert pc["coverage"][0] == pytest.approx(1.0)
+    res = RUNNER.invoke(cli, ["evaluate", str(data), str(pred), "--thetas", "0.5"])
+    assert res.exit_code == 0 and " 0.500" in res.stdout and "coverage" in res.stdout
+    res = RUNNER.invoke(cli, ["evaluate", str(data), str(pred), "--thetas", "x"])
+    assert res.exit_code == 2 and res.stderr.startswith("error: --thetas")

@@ -14,6 +14,7 @@ from models.classmap import ClassMap
 from models.errors import DataError, LabelCountError, LayoutError, UnknownLabelError
 from models.formats.semantickitti import write_label
 from models.metrics import (
+    PrecisionCoverage,
     SegmentationEvaluator,
     confusion_matrix,
     evaluate_folders,
@@ -243,3 +244,45 @@ def test_repeated_class_names_stay_distinct_in_the_dict():
     assert res.to_dict()["iou"] == pytest.approx({"a-1": 1.0, "a-2": 1.0})
     res = iou(confusion_matrix(np.array([1, 2]), np.array([1, 1]), 3), class_names=["x", "a", "b"])
     assert res.to_dict()["iou"] == pytest.approx({"a": 0.5, "b": 0.0})
+
+
+def test_accumulator_over_scans_equals_one_call():
+    rng = np.random.default_rng(5)
+    K, thetas = 5, np.array([0.2, 0.6, 0.95], dtype=np.float32)
+    parts = [(rng.integers(0, K, 300), rng.random(300).astype(np.float32), rng.integers(0, K, 300))
+             for _ in range(3)]
+    acc = PrecisionCoverage(thetas, K)
+    for p, c, g in parts:
+        acc.add(p, c, g)
+    whole = precision_coverage(*[np.concatenate(x) for x in zip(*parts, strict=True)], thetas,
+                               num_classes=K)
+    for key, value in acc.result().items():
+        np.testing.assert_allclose(value, whole[key])
+
+
+def test_evaluate_folders_with_confidences(tmp_path):
+    rng = np.random.default_rng(6)
+    data, pred = tmp_path / "data", tmp_path / "pred"
+    preds, gts, confs = [], [], []
+    for frame in range(2):
+        p, g = _write_pair(data, pred, "00", frame, rng)
+        c = rng.random(p.size).astype(np.float32)
+        conf_path = pred / "sequences" / "00" / "confidence" / f"{frame:06d}.npy"
+        conf_path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(conf_path, c)
+        preds.append(p)
+        gts.append(g)
+        confs.append(c)
+    out = evaluate_folders(data, pred, CM, thetas=[0.0, 0.5, 2.0])
+    want = precision_coverage(np.concatenate(preds), np.concatenate(confs), np.concatenate(gts),
+                              np.array([0.0, 0.5, 2.0], np.float32), num_classes=CM.num_classes)
+    pc = out["precision_coverage"]
+    np.testing.assert_allclose(pc["coverage"], want["coverage"])
+    np.testing.assert_allclose(pc["precision"][:2], want["precision"][:2])
+    assert pc["precision"][2] is None and pc["kept"][2] == 0  # nothing kept: None, not NaN
+    np.save(pred / "sequences" / "00" / "confidence" / "000001.npy", np.zeros(3, np.float32))
+    with pytest.raises(LabelCountError, match=r"000001\.npy: expected \(400,\)"):
+        evaluate_folders(data, pred, CM, thetas=[0.5])
+    (pred / "sequences" / "00" / "confidence" / "000001.npy").unlink()
+    with pytest.raises(DataError, match=r"000001\.npy: cannot read confidences"):
+        evaluate_folders(data, pred, CM, thetas=[0.5])
