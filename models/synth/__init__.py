@@ -7,7 +7,8 @@ pose identity), ``calib.txt`` (``P0..P3``, ``Tr``), ``times.txt`` (``frame_rate`
 of sequence ``k`` draws its noise from the stream ``(seed, k, 1, i)`` and the scene from
 ``(seed, k, 0)``. CLI: ``concord synth OUT --sequences N --frames F --seed S``.
 
-World (``scene.py``): a straight main street along +x with two-way traffic, lane markings
+World (``scene.py``, ``street.py``): a main street (straight or gently bent) with two-way
+traffic, lane markings
 (raw id 60), bike lanes, parking strips (44), kerbs, sidewalks (48), junctions with zebra
 crossings; lots with buildings (50) or gardens of terrain (72) with fences (51), bushes and
 tree crowns (70) on trunks (71); poles (80) with traffic signs (81); parked cars (10) and
@@ -39,7 +40,8 @@ Knobs (:class:`SynthConfig`, default in brackets; metres, degrees, m/s):
   ``intensity_noise`` [0.03], ``vegetation_penetration`` [0.15] (mean extra depth into
   foliage), ``frame_rate`` [10];
 - ego: ``ego_speed_min`` [5], ``ego_speed_max`` [14] (smoothly varying speed),
-  ``ego_sway`` [0.3] (in-lane lateral drift amplitude);
+  ``ego_sway`` [0.3] (in-lane lateral drift amplitude), ``max_curvature`` [0.004]
+  (each sequence's street bends with a curvature drawn in +-this, 1/m; 0: straight);
 - street: ``lanes_per_direction`` [1], ``lane_width`` [3.2], ``bike_lane_width`` [1.5]
   (0: no bike lanes, no cyclists), ``parking_width`` [2.4], ``parking_fraction`` [0.7],
   ``verge_fraction`` [0.6] (kerb stretches without parking that are grass verges with

@@ -39,6 +39,9 @@ class SynthConfig(BaseModel):
     # ---------------------------------------------------------------- ego
     ego_speed_min: float = Field(5.0, ge=0, le=40, description="Slowest ego speed.")
     ego_speed_max: float = Field(14.0, ge=0, le=40, description="Fastest ego speed.")
+    max_curvature: float = Field(
+        0.004, ge=0, le=0.01, description="Street bend: curvature drawn in +-this (1/m)."
+    )
     ego_sway: float = Field(0.3, ge=0, le=1.5, description="Amplitude of lateral in-lane drift.")
 
     # ---------------------------------------------------------------- street layout

@@ -81,12 +81,13 @@ class Renderer:
         self.ground_reflect = cl.ground_reflectivity(cfg)
         self.static_radius = scene.static.footprint_radius()
 
-    def world_shapes(self, time: float) -> tuple[Primitives, F64]:
-        """All shapes at ``time`` s in world coordinates and the things' (K, 2) positions."""
+    def world_shapes(self, time: float) -> tuple[Primitives, F64, F64]:
+        """All shapes at ``time`` s in world coordinates, the things' (K, 2) world x, y and
+        (K,) headings."""
         sc = self.scene
-        pos = sc.things.positions(time)
-        parts = sc.parts.moved(pos[sc.owner], sc.things.yaw[sc.owner])
-        return Primitives.concat([sc.static, parts]), pos
+        pos, yaw = sc.things.world_poses(time, sc.street)
+        parts = sc.parts.moved(pos[sc.owner], yaw[sc.owner])
+        return Primitives.concat([sc.static, parts]), pos, yaw
 
     def render(self, i: int) -> Frame:
         """Scan ``i``: first hits of every ray, noise, dropout, labels and boxes."""
@@ -94,7 +95,7 @@ class Renderer:
         rng = rng_stream(self.seed, self.sequence, 1, i)
         ex, ey, eyaw = (float(v) for v in sc.ego[i])
         time = i / cfg.frame_rate
-        world, pos = self.world_shapes(time)
+        world, pos, heading = self.world_shapes(time)
         near = np.hypot(world.center[:, 0] - ex, world.center[:, 1] - ey)
         world = world.take(near - world.footprint_radius() < cfg.max_range)
         # Into the sensor frame: translate, then rotate by -yaw; z relative to the sensor.
@@ -138,11 +139,15 @@ class Renderer:
         points[:, :3] = xyz
         points[:, 3] = inten
         labels = join_label(label[idx], instance[idx])
-        boxes = self._boxes(pos, instance[idx], ex, ey, eyaw)
+        boxes = self._boxes(pos, heading, instance[idx], (ex, ey, eyaw))
         return Frame(points, labels, boxes)
 
-    def _boxes(self, pos: F64, instance: U32, ex: float, ey: float, eyaw: float) -> list[Box3D]:
-        """Boxes of cars, trucks, cyclists, pedestrians with enough points, LiDAR frame."""
+    def _boxes(
+        self, pos: F64, heading: F64, instance: U32, ego: tuple[float, float, float]
+    ) -> list[Box3D]:
+        """Boxes of cars, trucks, cyclists, pedestrians with enough points, in the LiDAR frame
+        of the ego pose ``ego`` = world x, y, yaw; ``pos`` (K, 2), ``heading`` (K,) world."""
+        ex, ey, eyaw = ego
         th = self.scene.things
         counts = np.bincount(instance, minlength=len(th) + 1)[1:]
         boxed = np.isin(th.base, list(cl.BOX_TYPE))
@@ -160,7 +165,7 @@ class Renderer:
                     float(th.start[k, 2] + th.size[k, 2] / 2 - self.cfg.sensor_height),
                 ),
                 size=(float(th.size[k, 0]), float(th.size[k, 1]), float(th.size[k, 2])),
-                yaw=wrap_angle(float(th.yaw[k]) - eyaw),
+                yaw=wrap_angle(float(heading[k]) - eyaw),
                 track_id=int(th.instance[k]),
             )
             for k in sel

@@ -4,12 +4,13 @@ region a flat surface at its own height, so kerbs are small vertical steps.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
 from models.synth.classes import G_TERRAIN
+from models.synth.street import StreetFrame
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -17,8 +18,9 @@ I64 = npt.NDArray[np.int64]
 
 @dataclass
 class GroundMap:
-    """``region``: (NX, NY) uint8 region codes of world cells ``cell`` m wide starting at
-    world (``x0``, ``y0``); ``heights``: (K,) float64 surface height (m above road) per code.
+    """``region``: (NX, NY) uint8 region codes of cells ``cell`` m wide starting at street
+    coordinates (``x0``, ``y0``) = (s, n) (see :mod:`models.synth.street`; ``street`` maps
+    them to the world); ``heights``: (K,) float64 surface height (m above road) per code.
     Outside the raster the ground is terrain.
     """
 
@@ -27,6 +29,7 @@ class GroundMap:
     y0: float
     cell: float
     heights: F64
+    street: StreetFrame = field(default_factory=StreetFrame)
 
     def index(self, x: F64, y: F64) -> tuple[I64, I64]:
         """Raster indices of world points (unclipped)."""
@@ -36,7 +39,7 @@ class GroundMap:
         )
 
     def paint(self, x_lo: float, x_hi: float, y_lo: float, y_hi: float, code: int) -> None:
-        """Set the code of every cell whose centre lies in the world rectangle."""
+        """Set the code of every cell whose centre lies in the street-coordinate rectangle."""
         nx, ny = self.region.shape
         i0 = max(int(np.ceil((x_lo - self.x0) / self.cell - 0.5)), 0)
         i1 = min(int(np.floor((x_hi - self.x0) / self.cell - 0.5)) + 1, nx)
@@ -45,8 +48,12 @@ class GroundMap:
         if i0 < i1 and j0 < j1:
             self.region[i0:i1, j0:j1] = code
 
-    def lookup(self, x: F64, y: F64) -> npt.NDArray[np.uint8]:
+    def lookup_world(self, x: F64, y: F64) -> npt.NDArray[np.uint8]:
         """(N,) uint8 region codes at world points ``x``, ``y`` (N,) float64."""
+        return self.lookup(*self.street.to_street(x, y))
+
+    def lookup(self, x: F64, y: F64) -> npt.NDArray[np.uint8]:
+        """(N,) uint8 region codes at street points ``x`` = s, ``y`` = n (N,) float64."""
         i, j = self.index(x, y)
         nx, ny = self.region.shape
         inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
@@ -76,7 +83,7 @@ class GroundMap:
         for level in np.unique(self.heights)[::-1]:
             # Only rays still above ground are followed down to the next level.
             tl = (level - origin[2]) / d[:, 2]
-            got = self.lookup(origin[0] + tl * wx, origin[1] + tl * wy)
+            got = self.lookup_world(origin[0] + tl * wx, origin[1] + tl * wy)
             ok = self.heights[got] >= level - 1e-9
             face = ok & (self.heights[got] > level + 1e-9)
             if face.any():
@@ -97,8 +104,8 @@ class GroundMap:
         Returns the range just past the face and the code of the region it belongs to."""
         for _ in range(10):
             mid = 0.5 * (lo + hi)
-            got = self.lookup(origin[0] + mid * wx, origin[1] + mid * wy)
+            got = self.lookup_world(origin[0] + mid * wx, origin[1] + mid * wy)
             below = self.heights[got] >= origin[2] + mid * d[:, 2]
             hi = np.where(below, mid, hi)
             lo = np.where(below, lo, mid)
-        return hi, self.lookup(origin[0] + hi * wx, origin[1] + hi * wy)
+        return hi, self.lookup_world(origin[0] + hi * wx, origin[1] + hi * wy)

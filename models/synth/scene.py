@@ -26,6 +26,7 @@ from models.synth import classes as cl
 from models.synth.config import SynthConfig
 from models.synth.ground import GroundMap
 from models.synth.primitives import BOX, CYLINDER, ELLIPSOID, Primitives
+from models.synth.street import StreetFrame
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -36,9 +37,10 @@ U32 = npt.NDArray[np.uint32]
 class Things:
     """K boxed objects. ``label``: (K,) uint32 raw id written for the object (moving id when
     it moves and the config asks for moving labels); ``base``: (K,) uint32 static class id;
-    ``instance``: (K,) uint32 (1..K, also the box track id); ``size``: (K, 3) float64 length, w, h
-    m; ``start``: (K, 3) float64 world x, y of the box centre and z of its bottom at t = 0;
-    ``yaw``: (K,) float64 heading rad; ``speed``: (K,) float64 m/s along the heading.
+    ``instance``: (K,) uint32 (1..K, also the box track id); ``size``: (K, 3) float64 length,
+    width, height m; ``start``: (K, 3) float64 street s, n of the box centre and z of its
+    bottom at t = 0; ``yaw``: (K,) float64 heading rad relative to the street direction;
+    ``speed``: (K,) float64 m/s.
     """
 
     label: U32
@@ -52,13 +54,20 @@ class Things:
     def __len__(self) -> int:
         return len(self.label)
 
-    def positions(self, time: float) -> F64:
-        """(K, 2) float64 world x, y of every box centre at ``time`` s."""
+    def street_positions(self, time: float) -> F64:
+        """(K, 2) float64 street s, n of every box centre at ``time`` s (things move along
+        the street: lanes and sidewalks follow its bend)."""
         step = self.speed * time
         return (
             self.start[:, :2]
             + np.stack([np.cos(self.yaw), np.sin(self.yaw)], axis=1) * step[:, None]
         )
+
+    def world_poses(self, time: float, street: StreetFrame) -> tuple[F64, F64]:
+        """World x, y (K, 2) float64 and heading (K,) float64 rad of every thing at ``time``."""
+        sn = self.street_positions(time)
+        x, y = street.to_world(sn[:, 0], sn[:, 1])
+        return np.stack([x, y], axis=1), self.yaw + street.heading(sn[:, 0])
 
 
 @dataclass(frozen=True)
@@ -66,7 +75,8 @@ class Scene:
     """A generated street. ``parts``: the things' shapes in their local frames (x along the
     heading, z from the world ground, i.e. ground height already added), ``owner``: (P,)
     int64 thing index of every part; ``ego``: (F, 3) float64 world x, y, yaw of the LiDAR
-    per frame; ``static``: world shapes that never move."""
+    per frame; ``static``: world shapes that never move; ``street``: the street-coordinate
+    map of ``ground`` and ``things``."""
 
     ground: GroundMap
     static: Primitives
@@ -74,6 +84,7 @@ class Scene:
     parts: Primitives
     owner: I64
     ego: F64
+    street: StreetFrame
 
 
 @dataclass
@@ -114,8 +125,8 @@ class _Shapes:
 
 
 def ego_trajectory(cfg: SynthConfig, rng: np.random.Generator, frames: int, lane_y: float) -> F64:
-    """(F, 3) float64 x, y, yaw of the LiDAR: smooth speed changes within the ego speed
-    range, a gentle in-lane sway, heading along the velocity."""
+    """(F, 3) float64 street s, n and heading relative to the street of the LiDAR: smooth
+    speed changes within the ego speed range, a gentle in-lane sway."""
     dt = 1.0 / cfg.frame_rate
     time = np.arange(frames) * dt
     lo, hi = cfg.ego_speed_min, cfg.ego_speed_max
@@ -142,6 +153,7 @@ class _Street:
         self.road_edge = self.lanes_edge + cfg.bike_lane_width
         self.curb = self.road_edge + cfg.parking_width
         self.lot = self.curb + cfg.sidewalk_width
+        self.street = StreetFrame(rng.uniform(-cfg.max_curvature, cfg.max_curvature))
         self.ego = ego_trajectory(cfg, rng, frames, -(self.lanes_edge - 0.5 * cfg.lane_width))
         margin = cfg.max_range + 20.0
         self.x_lo = float(self.ego[:, 0].min()) - margin
@@ -157,6 +169,7 @@ class _Street:
             y0=-y_half,
             cell=cfg.ground_cell,
             heights=cl.ground_heights(cfg),
+            street=self.street,
         )
         self.y_half = y_half
         self.static = _Shapes()
@@ -320,8 +333,10 @@ class _Street:
         r = self.rng
         gap = r.uniform(0.3, 2.0)
         depth, height = r.uniform(8, 16), r.uniform(4, 20)
-        y = side * (self.lot + setback + depth / 2)
         cx, hl = (x0 + x1) / 2, max((x1 - x0) / 2 - gap, 1.0)
+        # A straight box on a bend: keep its corners off the sidewalk (sagitta k hl^2 / 2).
+        bend = abs(self.street.curvature) * hl * hl / 2
+        y = side * (self.lot + setback + bend + depth / 2)
         self.static.add(BOX, (cx, y, height / 2), (hl, depth / 2, height / 2), 0.0, cl.BUILDING)
         if 2.0 < setback < 10.0 and r.random() < 0.7:
             self.bushes(side, x0, x1, 0.4, setback - 0.4, int(r.integers(1, 4)))
@@ -340,18 +355,23 @@ class _Street:
         cfg, r = self.cfg, self.rng
         z = cfg.terrain_height
         edge = r.random()
-        length = (x1 - x0) / 2 - 0.3
+        # Fences and hedges come in <= 5 m segments so they follow a bend.
+        pieces = max(int(np.ceil((x1 - x0 - 0.6) / 5.0)), 1)
+        seg = (x1 - x0 - 0.6) / pieces
+        mids = x0 + 0.3 + seg * (np.arange(pieces) + 0.5)
         if edge < 0.5:
             fh = r.uniform(0.8, 1.8)
             y = side * (self.lot + 0.3)
-            self.static.add(BOX, ((x0 + x1) / 2, y, fh / 2), (length, 0.03, fh / 2), 0.0, cl.FENCE)
+            for xm in mids:
+                self.static.add(BOX, (xm, y, fh / 2), (seg / 2, 0.03, fh / 2), 0.0, cl.FENCE)
         elif edge < 0.85:
             # A hedge: box-shaped foliage along the sidewalk.
             hh, hd = r.uniform(0.8, 1.8), r.uniform(0.6, 1.2)
             y = side * (self.lot + 0.2 + hd / 2)
-            self.static.add(
-                BOX, ((x0 + x1) / 2, y, z + hh / 2), (length, hd / 2, hh / 2), 0.0, cl.VEGETATION
-            )
+            for xm in mids:
+                self.static.add(
+                    BOX, (xm, y, z + hh / 2), (seg / 2, hd / 2, hh / 2), 0.0, cl.VEGETATION
+                )
         self.bushes(side, x0, x1, 1.5, 9.0, int(r.integers(3, 9)))
         for _ in range(r.integers(0, 3)):
             tx = r.uniform(x0 + 1, max(x1 - 1, x0 + 1.1))
@@ -522,6 +542,12 @@ class _Street:
             for x in self._positions(density, x_lo, x_hi, 1.0, pad):
                 self.pedestrian(float(x), side * float(y), cfg.curb_height, direction, speed)
 
+    def _ego_world(self) -> F64:
+        """(F, 3) world x, y, yaw of the LiDAR from its street coordinates."""
+        s_, n_ = self.ego[:, 0], self.ego[:, 1]
+        x, y = self.street.to_world(s_, n_)
+        return np.stack([x, y, self.ego[:, 2] + self.street.heading(s_)], axis=1)
+
     def build(self) -> Scene:
         self.paint_ground()
         self.street_furniture()
@@ -546,11 +572,12 @@ class _Street:
         )
         return Scene(
             ground=self.ground,
-            static=self.static.build(table),
+            static=self.street.place(self.static.build(table)),
             things=things,
             parts=self.parts.build(table),
             owner=np.array(self.owner, dtype=np.int64),
-            ego=self.ego,
+            ego=self._ego_world(),
+            street=self.street,
         )
 
 

@@ -23,6 +23,7 @@ from models.synth.ground import GroundMap
 from models.synth.lidar import Lidar
 from models.synth.primitives import BOX, CYLINDER, ELLIPSOID, Primitives, intersect
 from models.synth.scene import build_scene
+from models.synth.street import StreetFrame
 from models.validation import examine_sequence
 
 TINY = SynthConfig(beams=16, columns=256)
@@ -248,7 +249,7 @@ def test_culled_cast_equals_brute_force() -> None:
     lidar = Lidar(cfg)
     scene = build_scene(cfg, rng_stream(9, 0, 0), 2)
     renderer = Renderer(scene, cfg, 9, 0)
-    world, _ = renderer.world_shapes(0.0)
+    world, _, _ = renderer.world_shapes(0.0)
     ex, ey, eyaw = scene.ego[0]
     n = len(world)
     local = world.moved(np.full((n, 2), [-ex, -ey]), np.zeros(n)).moved(
@@ -337,7 +338,7 @@ def test_things_never_overlap(seed: int) -> None:
     assert np.allclose(np.sin(th.yaw), 0.0)
     pairs = np.triu(np.ones((len(th), len(th)), dtype=bool), 1)
     for time in (0.0, 2.0, 3.9):
-        xy = th.positions(time)
+        xy = th.street_positions(time)
         dx = np.abs(xy[:, None, 0] - xy[None, :, 0])
         dy = np.abs(xy[:, None, 1] - xy[None, :, 1])
         reach_x = (th.size[:, None, 0] + th.size[None, :, 0]) / 2
@@ -424,3 +425,33 @@ def test_written_points_lie_on_the_scene_through_poses(tmp_path: Path) -> None:
         assert np.abs(dist).min(axis=1).max() < 2e-3
         checked += len(pts)
     assert checked > 1000
+
+
+@pytest.mark.parametrize("curvature", [0.0, 0.004, -0.0025])
+def test_street_frame_round_trip_and_heading(curvature: float) -> None:
+    street = StreetFrame(curvature)
+    rng = np.random.default_rng(0)
+    s, n = rng.uniform(-150, 250, 500), rng.uniform(-60, 60, 500)
+    x, y = street.to_world(s, n)
+    s2, n2 = street.to_street(x, y)
+    np.testing.assert_allclose(s2, s, atol=1e-9)
+    np.testing.assert_allclose(n2, n, atol=1e-9)
+    # Moving along s at n = 0 goes in the heading direction, 1 m per metre of s.
+    x0, y0 = street.to_world(s, np.zeros_like(s))
+    x1, y1 = street.to_world(s + 1e-4, np.zeros_like(s))
+    th = street.heading(s)
+    np.testing.assert_allclose((x1 - x0) / 1e-4, np.cos(th), atol=1e-5)
+    np.testing.assert_allclose((y1 - y0) / 1e-4, np.sin(th), atol=1e-5)
+
+
+def test_ego_follows_a_bent_street() -> None:
+    cfg = SynthConfig(beams=16, columns=256, max_curvature=0.005)
+    bends = []
+    for seed in range(4):
+        scene = build_scene(cfg, rng_stream(seed, 0, 0), 40)
+        travelled = np.linalg.norm(np.diff(scene.ego[:, :2], axis=0), axis=1).sum()
+        turn = scene.ego[-1, 2] - scene.ego[0, 2]
+        # Heading change = curvature x distance, up to the in-lane sway.
+        assert abs(turn - scene.street.curvature * travelled) < 0.05
+        bends.append(abs(turn))
+    assert max(bends) > 0.05
