@@ -1,18 +1,21 @@
-"""Town layout: a straight main street along world +x with junctions, drawn from a seeded
-numpy ``Generator``.
+"""Town layout: a main street with junctions, drawn from a seeded numpy ``Generator``.
 
-Cross-section of each side (right side y < 0, mirrored on the left), from the centre line:
+Everything is laid out in street coordinates (``s`` along the street, ``n`` to its left;
+see :mod:`models.synth.street`): the street is straight along world +x, or bends with a
+constant curvature drawn per sequence, and lanes, kerbs, sidewalks and traffic follow it.
+
+Cross-section of each side (right side n < 0, mirrored on the left), from the centre line:
 driving lanes (``lanes_per_direction`` x ``lane_width``), a bike lane, a parking strip
-(``parking_height`` above the road) or plain road, the kerb, the sidewalk
-(``curb_height``), then lots: buildings, or gardens of grass with fences, bushes and trees.
-Cross streets (road level, zebra crossings where the sidewalks cross them) interrupt the
-kerb every ``cross_street_spacing`` m or so. Right-hand traffic; the ego drives +x in the
-rightmost lane.
+(``parking_height`` above the road), a grass verge or plain road, the kerb, the sidewalk
+(``curb_height``), then lots: buildings, or gardens of grass with fences or hedges, bushes
+and trees. Cross streets (road level, zebra crossings where the sidewalks cross them)
+interrupt the kerb every ``cross_street_spacing`` m or so. Right-hand traffic; the ego
+drives +s in the rightmost lane.
 
 Objects that get boxes ("things": vehicles, cyclists, pedestrians, parked two-wheelers)
-move on straight lines at constant speed (possibly 0) along lanes and sidewalks; all
-things in one lane share a speed, so they never overlap. Pedestrians walk along the
-sidewalks and cross the side streets on the zebra crossings.
+move along the street at constant speed (possibly 0) in lanes and on sidewalks; all
+things in one lane (or walking lane) share a speed, so they never overlap. Pedestrians
+walk along the sidewalks and cross the side streets on the zebra crossings.
 """
 
 from __future__ import annotations
