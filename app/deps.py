@@ -57,6 +57,8 @@ def get_principal(request: Request, session: SessionDep) -> Principal:
     if not key:
         raise Problem(401, "unauthenticated", f"missing API key header {header}", headers=challenge)
     principal = authenticate(session, key)
+    # End the lookup's transaction now: on SQLite it holds the write lock (BEGIN IMMEDIATE).
+    session.commit()
     if principal is None:
         raise Problem(401, "unauthenticated", "invalid or revoked API key", headers=challenge)
     return principal

@@ -81,9 +81,9 @@ class MetricsMiddleware:
             name = getattr(route, "path", None) or "unmatched"
             # Some FastAPI versions report the template without the include prefix.
             path = str(scope.get("path", ""))
-            if self.api_prefix and path.startswith(self.api_prefix + "/") and name[:1] == "/":
-                if not name.startswith(self.api_prefix + "/"):
-                    name = self.api_prefix + name
+            prefix = self.api_prefix + "/"
+            if self.api_prefix and path.startswith(prefix) and not name.startswith(prefix):
+                name = self.api_prefix + name
             method = scope.get("method", "")
             self.metrics.requests.labels(name, method, str(status["code"])).inc()
             self.metrics.duration.labels(name, method).observe(time.perf_counter() - start)

@@ -33,6 +33,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.db.audit import record
 from app.db.tables import FrameRow, SequenceRow
 from app.problems import Problem
 from app.storage import CHUNK, BlobStore, sha256_file
@@ -471,6 +472,43 @@ def store_sequence(
             raise
         return StoredSequence(row, created=False)
     return StoredSequence(seq, created=True)
+
+
+@dataclass(frozen=True)
+class IngestRequest:
+    """What an archive upload asks for, once its body is on disk."""
+
+    project_id: int
+    received: Received
+    declared: ArchiveKind | None
+    limits: Limits
+    class_map: ClassMap
+    name: str | None
+    idempotency_key: str | None
+
+
+def ingest_archive(
+    session: Session, store: BlobStore, req: IngestRequest, scratch: Path, actor_key_id: int
+) -> StoredSequence:
+    """Unpack, validate and store a received archive; commits. Raises :class:`Problem`."""
+    dest = scratch / "x"
+    dest.mkdir()
+    root = unpack(req.received, req.declared, dest, req.limits)
+    report = validate_unpacked(root, dest, req.class_map)
+    name = req.name or (root.name if root != dest else f"upload-{req.received.sha256[:8]}")
+    stored = store_sequence(session, store, req.project_id, root, report, name, req.idempotency_key)
+    if stored.created:
+        record(
+            session,
+            actor_key_id,
+            "sequence.upload",
+            "sequence",
+            stored.sequence.id,
+            frames=stored.sequence.frame_count,
+            bytes=req.received.size,
+        )
+    session.commit()
+    return stored
 
 
 def check_idempotency_key(value: str | None) -> str | None:

@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
 import numpy.typing as npt
 from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.auth import Principal
 from app.db.audit import record
 from app.db.tables import FrameRow, Project
 from app.deps import (
@@ -33,6 +37,7 @@ from app.schemas import FrameOut, Page
 from app.storage import CHUNK, BlobStore
 from app.upload import check_declared_length, data_problem, too_large
 from models.checks import nonrigid_indices
+from models.classmap import ClassMap
 from models.errors import DataError
 from models.formats.pointfile import POINT_SUFFIXES, read_scan
 from models.formats.semantickitti import read_label
@@ -185,6 +190,29 @@ async def _save_upload(upload: UploadFile, dest: Path, limit: int) -> int:
     return size
 
 
+def read_checked_scan(
+    scan_path: Path, label_path: Path | None, cmap: ClassMap, names: dict[str, str], scratch: Path
+) -> tuple[bytes, bytes | None]:
+    """Read and validate an uploaded scan (+ labels); returns ``.bin`` and ``.label`` bytes.
+
+    Raises a 422 :class:`Problem` naming the client's file names, not the scratch paths.
+    """
+    try:
+        points, labels = read_scan(scan_path)
+        if label_path is not None:
+            labels = read_label(label_path)
+        problems = check_scan(np.asarray(points), labels, scan_path, cmap, label_path)
+    except DataError as exc:
+        problems = [exc]
+    if problems:
+        for p in problems:
+            p.path = names.get(str(p.path), Path(p.path).name)
+        raise data_problem(problems, scratch)
+    scan_bytes = np.ascontiguousarray(points, dtype="<f4").tobytes()
+    label_bytes = None if labels is None else np.ascontiguousarray(labels, "<u4").tobytes()
+    return scan_bytes, label_bytes
+
+
 @router.post(
     "/sequences/{sequence_id}/frames",
     status_code=status.HTTP_201_CREATED,
@@ -222,17 +250,9 @@ async def upload_frame(
     ] = None,
 ) -> FrameOut:
     check_declared_length(request.headers.get("content-length"), settings.max_upload_bytes)
-    seq = visible_sequence(session, principal, sequence_id)
-    if seq.source != "frames":
-        raise Problem(
-            409,
-            "conflict",
-            f"sequence {seq.id} came from an archive and is immutable; "
-            "create a sequence with a JSON body to upload frames",
-        )
-    project = session.get(Project, seq.project_id)
-    assert project is not None  # FK
-    cmap = project_class_map(project)
+    # Database work runs in the threadpool, never on the event loop: on SQLite a blocked
+    # BEGIN IMMEDIATE on the loop would stall the request that holds the lock.
+    cmap = await run_in_threadpool(_frame_target, session, principal, sequence_id)
     pose_m = parse_pose(pose)
     fname = Path(scan.filename or "scan").name
     suffix = Path(fname).suffix.lower()
@@ -244,7 +264,6 @@ async def upload_frame(
             member=fname,
             field="scan",
         )
-    session.commit()  # release the SQLite write lock while reading files
     with store.scratch_dir("frame-") as scratch:
         scan_path = scratch / f"scan{suffix}"
         size = await _save_upload(scan, scan_path, settings.max_upload_bytes)
@@ -253,37 +272,64 @@ async def upload_frame(
             label_path = scratch / "upload.label"
             size += await _save_upload(label, label_path, settings.max_upload_bytes)
         metrics.upload_bytes.labels("frame").inc(size)
-        names = {str(scan_path): fname}
+        label_name = Path(label.filename or "label").name if label is not None else "label"
+        names = {str(scan_path): fname, str(label_path): label_name}
         try:
-            points, labels = read_scan(scan_path)
-            if label_path is not None:
-                names[str(label_path)] = Path(label.filename or "label").name if label else "label"
-                labels = read_label(label_path)
-            problems = check_scan(np.asarray(points), labels, scan_path, cmap, label_path)
-        except DataError as exc:
-            problems = [exc]
-        if problems:
+            scan_bytes, label_bytes = await run_in_threadpool(
+                read_checked_scan, scan_path, label_path, cmap, names, scratch
+            )
+        except Problem:
             metrics.uploads.labels("frame", "rejected").inc()
-            for p in problems:  # name the client's files, not our scratch paths
-                p.path = names.get(str(p.path), Path(p.path).name)
-            raise data_problem(problems, scratch)
-        pts = np.ascontiguousarray(points, dtype="<f4")
-        scan_blob = store.put_bytes(pts.tobytes())
-        label_blob = (
-            None
-            if labels is None
-            else store.put_bytes(np.ascontiguousarray(labels, "<u4").tobytes())
-        )
+            raise
+    new = NewFrame(index, scan_bytes, label_bytes, pose_m.tolist(), time_s)
+    out, created = await run_in_threadpool(
+        _insert_frame, session, store, principal, sequence_id, new
+    )
+    metrics.uploads.labels("frame", "stored" if created else "duplicate").inc()
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    return out
+
+
+def _frame_target(session: Session, principal: Principal, sequence_id: int) -> ClassMap:
+    """The class map of the sequence's project; 409 for archive sequences. Commits."""
     seq = visible_sequence(session, principal, sequence_id)
-    idx = seq.frame_count if index is None else index
+    if seq.source != "frames":
+        raise Problem(
+            409,
+            "conflict",
+            f"sequence {seq.id} came from an archive and is immutable; "
+            "create a sequence with a JSON body to upload frames",
+        )
+    project = session.get(Project, seq.project_id)
+    assert project is not None  # FK
+    session.commit()  # release the SQLite write lock while the files arrive
+    return project_class_map(project)
+
+
+@dataclass(frozen=True)
+class NewFrame:
+    index: int | None
+    scan_bytes: bytes
+    label_bytes: bytes | None
+    pose: list[list[float]]
+    time_s: float | None
+
+
+def _insert_frame(
+    session: Session, store: BlobStore, principal: Principal, sequence_id: int, new: NewFrame
+) -> tuple[FrameOut, bool]:
+    """Append the checked frame (or return the identical one already there). Commits."""
+    scan_blob = hashlib.sha256(new.scan_bytes).hexdigest()
+    label_blob = None if new.label_bytes is None else hashlib.sha256(new.label_bytes).hexdigest()
+    seq = visible_sequence(session, principal, sequence_id)
+    idx = seq.frame_count if new.index is None else new.index
     existing = session.scalar(
         select(FrameRow).where(FrameRow.sequence_id == seq.id, FrameRow.index == idx)
     )
     if existing is not None:
         if existing.scan_blob == scan_blob and existing.label_blob == label_blob:
-            response.status_code = status.HTTP_200_OK
-            metrics.uploads.labels("frame", "duplicate").inc()
-            return frame_out(existing)
+            return frame_out(existing), False
         raise Problem(
             409, "conflict", f"sequence {seq.id} already has a different frame {idx}", field="index"
         )
@@ -291,14 +337,18 @@ async def upload_frame(
         raise Problem(
             422, "validation", f"index must be {seq.frame_count} (the next frame)", field="index"
         )
+    # Blobs only now, after every check passed: a rejected upload stores nothing.
+    store.put_bytes(new.scan_bytes)
+    if new.label_bytes is not None:
+        store.put_bytes(new.label_bytes)
     frame = FrameRow(
         sequence_id=seq.id,
         index=idx,
         name=f"{idx:06d}",
-        point_count=len(pts),
+        point_count=len(new.scan_bytes) // 16,
         scan_blob=scan_blob,
-        pose=pose_m.tolist(),
-        time_s=time_s,
+        pose=new.pose,
+        time_s=new.time_s,
         label_blob=label_blob,
         split="labeled" if label_blob else "unlabeled",
     )
@@ -315,6 +365,5 @@ async def upload_frame(
             field="index",
         ) from None
     record(session, principal.key_id, "frame.upload", "sequence", seq.id, index=idx)
-    metrics.uploads.labels("frame", "stored").inc()
-    session.flush()
-    return frame_out(frame)
+    session.commit()
+    return frame_out(frame), True

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -26,17 +28,18 @@ from app.deps import (
 from app.problems import Problem, not_found
 from app.routes.projects import project_class_map
 from app.schemas import Name, Page, SequenceCreate, SequenceOut
+from app.storage import BlobStore
 from app.upload import (
     CONTENT_TYPES,
+    IngestRequest,
     Limits,
     archive_kind,
     check_declared_length,
     check_idempotency_key,
+    ingest_archive,
     receive_body,
-    store_sequence,
-    unpack,
-    validate_unpacked,
 )
+from models.classmap import ClassMap
 
 router = APIRouter(tags=["sequences"])
 
@@ -120,12 +123,14 @@ async def upload_sequence(
     ] = None,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
 ) -> SequenceOut:
-    project = visible_project(session, principal, project_id)
-    cmap = project_class_map(project)
     key = check_idempotency_key(idempotency_key)
     content_type = request.headers.get("content-type", "")
     if content_type.split(";")[0].strip().lower() == "application/json":
-        return await _create_empty(request, response, session, principal, project_id)
+        body = await _read_json_body(request)
+        return await run_in_threadpool(_create_empty, body, session, principal, project_id)
+    # Database work runs in the threadpool, never on the event loop: on SQLite a blocked
+    # BEGIN IMMEDIATE on the loop would stall the request that holds the lock.
+    cmap = await run_in_threadpool(_project_class_map, session, principal, project_id)
     declared = archive_kind(content_type)
     check_declared_length(request.headers.get("content-length"), settings.max_upload_bytes)
     limits = Limits(
@@ -134,64 +139,71 @@ async def upload_sequence(
         settings.max_expansion_ratio,
         settings.max_archive_members,
     )
-    # End the read transaction before the long part: on SQLite it holds the write lock.
-    session.commit()
     try:
         with store.scratch_dir() as scratch:
             received = await receive_body(
                 request.stream(), scratch / "body", limits.max_upload_bytes
             )
             metrics.upload_bytes.labels("archive").inc(received.size)
-            dest = scratch / "x"
-            dest.mkdir()
-            root = unpack(received, declared, dest, limits)
-            report = validate_unpacked(root, dest, cmap)
-            seq_name = name or (root.name if root != dest else f"upload-{received.sha256[:8]}")
-            stored = store_sequence(session, store, project_id, root, report, seq_name, key)
-            if stored.created:
-                record(
-                    session,
-                    principal.key_id,
-                    "sequence.upload",
-                    "sequence",
-                    stored.sequence.id,
-                    frames=stored.sequence.frame_count,
-                    bytes=received.size,
-                )
-            session.commit()
+            # Unpacking, validation and hashing are blocking: keep the event loop free.
+            out, created = await run_in_threadpool(
+                _ingest,
+                session,
+                store,
+                IngestRequest(project_id, received, declared, limits, cmap, name, key),
+                scratch,
+                principal.key_id,
+            )
     except Problem:
         metrics.uploads.labels("archive", "rejected").inc()
         raise
-    metrics.uploads.labels("archive", "stored" if stored.created else "duplicate").inc()
-    if not stored.created:
+    metrics.uploads.labels("archive", "stored" if created else "duplicate").inc()
+    if not created:
         response.status_code = status.HTTP_200_OK
+    return out
+
+
+def _ingest(
+    session: Session, store: BlobStore, req: IngestRequest, scratch: Path, actor: int
+) -> tuple[SequenceOut, bool]:
+    stored = ingest_archive(session, store, req, scratch, actor)
     seq = stored.sequence
-    return sequence_out(seq, labeled_counts(session, [seq.id]).get(seq.id, 0))
+    out = sequence_out(seq, labeled_counts(session, [seq.id]).get(seq.id, 0))
+    session.commit()
+    return out, stored.created
 
 
-async def _create_empty(
-    request: Request, response: Response, session: Session, principal: Principal, project_id: int
-) -> SequenceOut:
+def _project_class_map(session: Session, principal: Principal, project_id: int) -> ClassMap:
+    """The project's class map (404 when not visible); commits, releasing SQLite's lock."""
+    cmap = project_class_map(visible_project(session, principal, project_id))
+    session.commit()
+    return cmap
+
+
+async def _read_json_body(request: Request) -> SequenceCreate:
     raw = await request.body()
     if len(raw) > 64 * 1024:
         raise Problem(413, "too-large", "JSON body over 64 KiB")
     try:
-        body = SequenceCreate.model_validate_json(raw)
+        return SequenceCreate.model_validate_json(raw)
     except ValidationError as exc:
         errors = [
             {"field": ".".join(str(x) for x in e["loc"]) or "body", "reason": e["msg"]}
             for e in exc.errors()
         ]
-        raise Problem(
-            422,
-            "validation",
-            "; ".join(f"{e['field']}: {e['reason']}" for e in errors),
-            errors=errors,
-        ) from None
+        detail = "; ".join(f"{e['field']}: {e['reason']}" for e in errors)
+        raise Problem(422, "validation", detail, errors=errors) from None
+
+
+def _create_empty(
+    body: SequenceCreate, session: Session, principal: Principal, project_id: int
+) -> SequenceOut:
+    visible_project(session, principal, project_id)
     seq = SequenceRow(project_id=project_id, name=body.name, frame_count=0, source="frames")
     session.add(seq)
     session.flush()
     record(session, principal.key_id, "sequence.create", "sequence", seq.id, name=body.name)
+    session.commit()
     return sequence_out(seq, 0)
 
 

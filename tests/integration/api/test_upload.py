@@ -131,12 +131,14 @@ def test_frame_by_frame_upload(api: Api, project: int, synth_seq: Path, tmp_path
             data={"pose": json.dumps(local.poses[2].tolist()), "index": "2"},
         )
         assert same.status_code == 200, same.text
+        before = api.snapshot()
         clash = c.post(
             f"/api/v1/sequences/{sid}/frames",
             files=uploads[0]["files"],
             data={"pose": json.dumps(local.poses[0].tolist()), "index": "2"},
         )
         assert_problem(clash, 409)
+        assert api.snapshot() == before
         frames = c.get(f"/api/v1/sequences/{sid}/frames").json()["items"]
         assert [f["split"] for f in frames] == ["labeled", "labeled", "unlabeled"]
         for i in range(3):
