@@ -77,7 +77,8 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     except FileNotFoundError:
         raise DataError(p, "checkpoint file not found") from None
     except Exception as exc:  # torch raises many types for corrupt files
-        raise DataError(p, f"not a readable checkpoint: {exc}") from exc
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise DataError(p, f"not a readable checkpoint: {first}") from exc
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise DataError(p, f"not a {FORMAT} file")
     try:

@@ -20,13 +20,23 @@ POINT_FEATURES = 5
 IGNORE_LOGIT = -1.0e4
 
 
-def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+def _norm(kind: str, c: int) -> nn.Module:
+    # GroupNorm has no running statistics: identical in train and eval even after the few
+    # hundred steps of a short run (BatchNorm's running means lag behind there).
+    if kind == "group":
+        return nn.GroupNorm(min(8, c), c)
+    if kind == "batch":
+        return nn.BatchNorm2d(c)
+    return nn.Identity()
+
+
+def _block(cin: int, cout: int, norm: str, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
-        nn.BatchNorm2d(cout),
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=norm == "none"),
+        _norm(norm, cout),
         nn.ReLU(inplace=True),
-        nn.Conv2d(cout, cout, 3, padding=1, bias=False),
-        nn.BatchNorm2d(cout),
+        nn.Conv2d(cout, cout, 3, padding=1, bias=norm == "none"),
+        _norm(norm, cout),
         nn.ReLU(inplace=True),
     )
 
@@ -34,15 +44,15 @@ def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 class UNet2d(nn.Module):
     """U-Net with ``len(channels)`` levels (stride 2 between levels, nearest upsampling)."""
 
-    def __init__(self, cin: int, channels: tuple[int, ...]) -> None:
+    def __init__(self, cin: int, channels: tuple[int, ...], norm: str = "group") -> None:
         super().__init__()
         self.down = nn.ModuleList()
         prev = cin
         for i, c in enumerate(channels):
-            self.down.append(_block(prev, c, stride=1 if i == 0 else 2))
+            self.down.append(_block(prev, c, norm, stride=1 if i == 0 else 2))
             prev = c
         self.up = nn.ModuleList(
-            _block(channels[i + 1] + channels[i], channels[i])
+            _block(channels[i + 1] + channels[i], channels[i], norm)
             for i in reversed(range(len(channels) - 1))
         )
         self.out_channels = channels[0]
@@ -66,7 +76,7 @@ class BevUNetBackbone(nn.Module):
         self.cfg = cfg
         pc = cfg.point_channels
         self.point_mlp = mlp([POINT_FEATURES + encoder_channels, pc, pc])
-        self.unet = UNet2d(pc, cfg.channels)
+        self.unet = UNet2d(pc, cfg.channels, cfg.norm)
         self.head = mlp(
             [pc + self.unet.out_channels, cfg.head_channels, num_classes - 1], last_relu=False
         )
@@ -83,7 +93,9 @@ class BevUNetBackbone(nn.Module):
 
     def forward(self, inp: NetInput, enc: torch.Tensor) -> torch.Tensor:
         pts = inp.points
-        raw = torch.cat([pts, pts[:, :2].norm(dim=1, keepdim=True)], dim=1)
+        # Metres -> tens of metres, so the MLP's inputs are O(1) like the intensity.
+        xyz = pts[:, :3] / self.cfg.position_scale
+        raw = torch.cat([xyz, pts[:, 3:4], xyz[:, :2].norm(dim=1, keepdim=True)], dim=1)
         f = self.point_mlp(torch.cat([raw, enc[inp.point_to_ref]], dim=1))  # (N, pc)
         g, b = self.cfg.grid, inp.batch_size
         cells = self.bev_cells(inp)

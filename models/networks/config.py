@@ -7,6 +7,8 @@ teacher ``T_{-n:n}`` (past = future = n), a past-only teacher ``T_{-n:0}`` or a 
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -40,15 +42,17 @@ class BackboneConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str = Field("bev_unet", description="Backbone registry key.")
-    cell_size: float = Field(0.8, gt=0, description="BEV cell edge (m).")
+    cell_size: float = Field(1.25, gt=0, description="BEV cell edge (m).")
     extent: float = Field(
-        48.0, gt=0, description="BEV grid covers [-extent, extent)^2 around the sensor (m)."
+        40.0, gt=0, description="BEV grid covers [-extent, extent)^2 around the sensor (m)."
     )
     point_channels: int = Field(32, ge=4, description="Width of the per-point MLP.")
     channels: tuple[int, ...] = Field(
-        (32, 48, 64), min_length=1, description="U-Net widths per level."
+        (24, 32, 48), min_length=1, description="U-Net widths per level."
     )
-    head_channels: int = Field(64, ge=4, description="Hidden width of the point head.")
+    head_channels: int = Field(32, ge=4, description="Hidden width of the point head.")
+    norm: Literal["group", "batch", "none"] = Field("group", description="U-Net normalisation.")
+    position_scale: float = Field(10.0, gt=0, description="Point xyz are divided by this (m).")
 
     @property
     def grid(self) -> int:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from models.networks.config import BackboneConfig, EncoderConfig, NetworkConfig
 from models.sequence import write_sequence
 
 ROAD, SIDEWALK, BUILDING, CAR = 40, 48, 50, 10
@@ -53,3 +54,16 @@ def make_dataset(root: Path, sequences: int = 2, frames: int = 6, points: int = 
     for s in range(sequences):
         make_sequence(root / "sequences" / f"{s:02d}", frames, points, seed=s)
     return root
+
+
+def tiny_network(num_classes: int = 20, past: int = 0, future: int = 0) -> NetworkConfig:
+    """A small network so tests train in about a second."""
+    return NetworkConfig(
+        num_classes=num_classes,
+        past=past,
+        future=future,
+        encoder=EncoderConfig(channels=(16, 16), k=4),
+        backbone=BackboneConfig(
+            extent=24.0, cell_size=1.5, channels=(16, 16), point_channels=16, head_channels=16
+        ),
+    )

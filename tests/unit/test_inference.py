@@ -1,0 +1,117 @@
+"""Inference: Predictor, pseudo-labeling pipeline and the files it writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.checkpoint import save_checkpoint
+from models.classmap import ClassMap
+from models.concordance import concordance
+from models.dataset import FrameRef
+from models.errors import DataError
+from models.formats.semantickitti import read_label
+from models.inference import Predictor, pseudo_label_dataset, pseudo_label_frames
+from models.sequence import Sequence
+from models.training import TrainConfig, train
+from tests.unit.engine_data import make_sequence, tiny_network
+
+CM = ClassMap.builtin()
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Path]]:
+    root = tmp_path_factory.mktemp("inf")
+    seq = make_sequence(root / "sequences" / "00", frames=5, points=500)
+    paths = []
+    for n in (1, 2):
+        cfg = TrainConfig(network=tiny_network(past=n, future=n), epochs=2, device="cpu")
+        ckpt = train(cfg, [FrameRef(seq, 0), FrameRef(seq, 1)], CM, val=[FrameRef(seq, 2)])
+        p = root / f"t{n}.pt"
+        save_checkpoint(p, ckpt)
+        paths.append(p)
+    return seq, paths
+
+
+def test_predict_probs_shape_and_normalised(setup: tuple[Path, list[Path]]) -> None:
+    seq, paths = setup
+    pred = Predictor.load(paths[1], device="cpu")
+    assert (pred.past, pred.future, pred.num_classes) == (2, 2, 20)
+    probs = pred.predict_probs(Sequence(seq), 0)  # window clipped at the start
+    assert probs.shape == (500, 20) and probs.dtype == np.float32
+    np.testing.assert_allclose(probs.sum(1), 1.0, atol=1e-5)
+    assert probs[:, 0].max() < 1e-6
+    lone = pred.predict_scan(Sequence(seq).scan(3))
+    assert lone.shape == (500, 20)
+    assert len(pred.version) == 64
+
+
+def test_pseudo_label_frames_is_the_concordance_of_teacher_probs(
+    setup: tuple[Path, list[Path]],
+) -> None:
+    seq, paths = setup
+    teachers = [Predictor.load(p, "cpu") for p in paths]
+    s = Sequence(seq)
+    got = dict(pseudo_label_frames(teachers, s, [3, 4], lam=0.1, theta=0.5))
+    assert sorted(got) == [3, 4]
+    probs = np.stack([t.predict_probs(s, 3) for t in teachers])
+    want = concordance(probs, lam=0.1, theta=0.5)
+    np.testing.assert_array_equal(got[3].label, want.label)
+    np.testing.assert_allclose(got[3].confidence, want.confidence, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["concordance", "ct", "ensemble"])
+def test_pseudo_label_dataset_files_and_manifest(
+    setup: tuple[Path, list[Path]], tmp_path: Path, method: str
+) -> None:
+    seq, paths = setup
+    teachers = [Predictor.load(p, "cpu") for p in paths]
+    out = tmp_path / "PL"
+    calls: list[tuple[int, int]] = []
+    man = pseudo_label_dataset(
+        teachers,
+        {seq: [2, 3, 4]},
+        out,
+        lam=0.1,
+        theta=0.3,
+        method=method,
+        progress=lambda d, t: calls.append((d, t)),
+    )  # type: ignore[arg-type]
+    assert calls[-1] == (3, 3)
+    base = out / "sequences" / "00"
+    kept = 0
+    for name in ("000002", "000003", "000004"):
+        lab = read_label(base / "predictions" / f"{name}.label")
+        conf = np.load(base / "confidence" / f"{name}.npy")
+        votes = np.load(base / "votes" / f"{name}.npy")
+        assert lab.dtype == np.uint32 and conf.dtype == np.float32 and votes.dtype == np.uint8
+        assert lab.shape == conf.shape == votes.shape == (500,)
+        # raw ids: every value is a raw id of the map; ignored points (c < theta) are raw 0
+        train_ids = CM.to_train(lab)
+        assert ((conf < 0.3) == (train_ids == 0)).all()
+        assert set(np.unique(lab).tolist()) <= set(CM.learning_map) and votes.max() <= 2
+        kept += int((lab != 0).sum())
+    disk = json.loads((out / "manifest.json").read_text())
+    assert disk == json.loads(json.dumps(man))
+    assert disk["method"] == method and disk["lambda"] == 0.1 and disk["theta"] == 0.3
+    assert disk["counts"] == {"frames": 3, "points": 1500, "labeled_points": kept}
+    assert disk["coverage"] == pytest.approx(kept / 1500)
+    assert [t["sha256"] for t in disk["teachers"]] == [t.version for t in teachers]
+    assert disk["frames"] == {"00": [2, 3, 4]}
+
+
+def test_bad_inputs_are_named(setup: tuple[Path, list[Path]], tmp_path: Path) -> None:
+    seq, paths = setup
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match=r"junk\.pt"):
+        Predictor.load(junk)
+    with pytest.raises(DataError, match=r"missing\.pt"):
+        Predictor.load(tmp_path / "missing.pt")
+    teachers = [Predictor.load(paths[0], "cpu")]
+    with pytest.raises(ValueError, match="method"):
+        pseudo_label_dataset(teachers, {seq: [1]}, tmp_path / "x", method="vote")  # type: ignore[arg-type]
+    assert not (tmp_path / "x").exists()

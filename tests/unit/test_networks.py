@@ -1,0 +1,121 @@
+"""Networks: registry, shapes, masking of the ignore class, encoder and neighbour search."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from models.dataset import collate, prepare_window
+from models.neighbors import gather_neighbors, voxel_subsample
+from models.networks import NetworkConfig, build_network
+from models.networks.registry import count_parameters
+from models.sequence import Window
+from tests.unit.engine_data import tiny_network
+
+
+def _window(
+    rng: np.random.Generator, n: int = 300, offsets: tuple[int, ...] = (-1, 0, 1)
+) -> Window:
+    pts = np.concatenate([rng.uniform(-10, 10, (n, 4)).astype(np.float32) for _ in offsets])
+    t = np.repeat(np.array(offsets, np.int16), n)
+    return Window(0, pts, t, t.astype(np.int32), None, np.zeros(len(t), bool))
+
+
+def test_build_by_name_and_config_roundtrip() -> None:
+    cfg = tiny_network(past=2, future=1)
+    again = NetworkConfig.model_validate_json(cfg.model_dump_json())
+    assert again == cfg and again.window_name == "-2:1" and again.offsets == [-2, -1, 0, 1]
+    net = build_network(again)
+    assert count_parameters(net) > 0
+    with pytest.raises(ValueError, match="unknown network"):
+        build_network(cfg.model_copy(update={"name": "nope"}))
+
+
+def test_forward_shapes_and_ignore_never_predicted() -> None:
+    rng = np.random.default_rng(0)
+    cfg = tiny_network(past=1, future=1)
+    net = build_network(cfg).eval()
+    prep = prepare_window(_window(rng), cfg)
+    logits = net(collate([prep]).inp)
+    assert logits.shape == (300, cfg.num_classes) and logits.dtype == torch.float32
+    assert (logits.argmax(1) != 0).all()
+    assert torch.softmax(logits, 1)[:, 0].max() < 1e-6
+
+
+def test_backward_reaches_encoder_and_backbone() -> None:
+    rng = np.random.default_rng(1)
+    cfg = tiny_network(past=1, future=1)
+    net = build_network(cfg).train()
+    batch = collate([prepare_window(_window(rng), cfg), prepare_window(_window(rng, 200), cfg)])
+    net(batch.inp).logsumexp(1).mean().backward()
+    enc = next(net.encoder.parameters())
+    assert enc.grad is not None and enc.grad.abs().sum() > 0
+
+
+def test_batched_forward_equals_single() -> None:
+    rng = np.random.default_rng(2)
+    cfg = tiny_network(past=1, future=0)
+    net = build_network(cfg).eval()
+    a, b = (
+        prepare_window(_window(rng, 250, (-1, 0)), cfg),
+        prepare_window(_window(rng, 180, (-1, 0)), cfg),
+    )
+    with torch.no_grad():
+        both = net(collate([a, b]).inp)
+        one, two = net(collate([a]).inp), net(collate([b]).inp)
+    assert torch.allclose(both, torch.cat([one, two]), atol=1e-5)
+
+
+def test_window_decides_the_frames_used() -> None:
+    """A single-scan network ignores the other frames of a wider window."""
+    rng = np.random.default_rng(3)
+    cfg = tiny_network()
+    w = _window(rng)
+    ref_only = Window(
+        0, w.points[w.t == 0], w.t[w.t == 0], w.frame[w.t == 0], None, w.labeled[w.t == 0]
+    )
+    net = build_network(cfg).eval()
+    with torch.no_grad():
+        wide = net(collate([prepare_window(w, cfg)]).inp)
+        narrow = net(collate([prepare_window(ref_only, cfg)]).inp)
+    assert torch.allclose(wide, narrow)
+
+
+def test_voxel_subsample_matches_slow_reference() -> None:
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform(-3, 3, (500, 3))
+    ref, inv = voxel_subsample(xyz, 1.0)
+    keys = [tuple(k) for k in np.floor(xyz / 1.0).astype(int)]
+    assert len(ref) == len(set(keys))
+    for v in range(len(ref)):  # slow reference: centroid of each voxel's points
+        members = xyz[inv == v]
+        assert len({keys[i] for i in np.flatnonzero(inv == v)}) == 1
+        np.testing.assert_allclose(ref[v], members.mean(0), rtol=1e-5, atol=1e-5)
+
+
+def test_gather_neighbors_matches_brute_force() -> None:
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-4, 4, (400, 3)).astype(np.float32)
+    t = rng.integers(-2, 1, 400).astype(np.int16)
+    ref = rng.uniform(-4, 4, (30, 3)).astype(np.float32)
+    offsets, radii, k = [-2, -1, 0], [1.5, 1.2, 1.0], 5
+    idx = gather_neighbors(ref, pts, t, offsets, radii, k)
+    assert idx.shape == (30, 3, k)
+    for r in range(30):
+        for s, (dt, rad) in enumerate(zip(offsets, radii, strict=True)):
+            cand = np.flatnonzero(t == dt)
+            d = np.linalg.norm(pts[cand] - ref[r], axis=1)
+            want = cand[np.argsort(d)][:k][np.sort(d)[:k] <= rad]
+            got = idx[r, s][idx[r, s] < len(pts)]
+            assert sorted(got.tolist()) == sorted(want.tolist())
+    assert (idx[:, :, :][idx >= len(pts)] == len(pts)).all()
+
+
+def test_missing_frame_slot_is_padded_with_own_voxel_point() -> None:
+    """A window clipped at a sequence end leaves a frame slot empty; padding is a real point."""
+    rng = np.random.default_rng(6)
+    cfg = tiny_network(past=2, future=2)
+    prep = prepare_window(_window(rng, 100, (-1, 0)), cfg)
+    assert (prep.nbr_idx < len(prep.window_xyz)).all()
+    assert prep.nbr_idx.shape == (len(prep.ref_xyz), 5 * cfg.encoder.k)

@@ -1,0 +1,130 @@
+"""Training: loss goes down, determinism, resume, progress, checkpoints, confidence weights."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.checkpoint import load_checkpoint
+from models.classmap import ClassMap
+from models.dataset import AugmentConfig, FrameRef, WindowDataset, load_targets
+from models.errors import DataError, LabelCountError
+from models.formats.semantickitti import write_label
+from models.training import TrainConfig, train
+from tests.unit.engine_data import make_sequence, tiny_network
+
+CM = ClassMap.builtin()
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_sequence(tmp_path_factory.mktemp("train") / "00", frames=4, points=600)
+
+
+def _cfg(**over: object) -> TrainConfig:
+    base = TrainConfig(network=tiny_network(past=1, future=1), epochs=2, batch_size=2, device="cpu")
+    return base.model_copy(update=over)
+
+
+def _same_weights(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_loss_decreases_when_overfitting_one_frame(seq: Path) -> None:
+    cfg = _cfg(
+        epochs=30,
+        batch_size=1,
+        lr=1e-2,
+        schedule="constant",
+        augment=AugmentConfig(rotate=False, flip=False, jitter=0.0),
+    )
+    ckpt = train(cfg, [FrameRef(seq, 1)], CM, val=[FrameRef(seq, 1)])
+    losses = ckpt.metrics["loss"]
+    assert losses[-1] < 0.6 * losses[0]
+    assert ckpt.metrics["val_miou"] > 0.1  # 4 of 19 classes present: the mIoU ceiling is ~0.21
+
+
+def test_same_seed_same_weights_and_different_seed_differs(seq: Path) -> None:
+    refs = [FrameRef(seq, i) for i in range(3)]
+    a = train(_cfg(), refs, CM)
+    b = train(_cfg(), refs, CM)
+    c = train(_cfg(seed=1), refs, CM)
+    assert _same_weights(a.state_dict, b.state_dict)
+    assert not _same_weights(a.state_dict, c.state_dict)
+
+
+def test_resume_after_interruption_continues_exactly(seq: Path, tmp_path: Path) -> None:
+    refs = [FrameRef(seq, i) for i in range(3)]
+    full = train(_cfg(epochs=2), refs, CM)
+    path = tmp_path / "run.pt"
+
+    def crash(epoch: int, step: int, total: int, loss: float) -> None:
+        if step == 3:  # first step of epoch 2: epoch 1 is already saved
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(epochs=2), refs, CM, progress=crash, checkpoint_path=path)
+    saved = load_checkpoint(path)
+    assert saved.epoch == 1
+    resumed = train(_cfg(epochs=2), refs, CM, resume=saved)
+    assert resumed.epoch == 2 and len(resumed.metrics["loss"]) == 2
+    for k in full.state_dict:
+        assert torch.allclose(
+            full.state_dict[k].float(), resumed.state_dict[k].float(), atol=1e-6
+        ), k
+
+
+def test_progress_callback_and_checkpoint_contents(seq: Path, tmp_path: Path) -> None:
+    seen: list[tuple[int, int, int, float]] = []
+    refs = [FrameRef(seq, i) for i in range(3)]
+    path = tmp_path / "run.pt"
+    ckpt = train(
+        _cfg(),
+        refs,
+        CM,
+        progress=lambda *a: seen.append(a),
+        checkpoint_path=path,
+        split={"labeled": {str(seq): [0, 1, 2]}},
+    )
+    assert [s[1] for s in seen] == [1, 2, 3, 4] and all(s[2] == 4 for s in seen)
+    assert [s[0] for s in seen] == [0, 0, 1, 1] and all(np.isfinite(s[3]) for s in seen)
+    back = load_checkpoint(path)
+    assert back.network == ckpt.network and back.epoch == 2
+    assert back.classmap().learning_map == CM.learning_map
+    assert back.split == {"labeled": {str(seq): [0, 1, 2]}}
+    assert back.train_config["lr"] == 1e-3 and back.optimizer is not None
+    assert _same_weights(back.state_dict, ckpt.state_dict)
+
+
+def test_zero_confidence_frames_do_not_train(seq: Path, tmp_path: Path) -> None:
+    """Pseudo-labels with c = 0 contribute nothing: the loss is 0, weights stay put."""
+    n = len(np.fromfile(seq / "velodyne" / "000002.bin", dtype=np.float32)) // 4
+    conf = tmp_path / "c.npy"
+    np.save(conf, np.zeros(n, np.float32))
+    cfg = _cfg(epochs=1, batch_size=1)
+    ckpt = train(cfg, [FrameRef(seq, 2, confidence=conf)], CM)
+    assert ckpt.metrics["loss"] == [0.0]
+
+
+def test_label_override_and_bad_sizes_are_named(seq: Path, tmp_path: Path) -> None:
+    n = len(np.fromfile(seq / "velodyne" / "000000.bin", dtype=np.float32)) // 4
+    over = tmp_path / "over.label"
+    write_label(over, np.full(n, 50, np.uint32))  # everything "building"
+    labels, weights = load_targets(FrameRef(seq, 0, labels=over), n, CM)
+    assert (labels == CM.learning_map[50]).all() and (weights == 1).all()
+    short = tmp_path / "short.label"
+    write_label(short, np.full(n - 1, 50, np.uint32))
+    with pytest.raises(LabelCountError, match=r"short\.label"):
+        WindowDataset([FrameRef(seq, 0, labels=short)], tiny_network(), CM)[0]
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.full(n, 2.0, np.float32))
+    with pytest.raises(DataError, match=r"bad\.npy"):
+        load_targets(FrameRef(seq, 0, confidence=bad), n, CM)
+
+
+def test_class_count_mismatch_is_refused(seq: Path) -> None:
+    with pytest.raises(ValueError, match="classes"):
+        train(_cfg(network=tiny_network(num_classes=5)), [FrameRef(seq, 0)], CM)
