@@ -3,21 +3,22 @@
 ``generate_dataset(out, sequences, frames, seed, config)`` writes
 ``out/sequences/SS/{velodyne,labels,boxes}/NNNNNN.*``, ``poses.txt`` (camera frame, first
 pose identity), ``calib.txt`` (``P0..P3``, ``Tr``), ``times.txt`` (``frame_rate`` Hz) and
-``out/synth.json`` (seed and config). Same config + seed => byte-identical files; scan ``i``
-of sequence ``k`` draws its noise from the stream ``(seed, k, 1, i)`` and the scene from
-``(seed, k, 0)``. CLI: ``concord synth OUT --sequences N --frames F --seed S``.
+``out/synth.json`` (seed and config). Same config + seed => byte-identical files (on one
+machine and NumPy build: transcendental functions may round differently elsewhere); scan
+``i`` of sequence ``k`` draws its noise from the stream ``(seed, k, 1, i)`` and the scene
+from ``(seed, k, 0)``. CLI: ``concord synth OUT --sequences N --frames F --seed S``.
 
 World (``scene.py``, ``street.py``): a main street (straight or gently bent) with two-way
-traffic, lane markings
-(raw id 60), bike lanes, parking strips (44), kerbs, sidewalks (48), junctions with zebra
-crossings; lots with buildings (50) or gardens of terrain (72) with fences (51), bushes and
-tree crowns (70) on trunks (71); poles (80) with traffic signs (81); parked cars (10) and
-trucks (18); moving and queued traffic in every lane but the ego's, cyclists (31) in bike
-lanes, pedestrians (30) walking/standing on sidewalks; rare parked bicycles (11) and
-motorcycles (15). Moving things get ids 252/253/254/258 when ``moving_labels`` is set
-(``--class-map semantic-kitti-all``). Every thing has an instance id (high 16 bits of the
-label, also the box ``track_id``). Boxes (``models/formats/boxes.py``) are in the LiDAR
-frame of their scan; points inside a car's box are that car's.
+traffic, lane markings (raw id 60), bike lanes, parking strips (44), kerbs, sidewalks (48),
+junctions with zebra crossings; lots with buildings (50) or gardens of terrain (72) with
+fences (51) or hedges, bushes and tree crowns (70) on trunks (71); grass verges with
+shrubs; poles (80) with traffic signs (81); parked cars (10) and trucks (18); moving and
+queued traffic in every lane but the ego's, cyclists (31) in bike lanes, pedestrians (30)
+walking/standing on sidewalks; rare parked bicycles (11) and motorcycles (15). Moving
+things get ids 252/253/254/258 when ``moving_labels`` is set (``--class-map
+semantic-kitti-all``). Every thing has an instance id (high 16 bits of the label, also the
+box ``track_id``). Boxes (``models/formats/boxes.py``) are in the LiDAR frame of their
+scan; points inside a car's box are that car's.
 
 Sensor (``lidar.py``, ``ground.py``): rotating multi-beam LiDAR, beams evenly spaced in
 elevation, first-hit ray cast against oriented boxes, vertical cylinders and ellipsoids
