@@ -18,7 +18,8 @@ LiDAR frame of that same frame (scan)** — x forward, y left, z up, metres:
 - ``alpha``: observation angle ``rotation_y - atan2(y, x)`` wrapped to [-pi, pi];
 - ``type``: ``Car``, ``Truck``, ``Cyclist``, ``Pedestrian`` (any word without spaces is read);
 - ``truncated`` float in [0, 1] (0 for synthetic data); ``occluded`` int, KITTI codes
-  0 visible, 1 partly, 2 largely occluded, 3 unknown;
+  0 visible, 1 partly, 2 largely occluded, 3 unknown (the synthetic world writes 0 when
+  >= 80 % of the rays that would reach the object alone do reach it, 1 for >= 40 %, else 2);
 - ``bbox``: 2D image box in pixels, ``-1 -1 -1 -1`` when there is no camera;
 - ``score``: 1 for ground truth, a confidence for predictions;
 - ``track_id``: int, the object's instance id in the ``.label`` files (high 16 bits), -1 if none.

@@ -139,14 +139,39 @@ class Renderer:
         points[:, :3] = xyz
         points[:, 3] = inten
         labels = join_label(label[idx], instance[idx])
-        boxes = self._boxes(pos, heading, instance[idx], (ex, ey, eyaw))
+        in_range = np.isfinite(t) & (t >= cfg.min_range) & (t <= cfg.max_range)
+        visible = np.bincount(instance[in_range], minlength=len(sc.things) + 1)
+        alone = self._unoccluded_rays(local)
+        boxes = self._boxes(pos, heading, instance[idx], (ex, ey, eyaw), visible, alone)
         return Frame(points, labels, boxes)
 
+    def _unoccluded_rays(self, local: Primitives) -> npt.NDArray[np.int64]:
+        """(K + 1,) int64 rays within range that would hit each thing (by instance id) if
+        nothing else were in the scene."""
+        cfg = self.cfg
+        things = local.take(local.instance > 0)
+        ray, shape, t, _ = self.lidar.hit_pairs(things)
+        ok = (t >= cfg.min_range) & (t <= cfg.max_range)
+        inst = things.instance[shape[ok]].astype(np.int64)
+        # A ray crossing two parts of one thing counts once.
+        key = np.unique(ray[ok] * (len(self.scene.things) + 1) + inst)
+        return np.bincount(key % (len(self.scene.things) + 1), minlength=len(self.scene.things) + 1)
+
     def _boxes(
-        self, pos: F64, heading: F64, instance: U32, ego: tuple[float, float, float]
+        self,
+        pos: F64,
+        heading: F64,
+        instance: U32,
+        ego: tuple[float, float, float],
+        visible: npt.NDArray[np.int64],
+        alone: npt.NDArray[np.int64],
     ) -> list[Box3D]:
         """Boxes of cars, trucks, cyclists, pedestrians with enough points, in the LiDAR frame
-        of the ego pose ``ego`` = world x, y, yaw; ``pos`` (K, 2), ``heading`` (K,) world."""
+        of the ego pose ``ego`` = world x, y, yaw; ``pos`` (K, 2), ``heading`` (K,) world.
+
+        ``occluded`` (KITTI codes) from the share of a thing's rays that reach it, ``visible``
+        over ``alone`` (both (K + 1,) by instance id): >= 0.8 -> 0, >= 0.4 -> 1, else 2.
+        """
         ex, ey, eyaw = ego
         th = self.scene.things
         counts = np.bincount(instance, minlength=len(th) + 1)[1:]
@@ -156,6 +181,10 @@ class Renderer:
         lx, ly = c * dx + s * dy, -s * dx + c * dy
         near = np.hypot(lx, ly) <= self.cfg.max_range
         sel = np.flatnonzero(boxed & near & (counts >= max(self.cfg.box_min_points, 0)))
+        share = visible[1:] / np.maximum(alone[1:], 1)
+        occluded = np.where(
+            alone[1:] == 0, 3, np.where(share >= 0.8, 0, np.where(share >= 0.4, 1, 2))
+        )
         return [
             Box3D(
                 type=cl.BOX_TYPE[int(th.base[k])],
@@ -167,6 +196,7 @@ class Renderer:
                 size=(float(th.size[k, 0]), float(th.size[k, 1]), float(th.size[k, 2])),
                 yaw=wrap_angle(float(heading[k]) - eyaw),
                 track_id=int(th.instance[k]),
+                occluded=int(occluded[k]),
             )
             for k in sel
         ]

@@ -102,19 +102,17 @@ class Lidar:
         ncol = np.where(dmin > self.max_range, 0, ncol)
         return c0, ncol, b0, nbeam
 
-    def cast(self, prims: Primitives) -> RayHits:
-        """First hit of every ray against ``prims`` given in the sensor frame."""
-        n_rays = self.num_rays
-        best_t = np.full(n_rays, np.inf)
-        best_shape = np.full(n_rays, -1, dtype=np.int64)
-        best_cos = np.zeros(n_rays)
+    def hit_pairs(self, prims: Primitives) -> tuple[I64, I64, F64, F64]:
+        """Every (ray, shape) hit of the culled candidates: ``ray``, ``shape`` (H,) int64,
+        ``t`` (H,) float64 range, ``cos`` (H,) float64 |cos| incidence; unordered."""
+        none = np.zeros(0, dtype=np.int64)
         if len(prims) == 0:
-            return RayHits(best_t, best_shape, best_cos)
+            return none, none, np.zeros(0), np.zeros(0)
         c0, ncol, b0, nbeam = self._spans(prims)
         count = ncol * nbeam
         total = int(count.sum())
         if total == 0:
-            return RayHits(best_t, best_shape, best_cos)
+            return none, none, np.zeros(0), np.zeros(0)
         shape = np.repeat(np.arange(len(prims), dtype=np.int64), count)
         local = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)
         nb = nbeam[shape]
@@ -122,7 +120,15 @@ class Lidar:
         ray = (b0[shape] + local % nb) * self.columns + col
         t, cos = intersect(prims, shape, self.dirs[ray])
         hit = np.isfinite(t)
-        ray, shape, t, cos = ray[hit], shape[hit], t[hit], cos[hit]
+        return ray[hit], shape[hit], t[hit], cos[hit]
+
+    def cast(self, prims: Primitives) -> RayHits:
+        """First hit of every ray against ``prims`` given in the sensor frame."""
+        n_rays = self.num_rays
+        best_t = np.full(n_rays, np.inf)
+        best_shape = np.full(n_rays, -1, dtype=np.int64)
+        best_cos = np.zeros(n_rays)
+        ray, shape, t, cos = self.hit_pairs(prims)
         # First hit per ray: sort by (ray, t) and keep the first of every ray.
         order = np.lexsort((t, ray))
         ray, shape, t, cos = ray[order], shape[order], t[order], cos[order]

@@ -146,6 +146,8 @@ def test_points_inside_car_boxes_are_labeled_that_car(noise: float) -> None:
             mine = inst == box.track_id
             assert points_in_box(fr.points[mine, :3], box, margin=-margin).all(), box
     assert checked > 200
+    codes = {b.occluded for i in frames for b in renderer.render(i).boxes}
+    assert 0 in codes and codes & {1, 2} and codes <= {0, 1, 2}
 
 
 def test_moving_objects_get_moving_ids_only_when_asked() -> None:
@@ -455,3 +457,51 @@ def test_ego_follows_a_bent_street() -> None:
         assert abs(turn - scene.street.curvature * travelled) < 0.05
         bends.append(abs(turn))
     assert max(bends) > 0.05
+
+
+def test_box_occlusion_codes_hand_made() -> None:
+    """A car hidden behind a truck is 'largely occluded' (2); the truck is visible (0)."""
+    from models.synth.scene import Scene, Things
+
+    cfg = SynthConfig(beams=32, columns=1024, dropout=0.0, far_dropout=0.0)
+    ground = GroundMap(
+        region=np.full((400, 400), cl.G_ROAD, dtype=np.uint8),
+        x0=-100.0,
+        y0=-100.0,
+        cell=0.5,
+        heights=cl.ground_heights(cfg),
+    )
+    things = Things(
+        label=np.array([cl.TRUCK, cl.CAR], dtype=np.uint32),
+        base=np.array([cl.TRUCK, cl.CAR], dtype=np.uint32),
+        instance=np.array([1, 2], dtype=np.uint32),
+        size=np.array([[8.0, 2.5, 3.5], [4.0, 1.8, 1.5]]),
+        start=np.array([[10.0, 0.0, 0.0], [25.0, 0.0, 0.0]]),
+        yaw=np.zeros(2),
+        speed=np.zeros(2),
+    )
+    parts = _prims(
+        [
+            (BOX, (0.0, 0.0, 1.75), (4.0, 1.25, 1.75), 0.0),
+            (BOX, (0.0, 0.0, 0.75), (2.0, 0.9, 0.75), 0.0),
+        ]
+    )
+    parts = Primitives(
+        parts.kind, parts.center, parts.half, parts.yaw,
+        things.label.copy(), things.instance.copy(), parts.reflect,
+    )  # fmt: skip
+    scene = Scene(
+        ground=ground,
+        static=Primitives.empty(),
+        things=things,
+        parts=parts,
+        owner=np.array([0, 1], dtype=np.int64),
+        ego=np.zeros((1, 3)),
+        street=StreetFrame(0.0),
+    )
+    boxes = {b.track_id: b for b in Renderer(scene, cfg, 0, 0).render(0).boxes}
+    assert boxes[1].occluded == 0
+    assert 2 not in boxes or boxes[2].occluded == 2
+    cfg_all = cfg.model_copy(update={"box_min_points": 0})
+    boxes = {b.track_id: b for b in Renderer(scene, cfg_all, 0, 0).render(0).boxes}
+    assert boxes[2].occluded == 2
