@@ -124,13 +124,15 @@ def _init_worker_process(**_: Any) -> None:
     torch.set_num_threads(max(1, get_settings().torch_threads))
 
 
-def enqueue_job(job_id: int, job_type: str, app: Celery | None = None) -> None:
+def enqueue_job(
+    job_id: int, job_type: str, app: Celery | None = None, settings: Settings | None = None
+) -> None:
     """Send ``job_id`` to its queue. Callers commit the job row *before* calling this.
 
     If sending fails the committed row stays ``queued`` and the reconciler sends it later.
     """
     task, kind = JOB_TASKS[job_type]
-    (app or celery_app).send_task(task, args=[job_id], queue=queue_name(kind))
+    (app or celery_app).send_task(task, args=[job_id], queue=queue_name(kind, settings))
 
 
 def create_job_row(
@@ -166,11 +168,13 @@ def create_job_row(
     return job, True
 
 
-def try_enqueue(job_id: int, job_type: str) -> bool:
+def try_enqueue(
+    job_id: int, job_type: str, app: Celery | None = None, settings: Settings | None = None
+) -> bool:
     """:func:`enqueue_job`, logging instead of raising: a committed row is never lost, the
     reconciler sends it once the broker is back."""
     try:
-        enqueue_job(job_id, job_type)
+        enqueue_job(job_id, job_type, app, settings)
         return True
     except Exception as exc:
         log.warning("enqueue of job %s failed (reconciler will retry): %s", job_id, exc)
@@ -190,5 +194,5 @@ def submit_job(
         job, created = create_job_row(db, project_id, job_type, params, idempotency_key)
         job_id = int(job.id)
     if created:
-        try_enqueue(job_id, job_type)
+        try_enqueue(job_id, job_type, None, s)
     return job_id

@@ -19,6 +19,7 @@ import datetime as dt
 import logging
 from typing import Any
 
+from celery import Celery
 from sqlalchemy import func, or_, select, update
 
 from app.db.session import session_scope
@@ -43,7 +44,9 @@ def stale_jobs(settings: Settings, now: dt.datetime | None = None) -> list[tuple
     return [(int(r[0]), str(r[1]), str(r[2])) for r in rows]
 
 
-def reconcile(settings: Settings | None = None, now: dt.datetime | None = None) -> list[int]:
+def reconcile(
+    settings: Settings | None = None, now: dt.datetime | None = None, app: Celery | None = None
+) -> list[int]:
     """Re-enqueue every stale job; returns their ids. Safe to run concurrently: each
     job is reset with a conditional update, and only the winner sends the message."""
     s = settings or get_settings()
@@ -61,7 +64,7 @@ def reconcile(settings: Settings | None = None, now: dt.datetime | None = None) 
         if not won:
             continue
         try:
-            enqueue_job(job_id, job_type)
+            enqueue_job(job_id, job_type, app, s)
         except Exception as exc:  # broker down: the next tick retries (heartbeat is fresh)
             log.warning("reconciler: could not enqueue job %s: %s", job_id, exc)
             continue

@@ -14,7 +14,7 @@ import datetime as dt
 import logging
 from typing import Any
 
-from celery import shared_task
+from celery import Celery, shared_task
 from sqlalchemy import func, select
 
 from app.retrain_policy import count_due, cron_due
@@ -88,7 +88,10 @@ def retrain_due(project_id: int, settings: Settings, now: dt.datetime | None = N
 
 
 def maybe_schedule_retrain(
-    project_id: int, settings: Settings | None = None, now: dt.datetime | None = None
+    project_id: int,
+    settings: Settings | None = None,
+    now: dt.datetime | None = None,
+    app: Celery | None = None,
 ) -> int | None:
     """Create and enqueue a retraining job if the policy says so and none is active.
 
@@ -115,7 +118,7 @@ def maybe_schedule_retrain(
         job, _ = create_job_row(db, project_id, "retrain", {"trigger": trigger})
         job_id = int(job.id)
     log.info("project %s: retraining job %s created (trigger %s)", project_id, job_id, trigger)
-    try_enqueue(job_id, "retrain")
+    try_enqueue(job_id, "retrain", app, s)
     return job_id
 
 

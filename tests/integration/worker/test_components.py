@@ -1,0 +1,159 @@
+"""Worker building blocks against a real database (SQLite file) and the real filesystem
+broker: claim/ownership, cancellation, the reconciler, the locked retrain policy check."""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from sqlalchemy import select
+
+from app.db.migrate import upgrade
+from app.db.session import dispose_all, session_scope
+from app.db.tables import Job, Project, ReviewItem, utcnow
+from app.settings import Settings
+from models.classmap import ClassMap
+from worker.base import JobContext, JobStoppedError, _claim
+from worker.celery_app import celery_config, make_celery, visibility_timeout_s
+from worker.reconciler import reconcile
+from worker.schedule import maybe_schedule_retrain, retrain_due
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Iterator[Settings]:
+    s = Settings(
+        data_dir=tmp_path,
+        broker_url="filesystem://",
+        reconcile_stale_after_s=60,
+        queue_training=f"training-{tmp_path.name}",
+        queue_inference=f"inference-{tmp_path.name}",
+    )
+    upgrade(s.database_url)
+    yield s
+    dispose_all()
+
+
+def _project(s: Settings, **kw: object) -> int:
+    with session_scope(s.database_url) as db:
+        p = Project(name="p", class_map_name="semantic-kitti",
+                    class_map_yaml=ClassMap.builtin().to_yaml(), **kw)  # fmt: skip
+        db.add(p)
+        db.flush()
+        return int(p.id)
+
+
+def _job(s: Settings, pid: int, status: str = "queued", age_s: float = 0.0, **kw: object) -> int:
+    with session_scope(s.database_url) as db:
+        seen = utcnow() - dt.timedelta(seconds=age_s)
+        job = Job(project_id=pid, type="pseudo_label", status=status, heartbeat_at=seen,
+                  created_at=seen, **kw)  # fmt: skip
+        db.add(job)
+        db.flush()
+        return int(job.id)
+
+
+def _get(s: Settings, job_id: int) -> Job:
+    with session_scope(s.database_url) as db:
+        job = db.get(Job, job_id)
+        assert job is not None
+        db.expunge(job)
+        return job
+
+
+def test_celery_config_reliability_settings(settings: Settings) -> None:
+    conf = celery_config(settings)
+    assert conf["task_acks_late"] and conf["task_reject_on_worker_lost"]
+    assert conf["worker_prefetch_multiplier"] == 1
+    assert conf["task_routes"]["concord.train_teachers"]["queue"] == settings.queue_training
+    assert conf["task_routes"]["concord.pseudo_label"]["queue"] == settings.queue_inference
+    assert (settings.data_dir / "broker" / "data").is_dir()
+    redis = settings.model_copy(update={"broker_url": "redis://127.0.0.1:6379/15"})
+    vt = celery_config(redis)["broker_transport_options"]["visibility_timeout"]
+    assert vt == visibility_timeout_s(redis) > redis.task_hard_time_limit_s
+
+
+def test_claim_is_exclusive_and_writes_need_ownership(settings: Settings) -> None:
+    pid = _project(settings)
+    jid = _job(settings, pid)
+    info = _claim(jid, settings)
+    assert info is not None and info.attempt == 1
+    assert _claim(jid, settings) is None  # a duplicate message does nothing
+    import logging
+
+    ctx = JobContext(info, settings, logging.LoggerAdapter(logging.getLogger("t"), {}))
+    ctx.progress("stage", 1, 2)
+    assert _get(settings, jid).progress["done"] == 1
+    with session_scope(settings.database_url) as db:  # what POST /cancel does
+        job = db.get(Job, jid)
+        assert job is not None
+        job.status = "cancelled"
+    with pytest.raises(JobStoppedError):
+        ctx.progress("stage", 2, 2)
+    assert _get(settings, jid).status == "cancelled"
+
+
+def test_reconciler_requeues_only_stale_jobs(settings: Settings) -> None:
+    pid = _project(settings)
+    lost_queued = _job(settings, pid, "queued", age_s=600)
+    dead_running = _job(settings, pid, "running", age_s=600, attempts=1)
+    fresh = _job(settings, pid, "running", age_s=1, attempts=1)
+    done = _job(settings, pid, "succeeded", age_s=600)
+    app = make_celery(settings)
+    sent = reconcile(settings, app=app)
+    assert sorted(sent) == [lost_queued, dead_running]
+    assert _get(settings, dead_running).status == "queued"
+    assert _get(settings, fresh).status == "running"
+    assert _get(settings, done).status == "succeeded"
+    # The messages really are in the filesystem broker.
+    msgs = list((settings.data_dir / "broker" / "data").glob("*.msg"))
+    assert len(msgs) == 2
+    # A second pass right away finds nothing stale (the re-enqueue touched the heartbeat).
+    assert reconcile(settings, app=app) == []
+    # The re-queued job can be claimed again, as a new attempt.
+    info = _claim(dead_running, settings)
+    assert info is not None and info.attempt == 2
+
+
+def test_retrain_policy_count_trigger_creates_one_job(settings: Settings) -> None:
+    pid = _project(settings, retrain_after_n_accepted=2)
+    app = make_celery(settings)
+    assert retrain_due(pid, settings) is None
+    with session_scope(settings.database_url) as db:
+        from app.db.tables import FrameRow, LabelSet, LabelSetFrame, SequenceRow
+
+        seq = SequenceRow(project_id=pid, name="s")
+        db.add(seq)
+        db.flush()
+        ls = LabelSet(project_id=pid, kind="pseudo")
+        db.add(ls)
+        db.flush()
+        for i, decision in enumerate(("accept", "correct", "reject")):
+            fr = FrameRow(sequence_id=seq.id, index=i, name=f"{i:06d}", point_count=1,
+                          scan_blob="0" * 64, pose=[[1, 0, 0, 0]] * 4)  # fmt: skip
+            db.add(fr)
+            db.flush()
+            lsf = LabelSetFrame(label_set_id=ls.id, frame_id=fr.id, label_blob="0" * 64)
+            db.add(lsf)
+            db.flush()
+            db.add(ReviewItem(project_id=pid, frame_id=fr.id, label_set_frame_id=lsf.id,
+                              priority=0.5, status="decided", decision=decision,
+                              decided_at=utcnow()))  # fmt: skip
+    assert retrain_due(pid, settings) == "count"
+    first = maybe_schedule_retrain(pid, settings, app=app)
+    assert first is not None
+    assert maybe_schedule_retrain(pid, settings, app=app) is None  # one active at a time
+    with session_scope(settings.database_url) as db:
+        jobs = db.scalars(select(Job).where(Job.type == "retrain")).all()
+        assert [j.params["trigger"] for j in jobs] == ["count"]
+        jobs[0].status = "succeeded"
+    # Decisions counted since the last retraining: none new, so nothing is due.
+    assert retrain_due(pid, settings) is None
+
+
+def test_retrain_policy_cron_trigger(settings: Settings) -> None:
+    pid = _project(settings, retrain_cron="* * * * *")
+    later = utcnow() + dt.timedelta(minutes=2)
+    assert retrain_due(pid, settings, now=later) == "cron"
+    assert maybe_schedule_retrain(pid, settings, now=later, app=make_celery(settings))
