@@ -1,0 +1,63 @@
+"""``concord up`` starts API, both workers and beat on embedded defaults; Ctrl-C stops all."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.support.servers import CONCORD, REPO, free_port, service_env, sqlite_url, wait_http
+
+pytestmark = pytest.mark.slow
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is dead for our purposes.
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split(")")[-1].split()[0] != "Z"
+
+
+def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
+    port = free_port()
+    env = service_env(tmp_path, sqlite_url(tmp_path), {"CONCORD_PORT": str(port)})
+    env.pop("CONCORD_DATABASE_URL")  # the embedded default: <data_dir>/concord.db
+    env.pop("CONCORD_STORAGE_DIR")
+    err = tmp_path / "up.err"
+    with open(err, "wb") as fh:
+        up = subprocess.Popen(
+            [CONCORD, "up"], env=env, cwd=REPO, stdout=fh, stderr=fh, start_new_session=True
+        )
+    try:
+        wait_http(f"http://127.0.0.1:{port}/healthz", up, timeout_s=90)
+        deadline = time.monotonic() + 60
+        pids: dict[str, int] = {}
+        while len(pids) < 4 and time.monotonic() < deadline:
+            pids = {
+                m[0]: int(m[1]) for m in re.findall(r"started (\S+) \(pid (\d+)\)", err.read_text())
+            }
+            time.sleep(0.2)
+        assert set(pids) == {"api", "worker-training", "worker-inference", "beat"}
+        assert (tmp_path / "concord.db").is_file() and (tmp_path / "broker" / "data").is_dir()
+        assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=10).status_code == 200
+        time.sleep(3)  # let the workers finish booting before we interrupt them
+        assert all(_alive(p) for p in pids.values())
+        os.killpg(up.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+        assert up.wait(60) == 0
+        deadline = time.monotonic() + 10
+        while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not [n for n, p in pids.items() if _alive(p)]
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait()
