@@ -14,6 +14,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DataError as SqlDataError
+from sqlalchemy.exc import IntegrityError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from models.errors import DataError
@@ -128,6 +129,13 @@ def install(app: FastAPI) -> None:
     async def _sql_data(request: Request, exc: SqlDataError) -> JSONResponse:
         # Values the database rejects (out-of-range numbers, bad bytes) are client errors.
         return problem_response(request, Problem(400, "bad-value", "a value is out of range"))
+
+    @app.exception_handler(IntegrityError)
+    async def _integrity(request: Request, exc: IntegrityError) -> JSONResponse:
+        # A uniqueness race the handler's own check could not see (e.g. two equal names).
+        return problem_response(
+            request, Problem(409, "conflict", "conflicts with a concurrent change; retry")
+        )
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

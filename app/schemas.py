@@ -5,7 +5,8 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+from pydantic import BaseModel as _PydanticBase
+from pydantic import ConfigDict, Field, StringConstraints, field_validator
 
 # No control characters (NUL would be a database error) and no path separators.
 Name = Annotated[
@@ -16,6 +17,13 @@ ReviewStatus = Literal["none", "pending", "accepted", "rejected", "corrected"]
 Role = Literal["annotator", "admin"]
 MAX_RANGE = 16
 T = TypeVar("T")
+SafeText = Annotated[str, StringConstraints(max_length=1000, pattern=r"^[^\x00]*$")]
+
+
+class BaseModel(_PydanticBase):
+    """Base of every API model: NaN/Infinity are rejected (JSON has no such numbers)."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
 
 
 class Health(BaseModel):
@@ -31,7 +39,7 @@ class Ready(BaseModel):
 class ProjectSettings(BaseModel):
     """Concordance and retraining settings of a project (all optional on update)."""
 
-    model_config = ConfigDict(populate_by_name=True, extra="forbid")
+    model_config = ConfigDict(populate_by_name=True, extra="forbid", allow_inf_nan=False)
 
     teacher_ranges: list[Annotated[int, Field(ge=1, le=MAX_RANGE)]] | None = Field(
         None, min_length=1, max_length=8, description="Temporal range n of each teacher T_{-n:n}"
@@ -50,7 +58,10 @@ class ProjectSettings(BaseModel):
     retrain_cron: (
         Annotated[str, StringConstraints(max_length=100, pattern=r"^[0-9*/,\- ]+$")] | None
     ) = Field(None, description="Five-field cron expression, e.g. '0 3 * * *'")
-    review_settings: dict[str, float | int | str | bool] | None = None
+    review_settings: (
+        dict[Annotated[str, StringConstraints(max_length=100)], float | int | SafeText | bool]
+        | None
+    ) = Field(None, max_length=100)
 
     @field_validator("retrain_cron")
     @classmethod
@@ -66,7 +77,9 @@ class ProjectCreate(ProjectSettings):
         "semantic-kitti",
         description="A built-in SemanticKITTI map, or 'custom' with class_map_yaml",
     )
-    class_map_yaml: Annotated[str, StringConstraints(max_length=1_000_000)] | None = Field(
+    class_map_yaml: (
+        Annotated[str, StringConstraints(max_length=1_000_000, pattern=r"^[^\x00]*$")] | None
+    ) = Field(
         None, description="A class map YAML in the semantic-kitti.yaml format (class_map='custom')"
     )
     task_type: Literal["segmentation"] = "segmentation"
@@ -96,7 +109,7 @@ class ProjectOut(BaseModel):
 class SequenceCreate(BaseModel):
     """An empty sequence to be filled frame by frame."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     name: Name
 
 
@@ -132,7 +145,7 @@ class SplitRequest(BaseModel):
     ``labeled`` (they must carry labels) and the rest ``unlabeled``; validation frames stay.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     labeled_percent: float | None = Field(None, gt=0.0, le=100.0)
     sequence_ids: list[Annotated[int, Field(ge=1, le=2_147_483_647)]] | None = Field(
         None,
@@ -143,7 +156,7 @@ class SplitRequest(BaseModel):
 
 
 class FrameSplit(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sequence_id: int = Field(ge=1, le=2_147_483_647)
     index: int = Field(ge=0, le=2_147_483_647)
     split: Split
@@ -180,7 +193,7 @@ class ModelVersionOut(BaseModel):
 
 # ---------------------------------------------------------------------------- keys
 class KeyCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     role: Role
     project_id: int | None = Field(None, ge=1, le=2_147_483_647)
     name: Annotated[str, StringConstraints(max_length=200, pattern=r"^[^\x00-\x1f]*$")] = ""

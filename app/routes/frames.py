@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -73,6 +74,12 @@ def get_frame(session: Session, sequence_id: int, index: int) -> FrameRow:
     return f
 
 
+def attachment(filename: str) -> str:
+    """A ``Content-Disposition`` value; names from archives are reduced to safe characters."""
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", filename)[:200] or "download"
+    return f'attachment; filename="{safe}"'
+
+
 def blob_response(
     store: BlobStore, blob_id: str, filename: str, media_type: str = OCTET
 ) -> StreamingResponse:
@@ -81,7 +88,7 @@ def blob_response(
         store.iter_chunks(blob_id),
         media_type=media_type,
         headers={
-            "Content-Disposition": f'attachment; filename="{filename}"',
+            "Content-Disposition": attachment(filename),
             "Content-Length": str(store.size(blob_id)),
             "ETag": f'"{blob_id}"',
         },

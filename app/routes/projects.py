@@ -72,8 +72,10 @@ def create_project(body: ProjectCreate, session: SessionDep, principal: Admin) -
             cmap = ClassMap.from_yaml_text(
                 body.class_map_yaml, name="custom", path="class_map_yaml"
             )
-        except DataError as exc:
-            raise Problem(422, "class-map", str(exc), field="class_map_yaml") from None
+        except (DataError, ValueError, TypeError, KeyError, AttributeError) as exc:
+            raise Problem(
+                422, "class-map", f"class_map_yaml: {exc}", field="class_map_yaml"
+            ) from None
         yaml_text, cmap_name = body.class_map_yaml, cmap.name
     else:
         if body.class_map_yaml:

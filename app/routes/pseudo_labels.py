@@ -39,7 +39,7 @@ from app.deps import (
     visible_project,
 )
 from app.problems import not_found
-from app.routes.frames import OCTET, blob_response, get_frame
+from app.routes.frames import OCTET, attachment, blob_response, get_frame
 from app.routes.sequences import visible_sequence
 from app.schemas import LabelSetOut
 from app.storage import BlobStore
@@ -127,8 +127,9 @@ def download_pseudo_label(
     if min_confidence <= 0.0:
         return blob_response(store, lsf.label_blob, f"{f.name}.label")
     data = filtered_labels(store, lsf.label_blob, lsf.confidence_blob, min_confidence)
-    disposition = f'attachment; filename="{f.name}.label"'
-    return Response(data, media_type=OCTET, headers={"Content-Disposition": disposition})
+    return Response(
+        data, media_type=OCTET, headers={"Content-Disposition": attachment(f"{f.name}.label")}
+    )
 
 
 def _npy_blob(store: BlobStore, f: FrameRow, blob: str | None, what: str) -> Response:
@@ -342,7 +343,7 @@ def zip_response(
     return StreamingResponse(
         stream_zip(store, plan, manifest, min_conf),
         media_type=ZIP,
-        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+        headers={"Content-Disposition": attachment(filename)},
     )
 
 
