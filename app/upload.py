@@ -32,6 +32,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from starlette.datastructures import UploadFile as StarletteUploadFile
+from starlette.requests import Request
 
 from app.db.audit import record
 from app.db.tables import FrameRow, SequenceRow
@@ -125,6 +127,62 @@ async def receive_body(stream: AsyncIterator[bytes], dest: Path, limit: int) -> 
     if size == 0:
         raise Problem(422, "empty-body", "the request body is empty; send an archive")
     return Received(dest, size, digest.hexdigest())
+
+
+ARCHIVE_SUFFIXES: dict[str, ArchiveKind] = {
+    ".zip": "zip",
+    ".tar": "tar",
+    ".tgz": "tar",
+    ".tar.gz": "tar",
+    ".gz": "tar",
+}
+FORM_FIELDS = ("file", "archive")
+
+
+async def receive_form(
+    request: Request, dest: Path, limit: int
+) -> tuple[Received, ArchiveKind | None]:
+    """A ``multipart/form-data`` upload: the archive in field ``file`` (or ``archive``).
+
+    The kind comes from the part's content type, else its filename suffix; 415 otherwise.
+    """
+    form = await request.form(max_files=1, max_fields=8)
+    try:
+        part = next((form[f] for f in FORM_FIELDS if f in form), None)
+        if not isinstance(part, StarletteUploadFile):
+            raise Problem(
+                422,
+                "validation",
+                "multipart upload needs the archive in form field 'file'",
+                field="file",
+            )
+        declared = CONTENT_TYPES.get((part.content_type or "").split(";")[0].strip().lower())
+        if declared is None:
+            fname = (part.filename or "").lower()
+            suffix = next(
+                (x for x in sorted(ARCHIVE_SUFFIXES, key=len, reverse=True) if fname.endswith(x)),
+                None,
+            )
+            if (
+                suffix is None
+                and (part.content_type or "").split(";")[0].strip().lower() not in CONTENT_TYPES
+            ):
+                raise Problem(
+                    415,
+                    "unsupported-media-type",
+                    f"{part.filename or 'file'}: not a .tar, .tar.gz or .zip archive",
+                    field="file",
+                    member=part.filename or "file",
+                )
+            declared = ARCHIVE_SUFFIXES[suffix] if suffix else None
+
+        async def chunks() -> AsyncIterator[bytes]:
+            while chunk := await part.read(CHUNK):
+                yield chunk
+
+        return await receive_body(chunks(), dest, limit), declared
+    finally:
+        await form.close()
 
 
 def sniff(path: Path) -> ArchiveKind | None:

@@ -38,6 +38,7 @@ from app.upload import (
     check_idempotency_key,
     ingest_archive,
     receive_body,
+    receive_form,
 )
 from models.classmap import ClassMap
 
@@ -49,11 +50,19 @@ UPLOAD_BODY: dict[str, Any] = {
         "required": True,
         "description": (
             "Either a .tar, .tar.gz or .zip of one SemanticKITTI sequence folder (velodyne/, "
-            "optional labels/, poses.txt, calib.txt, optional times.txt), streamed; or JSON "
+            "optional labels/, poses.txt, calib.txt, optional times.txt) as the raw body "
+            "(streamed to disk) or as form field `file` of a multipart form; or JSON "
             '`{"name": ...}` to create an empty sequence for frame-by-frame upload.'
         ),
         "content": {
             **{ct: _BINARY for ct in CONTENT_TYPES},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {"file": {"type": "string", "format": "binary"}},
+                    "required": ["file"],
+                }
+            },
             "application/json": {"schema": SequenceCreate.model_json_schema()},
         },
     }
@@ -131,7 +140,8 @@ async def upload_sequence(
     # Database work runs in the threadpool, never on the event loop: on SQLite a blocked
     # BEGIN IMMEDIATE on the loop would stall the request that holds the lock.
     cmap = await run_in_threadpool(_project_class_map, session, principal, project_id)
-    declared = archive_kind(content_type)
+    is_form = content_type.split(";")[0].strip().lower() == "multipart/form-data"
+    declared = None if is_form else archive_kind(content_type)
     check_declared_length(request.headers.get("content-length"), settings.max_upload_bytes)
     limits = Limits(
         settings.max_upload_bytes,
@@ -141,9 +151,14 @@ async def upload_sequence(
     )
     try:
         with store.scratch_dir() as scratch:
-            received = await receive_body(
-                request.stream(), scratch / "body", limits.max_upload_bytes
-            )
+            if is_form:
+                received, declared = await receive_form(
+                    request, scratch / "body", limits.max_upload_bytes
+                )
+            else:
+                received = await receive_body(
+                    request.stream(), scratch / "body", limits.max_upload_bytes
+                )
             metrics.upload_bytes.labels("archive").inc(received.size)
             # Unpacking, validation and hashing are blocking: keep the event loop free.
             out, created = await run_in_threadpool(

@@ -193,3 +193,32 @@ def test_read_label_helper_matches(synth_seq: Path) -> None:
     assert all(
         len(read_label(local.label_path(i))) == len(local.scan(i)) for i in range(len(local))
     )
+
+
+def test_multipart_archive_upload(api: Api, project: int, synth_seq: Path, tmp_path: Path) -> None:
+    def shift(root: Path) -> None:
+        times = np.loadtxt(root / "times.txt") + 20
+        (root / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
+
+    root = copy_sequence(synth_seq, tmp_path / "05", shift)
+    body = tar_bytes(root, "05")
+    url = f"/api/v1/projects/{project}/sequences"
+    with api.client() as c:
+        r = c.post(url, files={"file": ("05.tar.gz", body, "application/octet-stream")})
+        assert r.status_code == 201, r.text
+        assert r.json()["name"] == "05" and r.json()["frame_count"] == 6
+        sid = r.json()["id"]
+        scan = c.get(f"/api/v1/sequences/{sid}/frames/4/scan").content
+        assert scan == (root / "velodyne/000004.bin").read_bytes()
+        before = api.snapshot()
+        assert_problem(
+            c.post(url, files={"file": ("notes.txt", b"hi", "text/plain")}),
+            415,
+            mentions="notes.txt",
+        )
+        assert_problem(
+            c.post(url, files={"other": ("05.tar.gz", body, "application/gzip")}),
+            422,
+            mentions="file",
+        )
+        assert api.snapshot() == before
