@@ -283,6 +283,16 @@ def stream_zip(
     sink = _Sink()
     files: list[dict[str, Any]] = []
     with zipfile.ZipFile(sink, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        # validate_submission.py looks for explicit directory entries ("sequences/SS/predictions/").
+        dirs = ["sequences"]
+        for folder in dict.fromkeys(e.folder for e in plan):
+            dirs += [f"sequences/{folder}", f"sequences/{folder}/predictions"]
+            dirs += [f"sequences/{folder}/confidence"]
+            if any(e.votes_blob for e in plan if e.folder == folder):
+                dirs.append(f"sequences/{folder}/votes")
+        for d in dirs:
+            zf.mkdir(d)
+        yield sink.take()
         for e in plan:
             base = f"sequences/{e.folder}"
             if e.label_blob is not None:

@@ -107,6 +107,11 @@ def _zip(api: Api, url: str, tmp: Path, **params: Any) -> tuple[Path, dict[str, 
         data = b"".join(r.iter_bytes())
     with zipfile.ZipFile(io.BytesIO(data)) as zf:
         assert zf.testzip() is None
+        names = set(zf.namelist())
+        # The layout the official validate_submission.py checks, directory entries included.
+        assert "sequences/" in names
+        for folder in {n.split("/")[1] for n in names if n.count("/") >= 2}:
+            assert {f"sequences/{folder}/", f"sequences/{folder}/predictions/"} <= names
         zf.extractall(tmp)
     return tmp, json.loads((tmp / "manifest.json").read_text())
 
