@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from models.atomic import atomic_write_text
-from models.checkpoint import Checkpoint, save_checkpoint
+from models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from models.classmap import ClassMap
 from models.concordance import PseudoLabels, apply_threshold
 from models.dataset import FrameRef
@@ -75,7 +75,7 @@ QUICK = Scale(
     "segmentation-quick", 2, 1, 1, 20, 16, 256, teacher_epochs=10, student_epochs=3, val_frames=6
 )
 FULL = Scale(
-    "segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=25, student_epochs=6, val_frames=10
+    "segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=35, student_epochs=6, val_frames=10
 )
 
 
@@ -142,12 +142,17 @@ def run_training(
     work: Path,
     timer: Timer,
 ) -> Predictor:
-    t0 = time.perf_counter()
-    ckpt: Checkpoint = train(cfg, refs, classmap, val=val)
-    secs = time.perf_counter() - t0
-    steps = len(ckpt.metrics["loss"]) * -(-len(refs) // cfg.batch_size)
     path = work / f"{name}.pt"
-    save_checkpoint(path, ckpt)
+    cached = _cached(path, cfg, len(refs))
+    t0 = time.perf_counter()
+    ckpt: Checkpoint = cached or train(cfg, refs, classmap, val=val)
+    # A re-run after a crash in a later stage reuses finished trainings (and their timings).
+    secs = ckpt.metrics.get("bench_train_seconds", time.perf_counter() - t0)
+    ckpt.metrics["bench_train_seconds"] = secs
+    ckpt.metrics["bench_frames"] = len(refs)
+    steps = len(ckpt.metrics["loss"]) * -(-len(refs) // cfg.batch_size)
+    if cached is None:
+        save_checkpoint(path, ckpt)
     timer.add(
         f"train_{name}",
         secs,
@@ -159,6 +164,14 @@ def run_training(
         final_loss=round(ckpt.metrics["loss"][-1], 4),
     )
     return Predictor(ckpt, device=cfg.device, path=path)
+
+
+def _cached(path: Path, cfg: TrainConfig, frames: int) -> Checkpoint | None:
+    if not path.is_file():
+        return None
+    old = load_checkpoint(path)
+    same = old.train_config == cfg.model_dump(mode="json") and old.epoch == cfg.epochs
+    return old if same and old.metrics.get("bench_frames") == frames else None
 
 
 def collect_pseudo(

@@ -11,7 +11,7 @@ rigid (distance-preserving) transforms plus a small scale and jitter.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +123,24 @@ def prepare_window(window: Window, cfg: NetworkConfig, workers: int = 1) -> Prep
         points=points0,
         point_to_ref=point_to_ref,
     )
+
+
+def select_offsets(prep: Prepared, wide: NetworkConfig, cfg: NetworkConfig) -> Prepared:
+    """Restrict a window prepared for ``wide`` to the frame offsets of ``cfg``.
+
+    Both configs must share the encoder (voxel size, radii, k) and ``cfg``'s offsets must be
+    a subset of ``wide``'s; the result equals ``prepare_window`` run for ``cfg`` (same
+    reference points and neighbours), so teachers of one concordance share one search.
+    """
+    if wide.encoder != cfg.encoder:
+        raise ValueError("select_offsets needs the same encoder config")
+    missing = set(cfg.offsets) - set(wide.offsets)
+    if missing:
+        raise ValueError(f"offsets {sorted(missing)} are not in the prepared window")
+    r, k = len(prep.ref_xyz), cfg.encoder.k
+    slots = [wide.offsets.index(o) for o in cfg.offsets]
+    nbr = prep.nbr_idx.reshape(r, len(wide.offsets), k)[:, slots].reshape(r, -1)
+    return replace(prep, nbr_idx=np.ascontiguousarray(nbr))
 
 
 def load_targets(ref: FrameRef, n_points: int, classmap: ClassMap) -> tuple[I64, F32]:

@@ -28,7 +28,7 @@ from models.atomic import atomic_write_bytes, atomic_write_text
 from models.checkpoint import Checkpoint, file_sha256, load_checkpoint
 from models.classmap import ClassMap
 from models.concordance import PseudoLabels, concordance, confidence_threshold, ensemble
-from models.dataset import Prepared, collate, prepare_window
+from models.dataset import Prepared, collate, prepare_window, select_offsets
 from models.errors import DataError
 from models.formats.semantickitti import write_label
 from models.networks.config import NetworkConfig
@@ -91,7 +91,11 @@ class Predictor:
 
     def predict_window(self, window: Window) -> F32:
         """(P, K) float32 for the reference scan of ``window`` (extra frames are ignored)."""
-        return probabilities(self.net, prepare_window(window, self.config), self.device)
+        return self.predict_prepared(prepare_window(window, self.config))
+
+    def predict_prepared(self, prep: Prepared) -> F32:
+        """(P, K) float32 for a window already prepared for this network's config."""
+        return probabilities(self.net, prep, self.device)
 
     def predict_probs(self, sequence: Sequence, index: int) -> F32:
         """(P, K) float32 class probabilities for every point of frame ``index``."""
@@ -138,8 +142,26 @@ def pseudo_label_frames(
     future = max(t.future for t in teachers)
     for i in indices:
         window = sequence.window(i, past, future)
-        probs = np.stack([t.predict_window(window) for t in teachers])
+        probs = np.stack(teacher_probs(teachers, window))
         yield i, combine(probs, method, lam, theta, ct_teacher)
+
+
+def teacher_probs(teachers: list[Predictor], window: Window) -> list[F32]:
+    """Each teacher's (P, K) float32 on ``window``; teachers with the same encoder share one
+    voxel subsampling and neighbour search (the CPU bottleneck) over their widest window."""
+    out: list[F32 | None] = [None] * len(teachers)
+    groups: dict[str, list[int]] = {}
+    for j, t in enumerate(teachers):
+        groups.setdefault(t.config.encoder.model_dump_json(), []).append(j)
+    for members in groups.values():
+        cfgs = [teachers[j].config for j in members]
+        wide = cfgs[0].model_copy(
+            update={"past": max(c.past for c in cfgs), "future": max(c.future for c in cfgs)}
+        )
+        prep = prepare_window(window, wide)
+        for j in members:
+            out[j] = teachers[j].predict_prepared(select_offsets(prep, wide, teachers[j].config))
+    return [p for p in out if p is not None]
 
 
 def _npy_bytes(arr: npt.NDArray[Any]) -> bytes:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.dataset import collate, prepare_window
+from models.dataset import collate, prepare_window, select_offsets
 from models.neighbors import gather_neighbors, voxel_subsample
 from models.networks import NetworkConfig, build_network
 from models.networks.registry import count_parameters
@@ -119,3 +119,20 @@ def test_missing_frame_slot_is_padded_with_own_voxel_point() -> None:
     prep = prepare_window(_window(rng, 100, (-1, 0)), cfg)
     assert (prep.nbr_idx < len(prep.window_xyz)).all()
     assert prep.nbr_idx.shape == (len(prep.ref_xyz), 5 * cfg.encoder.k)
+
+
+def test_select_offsets_equals_preparing_the_narrow_window() -> None:
+    """Teachers share one neighbour search: restricting the wide window changes nothing."""
+    rng = np.random.default_rng(7)
+    w = _window(rng, 200, (-2, -1, 0, 1, 2))
+    wide, narrow = tiny_network(past=2, future=2), tiny_network(past=1, future=0)
+    shared = select_offsets(prepare_window(w, wide), wide, narrow)
+    own = prepare_window(w, narrow)
+    np.testing.assert_array_equal(shared.ref_xyz, own.ref_xyz)
+    np.testing.assert_array_equal(shared.window_xyz[shared.nbr_idx], own.window_xyz[own.nbr_idx])
+    net = build_network(narrow).eval()
+    with torch.no_grad():
+        a, b = net(collate([shared]).inp), net(collate([own]).inp)
+    assert torch.allclose(a, b, atol=1e-6)
+    with pytest.raises(ValueError, match="offsets"):
+        select_offsets(own, narrow, wide)
