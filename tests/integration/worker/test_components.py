@@ -157,3 +157,53 @@ def test_retrain_policy_cron_trigger(settings: Settings) -> None:
     later = utcnow() + dt.timedelta(minutes=2)
     assert retrain_due(pid, settings, now=later) == "cron"
     assert maybe_schedule_retrain(pid, settings, now=later, app=make_celery(settings))
+
+
+def test_transient_errors_retry_with_backoff_then_fail(
+    settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from sqlalchemy.exc import OperationalError
+
+    from app.settings import get_settings
+    from worker.base import job_task
+
+    for k, v in {
+        "CONCORD_DATA_DIR": str(settings.data_dir),
+        "CONCORD_BROKER_URL": "filesystem://",
+        "CONCORD_QUEUE_INFERENCE": settings.queue_inference,
+        "CONCORD_TASK_MAX_RETRIES": "1",
+        "CONCORD_HEARTBEAT_INTERVAL_S": "0.1",
+    }.items():
+        monkeypatch.setenv(k, v)
+    get_settings.cache_clear()
+    try:
+        app = make_celery(get_settings())
+        calls: list[int] = []
+
+        def flaky(ctx: JobContext) -> dict[str, object]:
+            calls.append(ctx.job.attempt)
+            raise OperationalError("SELECT 1", {}, Exception("database is restarting"))
+
+        task = job_task(app, "concord.test_flaky")(flaky)
+        pid = _project(settings)
+        jid = _job(settings, pid)
+        task.run_job(jid, flaky)
+        job = _get(settings, jid)
+        assert job.status == "queued" and job.attempts == 1
+        assert job.error is not None and "retrying after" in job.error
+        msgs = list((settings.data_dir / "broker" / "data").glob("*.msg"))
+        assert len(msgs) == 1  # the delayed retry message
+        task.run_job(jid, flaky)  # attempt 2 > max retries 1: fails for good
+        job = _get(settings, jid)
+        assert job.status == "failed" and "retries exhausted" in (job.error or "")
+        assert calls == [1, 2]
+
+        def bad_input(ctx: JobContext) -> dict[str, object]:
+            raise ValueError("frame 3: 10 labels for 12 points")
+
+        jid2 = _job(settings, pid)
+        task.run_job(jid2, bad_input)  # not transient: fails at once, no retry
+        job = _get(settings, jid2)
+        assert job.status == "failed" and job.attempts == 1 and "10 labels" in (job.error or "")
+    finally:
+        get_settings.cache_clear()
