@@ -41,6 +41,18 @@ def _block(cin: int, cout: int, norm: str, stride: int = 1) -> nn.Sequential:
     )
 
 
+def _split_linear(
+    lin: nn.Module, dense: torch.Tensor, coarse: torch.Tensor, index: torch.Tensor
+) -> torch.Tensor:
+    """``lin(cat([dense, coarse[index]], 1))`` without building the (N, C) concatenation:
+    the ``coarse`` part is multiplied once per voxel / BEV cell, then gathered (same
+    weights and result; 2-3x less work on 120k-point scans)."""
+    assert isinstance(lin, nn.Linear)
+    c = dense.shape[1]
+    w = lin.weight
+    return torch.addmm(lin.bias, dense, w[:, :c].t()) + (coarse @ w[:, c:].t())[index]
+
+
 class UNet2d(nn.Module):
     """U-Net with ``len(channels)`` levels (stride 2 between levels, nearest upsampling)."""
 
@@ -96,7 +108,7 @@ class BevUNetBackbone(nn.Module):
         # Metres -> tens of metres, so the MLP's inputs are O(1) like the intensity.
         xyz = pts[:, :3] / self.cfg.position_scale
         raw = torch.cat([xyz, pts[:, 3:4], xyz[:, :2].norm(dim=1, keepdim=True)], dim=1)
-        f = self.point_mlp(torch.cat([raw, enc[inp.point_to_ref]], dim=1))  # (N, pc)
+        f = self.point_mlp[1:](_split_linear(self.point_mlp[0], raw, enc, inp.point_to_ref))
         g, b = self.cfg.grid, inp.batch_size
         cells = self.bev_cells(inp)
         bev = f.new_zeros(b * g * g, f.shape[1])
@@ -105,5 +117,5 @@ class BevUNetBackbone(nn.Module):
         )
         grid = bev.view(b, g, g, -1).permute(0, 3, 1, 2).contiguous()
         out = self.unet(grid).permute(0, 2, 3, 1).reshape(b * g * g, -1)
-        logits = self.head(torch.cat([f, out[cells]], dim=1))
+        logits = self.head[1:](_split_linear(self.head[0], f, out, cells))
         return torch.cat([logits.new_full((logits.shape[0], 1), IGNORE_LOGIT), logits], dim=1)
