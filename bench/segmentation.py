@@ -68,6 +68,7 @@ class Scale:
     # Adam lr: the package default is 1e-3 (paper); at these short budgets (tens to a few
     # hundred steps) 5e-3 reached a lower loss in the same steps (docs/ENGINE.md).
     lr: float = 5e-3
+    target_precision: float = 0.9
     synth: dict[str, Any] = field(default_factory=dict)
 
 
@@ -141,15 +142,17 @@ def run_training(
     classmap: ClassMap,
     work: Path,
     timer: Timer,
+    key: str = "",
 ) -> Predictor:
     path = work / f"{name}.pt"
-    cached = _cached(path, cfg, len(refs))
+    cached = _cached(path, cfg, len(refs), key)
     t0 = time.perf_counter()
     ckpt: Checkpoint = cached or train(cfg, refs, classmap, val=val)
     # A re-run after a crash in a later stage reuses finished trainings (and their timings).
     secs = ckpt.metrics.get("bench_train_seconds", time.perf_counter() - t0)
     ckpt.metrics["bench_train_seconds"] = secs
     ckpt.metrics["bench_frames"] = len(refs)
+    ckpt.metrics["bench_key"] = key
     steps = len(ckpt.metrics["loss"]) * -(-len(refs) // cfg.batch_size)
     if cached is None:
         save_checkpoint(path, ckpt)
@@ -166,12 +169,13 @@ def run_training(
     return Predictor(ckpt, device=cfg.device, path=path)
 
 
-def _cached(path: Path, cfg: TrainConfig, frames: int) -> Checkpoint | None:
+def _cached(path: Path, cfg: TrainConfig, frames: int, key: str) -> Checkpoint | None:
     if not path.is_file():
         return None
     old = load_checkpoint(path)
     same = old.train_config == cfg.model_dump(mode="json") and old.epoch == cfg.epochs
-    return old if same and old.metrics.get("bench_frames") == frames else None
+    same = same and old.metrics.get("bench_frames") == frames
+    return old if same and old.metrics.get("bench_key", "") == key else None
 
 
 def collect_pseudo(
@@ -180,7 +184,7 @@ def collect_pseudo(
     unlabeled: list[FrameRef],
     classmap: ClassMap,
     lam: float,
-    timer: Timer,
+    timer: Timer | None,
 ) -> dict[str, dict[tuple[str, int], PseudoLabels]]:
     """Unthresholded pseudo-labels of every unlabeled frame for each method."""
     out: dict[str, dict[tuple[str, int], PseudoLabels]] = {
@@ -209,6 +213,8 @@ def collect_pseudo(
         )
         t_other += time.perf_counter() - t0
     n = len(unlabeled)
+    if timer is None:
+        return out
     timer.add(
         "pseudo_label_concordance",
         t_conc,
@@ -241,6 +247,22 @@ def pl_quality(
         "coverage": float(at["coverage"][0]),
         "curve": {k: [float(x) for x in v] for k, v in curve.items()},
     }
+
+
+def ground_truth(refs: list[FrameRef], classmap: ClassMap) -> dict[tuple[str, int], np.ndarray]:
+    """Training ids of every frame of ``refs`` keyed by (sequence name, index)."""
+    return {
+        (Path(r.sequence).name, r.index): classmap.to_train(Sequence(r.sequence).labels(r.index))
+        for r in refs
+    }
+
+
+def choose_theta(curve: dict[str, list[float]], target_precision: float) -> float:
+    """Lowest theta of ``curve`` whose precision reaches the target (else the most precise)."""
+    th = np.asarray(curve["theta"])
+    prec = np.nan_to_num(np.asarray(curve["precision"]), nan=0.0)
+    ok = np.flatnonzero(prec >= target_precision)
+    return float(th[ok[0]] if len(ok) else th[int(np.argmax(prec))])
 
 
 def precision_at_coverage(curve: dict[str, list[float]], coverage: float) -> float:
@@ -363,24 +385,32 @@ def run(
     val_mious = [t.checkpoint.metrics["val_miou"] for t in conc]
     ct_index = int(np.argmax(val_mious))
 
-    pls = collect_pseudo(
-        {"concordance": conc, "ensemble": ens}, ct_index, split.unlabeled, cm, scale.lam, timer
-    )
+    teachers = {"concordance": conc, "ensemble": ens}
+    # theta per method, chosen on the validation sequences (never on the frames it labels):
+    # the lowest theta whose pseudo-label precision reaches scale.target_precision.
+    val_pls = collect_pseudo(teachers, ct_index, val, cm, scale.lam, None)
+    val_q = {m: pl_quality(p, ground_truth(val, cm), scale.theta, cm) for m, p in val_pls.items()}
+    thetas = {m: choose_theta(q["curve"], scale.target_precision) for m, q in val_q.items()}
+    pls = collect_pseudo(teachers, ct_index, split.unlabeled, cm, scale.lam, timer)
     roots = {s.name: s.root for s in train_seqs}
-    gts = {
-        (Path(r.sequence).name, r.index): cm.to_train(Sequence(r.sequence).labels(r.index))
-        for r in split.unlabeled
-    }
-    quality = {m: pl_quality(p, gts, scale.theta, cm) for m, p in pls.items()}
+    gts = ground_truth(split.unlabeled, cm)
+    quality = {m: pl_quality(p, gts, thetas[m], cm) for m, p in pls.items()}
     cov = quality["concordance"]["coverage"]
     equal_cov = {m: precision_at_coverage(q["curve"], cov) for m, q in quality.items()}
 
     for method in ("concordance", "ct", "ensemble"):
         refs = split.labeled + write_pl_folder(
-            work / f"PL-{method}", pls[method], scale.theta, cm, roots
+            work / f"PL-{method}", pls[method], thetas[method], cm, roots
         )
         models[f"student_{method}"] = run_training(
-            f"student_{method}", cfg(0, 0, scale.student_epochs), refs, val, cm, work, timer
+            f"student_{method}",
+            cfg(0, 0, scale.student_epochs),
+            refs,
+            val,
+            cm,
+            work,
+            timer,
+            key=f"theta={thetas[method]:.4f}",
         )
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
     oracle_epochs = max(
@@ -448,7 +478,9 @@ def run(
             "student_epochs": scale.student_epochs,
             "oracle_epochs": oracle_epochs,
             "lambda": scale.lam,
-            "theta": scale.theta,
+            "theta": thetas,
+            "theta_rule": f"per method, lowest theta with validation precision >= "
+            f"{scale.target_precision}",
             "seed": scale.seed,
             "synth_overrides": scale.synth,
             "absent_classes": split.absent_classes,
@@ -505,7 +537,7 @@ def markdown(doc: dict[str, Any]) -> str:
         f"{p['test_sequences']} test sequences x {p['frames_per_sequence']} frames, "
         f"{p['beams']} beams x {p['columns']} columns; {p['labeled_frames']} labeled / "
         f"{p['unlabeled_frames']} unlabeled training frames; "
-        f"lambda {p['lambda']}, theta {p['theta']}. "
+        f"lambda {p['lambda']}, theta {p['theta']} ({p['theta_rule']}). "
         f"Total {doc['total_seconds']} s.",
         "",
         "| model | test mIoU |",
@@ -525,10 +557,7 @@ def markdown(doc: dict[str, Any]) -> str:
         "",
         "| stage | seconds | details |",
         "|---|---|---|",
-        *[
-            f"| {k} | {v['seconds']} | {_details(v)} |"
-            for k, v in doc["throughput"].items()
-        ],
+        *[f"| {k} | {v['seconds']} | {_details(v)} |" for k, v in doc["throughput"].items()],
         "",
         "| floor | met |",
         "|---|---|",
