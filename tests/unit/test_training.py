@@ -33,6 +33,7 @@ def _same_weights(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> boo
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_loss_decreases_when_overfitting_one_frame(seq: Path) -> None:
     cfg = _cfg(
         epochs=30,
