@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 
@@ -53,8 +54,34 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router, prefix in routers(API_PREFIX):
         app.include_router(router, prefix=prefix)
     app.add_middleware(MetricsMiddleware, metrics=metrics, api_prefix=API_PREFIX)
+    app.openapi = lambda: _openapi_with_problems(app)  # type: ignore[method-assign]
     logging.getLogger("concord").setLevel(settings.log_level)
     return app
+
+
+def _openapi_with_problems(app: FastAPI) -> dict[str, Any]:
+    """The OpenAPI document with every error response declared as problem+json."""
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    from fastapi.openapi.utils import get_openapi
+
+    doc = get_openapi(
+        title=app.title, version=app.version, description=app.description, routes=app.routes
+    )
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    schemas["Problem"] = problems.ProblemDoc.model_json_schema()
+    ref = {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    for ops in doc.get("paths", {}).values():
+        for op in ops.values():
+            responses = op.setdefault("responses", {})
+            for code, resp in responses.items():
+                if code[0] in "45":
+                    resp["content"] = ref
+            responses.setdefault("default", {"description": "Error (RFC 9457)", "content": ref})
+    schemas.pop("HTTPValidationError", None)
+    schemas.pop("ValidationError", None)
+    app.openapi_schema = doc
+    return doc
 
 
 def app_from_env() -> FastAPI:

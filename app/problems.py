@@ -13,6 +13,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict
 from sqlalchemy.exc import DataError as SqlDataError
 from sqlalchemy.exc import IntegrityError
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -37,6 +38,22 @@ _TITLES = {
     500: "Internal Server Error",
     503: "Service Unavailable",
 }
+
+
+class ProblemDoc(BaseModel):
+    """The problem+json body (for the OpenAPI document); extra members may follow."""
+
+    model_config = ConfigDict(extra="allow")
+    type: str
+    title: str
+    status: int
+    detail: str
+    instance: str
+    code: str
+    member: str | None = None
+    field: str | None = None
+    reason: str | None = None
+    errors: list[dict[str, Any]] | None = None
 
 
 class Problem(Exception):  # noqa: N818 (RFC 9457 name)

@@ -22,6 +22,12 @@ def test_health_ready_metrics_openapi(api: Api) -> None:
         assert "/api/v1/sequences/{sequence_id}/pseudo-labels.zip" in spec["paths"]
         upload = spec["paths"]["/api/v1/projects/{project_id}/sequences"]["post"]
         assert "application/gzip" in upload["requestBody"]["content"]
+        # Every documented error is problem+json.
+        for ops in spec["paths"].values():
+            for op in ops.values():
+                for code, resp in op["responses"].items():
+                    if code[0] in "45" or code == "default":
+                        assert list(resp["content"]) == ["application/problem+json"], (code, op)
         c.get("/api/v1/projects")  # a 401, counted below
         text = c.get("/metrics").text
     assert 'concord_http_requests_total{method="GET",route="/healthz",status="200"}' in text
