@@ -49,6 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     metrics = Metrics()
     app.state.settings = settings
     app.state.store = BlobStore(settings.blob_dir)
+    app.state.store.sweep_scratch()  # leftovers of uploads a crash interrupted
     app.state.metrics = metrics
     problems.install(app)
     for router, prefix in routers(API_PREFIX):

@@ -16,6 +16,7 @@ import os
 import re
 import shutil
 import tempfile
+import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -147,6 +148,27 @@ class BlobStore:
         return np.fromfile(self.path(blob_id), dtype=dtype)
 
     # ------------------------------------------------------------------ scratch
+    def sweep_scratch(self, older_than_s: float = 86_400.0) -> int:
+        """Remove scratch entries left by crashed processes (older than ``older_than_s``).
+
+        Only old entries go: another process may be using a fresh one right now.
+        Returns how many were removed.
+        """
+        cutoff = time.time() - older_than_s
+        removed = 0
+        for entry in self.tmp_root.iterdir():
+            try:
+                if entry.stat().st_mtime >= cutoff:
+                    continue
+                if entry.is_dir():
+                    shutil.rmtree(entry, ignore_errors=True)
+                else:
+                    entry.unlink()
+                removed += 1
+            except FileNotFoundError:  # another process swept it first
+                continue
+        return removed
+
     @contextlib.contextmanager
     def scratch_dir(self, prefix: str = "upload-") -> Iterator[Path]:
         """A private temporary directory inside the store, removed on exit."""

@@ -53,6 +53,17 @@ def test_adopt_moves_a_scratch_file(tmp_path: Path) -> None:
     assert not d.exists()
 
 
+def test_sweep_removes_only_old_scratch(tmp_path: Path) -> None:
+    store = BlobStore(tmp_path)
+    old, new = store.tmp_root / "upload-old", store.tmp_root / "upload-new"
+    old.mkdir()
+    (old / "body").write_bytes(b"x")
+    new.mkdir()
+    os.utime(old, (0, 0))
+    assert store.sweep_scratch(3600) == 1
+    assert not old.exists() and new.exists()
+
+
 @pytest.mark.parametrize(
     ("raw", "ok"),
     [
