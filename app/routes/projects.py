@@ -44,9 +44,15 @@ def project_class_map(p: Project) -> ClassMap:
     return ClassMap.from_yaml_text(p.class_map_yaml, name=p.class_map_name)
 
 
+CLEARABLE = frozenset({"retrain_after_n_accepted", "retrain_cron"})
+
+
 def _apply_settings(p: Project, body: ProjectSettings) -> None:
-    fields = body.model_dump(exclude_unset=True, exclude_none=True)
-    for key, value in fields.items():
+    """Set the fields the request named; ``null`` clears only the optional retrain policy."""
+    for key, value in body.model_dump(exclude_unset=True).items():
+        if value is None and key not in CLEARABLE:
+            name = "lambda" if key == "lambda_" else key
+            raise Problem(422, "validation", f"{name}: may not be null", field=name)
         setattr(p, key, value)
 
 

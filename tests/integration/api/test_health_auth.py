@@ -69,6 +69,14 @@ def test_roles_and_project_scoping(api: Api) -> None:
         r = c.patch(f"/api/v1/projects/{a}", json={"theta": 0.7, "lambda": 0.2})
         assert r.status_code == 200, r.text
         assert r.json()["theta"] == 0.7 and r.json()["lambda"] == 0.2
+        r = c.patch(f"/api/v1/projects/{a}", json={"retrain_cron": "0 3 * * *"})
+        assert r.json()["retrain_cron"] == "0 3 * * *"
+        r = c.patch(f"/api/v1/projects/{a}", json={"retrain_cron": None})
+        assert r.status_code == 200 and r.json()["retrain_cron"] is None
+        assert_problem(
+            c.patch(f"/api/v1/projects/{a}", json={"theta": None}), 422, mentions="theta"
+        )
+        assert_problem(c.patch(f"/api/v1/projects/{a}", json={"retrain_cron": "* *"}), 422)
         assert_problem(c.patch(f"/api/v1/projects/{b}", json={"theta": 0.7}), 404)
         assert_problem(c.post("/api/v1/projects", json={"name": "y"}), 403, mentions="global")
         # A project admin creates keys only inside its project.
