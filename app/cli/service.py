@@ -32,7 +32,9 @@ def register(cli: typer.Typer) -> None:
             try:
                 upgrade(settings.database_url)
             except Exception as exc:
-                raise fail(f"database {_safe_url(settings.database_url)}: {exc}") from None
+                raise fail(
+                    f"database {_safe_url(settings.database_url)}: {_one_line(exc)}"
+                ) from None
             # The parent must not hand its connection pool to forked workers.
             from app.db.session import dispose_all
 
@@ -58,7 +60,7 @@ def register(cli: typer.Typer) -> None:
             upgrade(url, revision)
             typer.echo(f"database at revision {current(url)}")
         except Exception as exc:
-            raise fail(f"database {_safe_url(url)}: {exc}") from None
+            raise fail(f"database {_safe_url(url)}: {_one_line(exc)}") from None
 
     @admin.command("create-key")
     def create_key(
@@ -91,6 +93,12 @@ def register(cli: typer.Typer) -> None:
         except KeyRequestError as exc:
             raise fail(str(exc)) from None
         typer.echo(key)
+
+
+def _one_line(exc: BaseException) -> str:
+    """The first line of an exception's text (driver errors span several lines)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _safe_url(url: str) -> str:

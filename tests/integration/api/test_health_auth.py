@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import httpx
 import pytest
 
 from tests.integration.api.conftest import Api, assert_problem
-from tests.support.servers import REDIS_URL, create_key, sqlite_url, start_server
+from tests.support.servers import (
+    CONCORD,
+    REDIS_URL,
+    create_key,
+    service_env,
+    sqlite_url,
+    start_server,
+)
 
 
 def test_health_ready_metrics_openapi(api: Api) -> None:
@@ -117,6 +125,18 @@ def test_cli_create_key_errors(api: Api) -> None:
         create_key(api.server.env, "annotator", None)
     with pytest.raises(RuntimeError, match="does not exist"):
         create_key(api.server.env, "admin", 999_999)
+
+
+def test_cli_db_upgrade_reports_one_line(tmp_path: Path) -> None:
+    env = service_env(tmp_path, "postgresql://postgres:hunter2@127.0.0.1:1/none")
+    out = subprocess.run([CONCORD, "db", "upgrade"], env=env, capture_output=True, text=True)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: database postgresql://")
+    assert "hunter2" not in out.stderr
+    env = service_env(tmp_path, sqlite_url(tmp_path))
+    ok = subprocess.run([CONCORD, "db", "upgrade"], env=env, capture_output=True, text=True)
+    assert ok.returncode == 0 and "revision" in ok.stdout
 
 
 def test_validation_errors_are_problems(api: Api) -> None:
