@@ -291,6 +291,8 @@ def _unpack_tar(path: Path, dest: Path, limits: Limits, budget: _Budget) -> list
     with tarfile.open(path, mode="r:*") as tf:
         for info, name in _tar_members(tf, limits):
             if _relevant(name) is None:
+                # Not extracted, but reading past it still costs decompression: count it.
+                budget.take(info.size, name)
                 continue
             src = tf.extractfile(info)
             assert src is not None  # regular file

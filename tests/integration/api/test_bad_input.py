@@ -110,6 +110,16 @@ def _bomb_ratio(seq: Path, tmp: Path) -> Case:
     return buf.getvalue(), GZ, 413, "00/velodyne/000000.bin"
 
 
+def _bomb_other_member(seq: Path, tmp: Path) -> Case:
+    # A huge member outside the sequence layout is never extracted, but still counts.
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tf:
+        tf.add(copy_sequence(seq, tmp / "00"), arcname="00")
+        junk = member("00/image_2/blob.png", size=8 * 1024 * 1024)
+        tf.addfile(junk, io.BytesIO(bytes(junk.size)))
+    return buf.getvalue(), GZ, 413, "00/image_2/blob.png"
+
+
 def _bomb_size(seq: Path, tmp: Path) -> Case:
     rng = np.random.default_rng(1)
     body = zip_members(
@@ -178,6 +188,7 @@ CASES: dict[str, Builder] = {
     "too-large": _too_big,
     "expansion-ratio": _bomb_ratio,
     "expansion-size": _bomb_size,
+    "expansion-other-member": _bomb_other_member,
     "wrong-content-type": _wrong_type,
     "type-mismatch": _type_mismatch,
     "truncated-gzip": _truncated_gzip,
