@@ -222,3 +222,12 @@ def test_multipart_archive_upload(api: Api, project: int, synth_seq: Path, tmp_p
             mentions="file",
         )
         assert api.snapshot() == before
+
+
+def test_dataset_root_archive_with_extra_files(api: Api, synth_root: Path) -> None:
+    # A whole dataset root (sequences/00/..., boxes/, synth.json): extra files are ignored.
+    pid = api.create_project("dataset-root")
+    body = tar_bytes(synth_root, "dataset")
+    r = _upload(api, pid, body, GZ)
+    assert r.status_code == 201, r.text
+    assert r.json()["name"] == "00" and r.json()["frame_count"] == 6
