@@ -132,6 +132,9 @@ def read_confidence(store: BlobStore, row: LabelSetFrame) -> npt.NDArray[np.floa
     return store.get_array(row.confidence_blob).astype(np.float32)
 
 
+IN_CHUNK = 5000  # ids per IN (...) list: well under every backend's parameter limit
+
+
 def latest_pseudo(
     session: Session,
     frame_ids: list[int],
@@ -139,19 +142,21 @@ def latest_pseudo(
     label_set_id: int | None = None,
 ) -> dict[int, tuple[LabelSetFrame, LabelSet]]:
     """Per frame id, its newest pseudo label (optionally of one model version or label set)."""
-    if not frame_ids:
-        return {}
-    q = (
-        select(LabelSetFrame, LabelSet)
-        .join(LabelSet, LabelSetFrame.label_set_id == LabelSet.id)
-        .where(LabelSet.kind == "pseudo", LabelSetFrame.frame_id.in_(frame_ids))
-        .order_by(LabelSet.created_at.desc(), LabelSet.id.desc())
-    )
-    if model_version_id is not None:
-        q = q.where(LabelSet.model_version_id == model_version_id)
-    if label_set_id is not None:
-        q = q.where(LabelSet.id == label_set_id)
     out: dict[int, tuple[LabelSetFrame, LabelSet]] = {}
-    for lsf, ls in session.execute(q).tuples():
-        out.setdefault(lsf.frame_id, (lsf, ls))
+    for start in range(0, len(frame_ids), IN_CHUNK):
+        q = (
+            select(LabelSetFrame, LabelSet)
+            .join(LabelSet, LabelSetFrame.label_set_id == LabelSet.id)
+            .where(
+                LabelSet.kind == "pseudo",
+                LabelSetFrame.frame_id.in_(frame_ids[start : start + IN_CHUNK]),
+            )
+            .order_by(LabelSet.created_at.desc(), LabelSet.id.desc())
+        )
+        if model_version_id is not None:
+            q = q.where(LabelSet.model_version_id == model_version_id)
+        if label_set_id is not None:
+            q = q.where(LabelSet.id == label_set_id)
+        for lsf, ls in session.execute(q).tuples():
+            out.setdefault(lsf.frame_id, (lsf, ls))
     return out
