@@ -19,10 +19,16 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CONCORD_", env_file=None, extra="ignore")
 
     data_dir: Path = Field(Path("concord-data"), description="Root for embedded-mode state.")
-    database_url: str = Field("", description="SQLAlchemy URL; default sqlite:///<data_dir>/concord.db")
+    database_url: str = Field(
+        "", description="SQLAlchemy URL; default sqlite:///<data_dir>/concord.db"
+    )
     storage_dir: Path | None = Field(None, description="Blob directory; default <data_dir>/blobs")
-    broker_url: str = Field("", description="Celery broker; default filesystem broker in <data_dir>")
-    result_backend: str = Field("", description="Celery result backend (unused by jobs: state is in the DB)")
+    broker_url: str = Field(
+        "", description="Celery broker; default filesystem broker in <data_dir>"
+    )
+    result_backend: str = Field(
+        "", description="Celery result backend (unused by jobs: state is in the DB)"
+    )
 
     # HTTP
     host: str = "127.0.0.1"
@@ -49,13 +55,15 @@ class Settings(BaseSettings):
     task_max_retries: int = 3
     task_retry_backoff_s: float = 5.0
     worker_prefetch: int = 1
-    beat_schedule_file: Path | None = Field(None, description="Beat state; default <data_dir>/celerybeat-schedule")
+    beat_schedule_file: Path | None = Field(
+        None, description="Beat state; default <data_dir>/celerybeat-schedule"
+    )
     retrain_check_interval_s: float = 60.0
     train_epochs: int = 10
     promotion_min_gain: float = 0.0
     review_rare_class_freq: float = 0.01
     demo_sequences: int = 3
-    demo_frames: int = 30
+    demo_frames: int = 20
 
     # Data validation (issue 2): |R^T R - I| and |det R - 1| allowed in a rigid pose or Tr;
     # poses on disk carry ~7 significant digits, so 1e-3 only flags real scale/shear.

@@ -16,7 +16,7 @@ from typing import Any
 
 from celery import Celery
 from celery.signals import worker_process_init
-from kombu import Queue
+from kombu.entity import Queue
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
