@@ -160,4 +160,3 @@ def register(cli: typer.Typer) -> None:
         """Run the beat scheduler (exactly one per deployment; replaces this process)."""
         argv = beat_argv(loglevel)
         os.execv(argv[0], argv)
-
