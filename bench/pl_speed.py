@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import time
 from pathlib import Path
@@ -58,6 +59,8 @@ def main() -> None:
         "teachers": [t.config.window_name for t in teachers],
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "torch_threads": args.threads,
+        # The 2 cores are shared with other work: the 1-minute load average at the end.
+        "load_average_1m": round(os.getloadavg()[0], 2),
     }
     args.out.write_text(json.dumps(doc, indent=2))
     print(json.dumps(doc))

@@ -57,7 +57,6 @@ class Scale:
     beams: int
     columns: int
     teacher_epochs: int
-    student_epochs: int
     batch_size: int = 2
     labeled_fraction: float = 0.2
     theta: float = 0.9
@@ -72,12 +71,8 @@ class Scale:
     synth: dict[str, Any] = field(default_factory=dict)
 
 
-QUICK = Scale(
-    "segmentation-quick", 2, 1, 1, 20, 16, 256, teacher_epochs=10, student_epochs=3, val_frames=6
-)
-FULL = Scale(
-    "segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=35, student_epochs=6, val_frames=10
-)
+QUICK = Scale("segmentation-quick", 2, 1, 1, 20, 16, 256, teacher_epochs=10, val_frames=6)
+FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=35, val_frames=10)
 
 
 def network(num_classes: int, past: int, future: int) -> NetworkConfig:
@@ -262,7 +257,7 @@ def choose_theta(curve: dict[str, list[float]], target_precision: float) -> floa
     th = np.asarray(curve["theta"])
     prec = np.nan_to_num(np.asarray(curve["precision"]), nan=0.0)
     ok = np.flatnonzero(prec >= target_precision)
-    return float(th[ok[0]] if len(ok) else th[int(np.argmax(prec))])
+    return round(float(th[ok[0]] if len(ok) else th[int(np.argmax(prec))]), 4)
 
 
 def precision_at_coverage(curve: dict[str, list[float]], coverage: float) -> float:
@@ -398,13 +393,18 @@ def run(
     cov = quality["concordance"]["coverage"]
     equal_cov = {m: precision_at_coverage(q["curve"], cov) for m, q in quality.items()}
 
+    # Every single-scan model (S_20, the three students, the oracle) gets the same number of
+    # optimisation steps: at these CPU budgets the networks are step-limited, so unequal
+    # steps would measure the budget, not the labels.
+    n_all = len(split.labeled) + len(split.unlabeled)
+    student_epochs = max(1, round(scale.teacher_epochs * len(split.labeled) / n_all))
     for method in ("concordance", "ct", "ensemble"):
         refs = split.labeled + write_pl_folder(
             work / f"PL-{method}", pls[method], thetas[method], cm, roots
         )
         models[f"student_{method}"] = run_training(
             f"student_{method}",
-            cfg(0, 0, scale.student_epochs),
+            cfg(0, 0, student_epochs),
             refs,
             val,
             cm,
@@ -413,9 +413,7 @@ def run(
             key=f"theta={thetas[method]:.4f}",
         )
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
-    oracle_epochs = max(
-        1, round(scale.student_epochs * len(split.labeled + split.unlabeled) / len(oracle_refs))
-    )
+    oracle_epochs = max(1, round(student_epochs * n_all / len(oracle_refs)))
     models["oracle"] = run_training(
         "oracle", cfg(0, 0, oracle_epochs), oracle_refs, val, cm, work, timer
     )
@@ -475,7 +473,7 @@ def run(
             "labeled_frames": len(split.labeled),
             "unlabeled_frames": len(split.unlabeled),
             "teacher_epochs": scale.teacher_epochs,
-            "student_epochs": scale.student_epochs,
+            "student_epochs": student_epochs,
             "oracle_epochs": oracle_epochs,
             "lambda": scale.lam,
             "theta": thetas,
