@@ -47,7 +47,7 @@ def queue_name(kind: str, settings: Settings | None = None) -> str:
 def broker_folders(settings: Settings) -> dict[str, Path]:
     """Folders of the filesystem broker (created on demand)."""
     root = settings.broker_dir
-    folders = {"data": root / "data", "processed": root / "processed"}
+    folders = {"data": root / "data", "processed": root / "processed", "control": root / "control"}
     for f in folders.values():
         f.mkdir(parents=True, exist_ok=True)
     return folders
@@ -68,6 +68,8 @@ def celery_config(settings: Settings) -> dict[str, Any]:
             "data_folder_in": str(folders["data"]),
             "data_folder_out": str(folders["data"]),
             "processed_folder": str(folders["processed"]),
+            # kombu defaults this to ./control, i.e. the caller's working directory
+            "control_folder": str(folders["control"]),
             "store_processed": False,
         }
     else:

@@ -143,7 +143,14 @@ def write_pcd(
         types.append(np.uint32)
     cloud = PointCloud.from_points(cols, fields, types)
     buf = io.BytesIO()
-    cloud.save(buf, encoding=_PCD_ENCODINGS[encoding])
+    if encoding == "ascii":
+        # pypcd4 prints floats as %.10f, which loses digits of small values; %.9g is the
+        # shortest format that round-trips every float32 exactly.
+        buf.write(cloud.metadata.compose_header(data=Encoding.ASCII).encode())
+        if len(pts):
+            np.savetxt(buf, cloud.pc_data, ["%.9g"] * 4 + ["%u"] * (lab is not None))
+    else:
+        cloud.save(buf, encoding=_PCD_ENCODINGS[encoding])
     with atomic_open(p) as fh:
         fh.write(buf.getvalue())
 
