@@ -141,8 +141,10 @@ def run(frames: int, beams: int, columns: int, work: Path) -> dict[str, Any]:
                     n = f.point_count
                     lab = rng.choice(np.array([40, 50, 70], np.uint32), n)
                     conf = rng.random(n, dtype=np.float32)
-                    votes = np.stack([lab, lab, lab])
-                    write_label_set_frame(s, store, ls.id, f.id, lab, conf, votes, theta=0.5)
+                    votes = np.full(n, 3, np.uint8)  # agreement counts: all 3 teachers agree
+                    write_label_set_frame(
+                        s, store, ls.id, f.id, lab, conf, votes, theta=0.5, n_teachers=3
+                    )
             dispose_all()
             t0 = time.perf_counter()
             zsize = 0

@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 from sqlalchemy import delete, select, update
 
-from app.db.labelsets import write_label_set_frame
+from app.db.labelsets import label_set_manifest, write_label_set_frame
 from app.db.tables import (
     FrameRow,
     LabelSet,
@@ -304,6 +304,7 @@ def _label_set_for_job(ctx: JobContext, teachers: list[ModelVersion], conf: Proj
                     "theta": conf.theta,
                     "method": "concordance",
                     "teachers": [t.id for t in teachers],
+                    "n_teachers": len(teachers),
                 },
             )
             db.add(ls)
@@ -348,11 +349,19 @@ def _pseudo_label(
         pl = concordance(probs, lam=conf.lam, theta=None)
         thr = apply_threshold(pl, conf.theta, num_classes=probs.shape[2])
         raw = np.where(thr.label == 0, 0, conf.classmap.to_raw(thr.label)).astype(np.uint32)
-        votes = conf.classmap.to_raw(probs.argmax(axis=2))  # (T, P) raw id per teacher
         stats = frame_stats(pl.label, pl.confidence, pl.votes, len(nets), conf.theta, freq, rare)
         with ctx.session() as db:
+            # votes: (P,) uint8 agreement counts, the same file `concord pseudo-label` writes.
             lsf = write_label_set_frame(
-                db, store, label_set_id, f.frame_id, raw, pl.confidence, votes, conf.theta
+                db,
+                store,
+                label_set_id,
+                f.frame_id,
+                raw,
+                pl.confidence,
+                pl.votes,
+                conf.theta,
+                n_teachers=len(nets),
             )
             # One open review item per frame: drop unclaimed items of older label sets.
             db.execute(
@@ -542,8 +551,18 @@ def export(ctx: JobContext) -> dict[str, Any]:
             zf.writestr(f"{base}/predictions/{name}.label", lab.astype("<u4").tobytes())
             if lsf.confidence_blob:
                 zf.writestr(f"{base}/confidence/{name}.npy", store.get_bytes(lsf.confidence_blob))
+            if lsf.votes_blob:  # (N,) uint8 agreement counts, as `concord pseudo-label` writes
+                zf.writestr(f"{base}/votes/{name}.npy", store.get_bytes(lsf.votes_blob))
             ctx.progress("export", i + 1, len(rows))
-        manifest = {"label_set_id": ls_id, "frames": len(rows), "min_confidence": min_conf}
+        with ctx.session() as db:
+            ls = db.get(LabelSet, ls_id)
+            label_sets = [] if ls is None else [label_set_manifest(ls)]
+        manifest = {
+            "label_set_id": ls_id,
+            "frames": len(rows),
+            "min_confidence": min_conf,
+            "label_sets": label_sets,
+        }
         zf.writestr("manifest.json", json.dumps(manifest, indent=2))
     blob = store.put_bytes(buf.getvalue())
     return {"blob": blob, "label_set_id": ls_id, "frames": len(rows)}

@@ -2,8 +2,11 @@
 
 Per frame a label set stores three blobs: the labels as a SemanticKITTI ``.label`` file
 (raw uint32 ids, so downloads are a byte copy), the confidences as ``.npy`` float32 ``(N,)``
-and the teachers' votes as ``.npy`` uint32 ``(T, N)`` (raw id voted by each teacher). Writes
-upsert by ``(label_set, frame)``, so re-running a job leaves the same rows and files.
+and the votes as ``.npy`` uint8 ``(N,)``: per point, the number of teachers whose argmax is
+the chosen label ``k*`` (``1..T``, the strongest teacher included; ``PseudoLabels.votes`` of
+``models/concordance.py``), the same file ``concord pseudo-label`` writes. ``T`` (and lambda,
+theta) live in the label set's ``params``. Writes upsert by ``(label_set, frame)``, so
+re-running a job leaves the same rows and files.
 """
 
 from __future__ import annotations
@@ -41,15 +44,36 @@ def create_label_set(
     return row
 
 
+def label_set_manifest(ls: LabelSet) -> dict[str, Any]:
+    """A label set's entry in an export ``manifest.json``: what a reader needs to interpret
+    its votes (``n_teachers`` = T, ``lambda``, ``theta``, ``method``, teacher model ids)."""
+    p = ls.params or {}
+    teachers = p.get("teachers")
+    n = p.get("n_teachers", len(teachers) if isinstance(teachers, list) else None)
+    return {
+        "label_set_id": ls.id,
+        "model_version_id": ls.model_version_id,
+        "method": p.get("method"),
+        "n_teachers": n,
+        "teachers": teachers,
+        "lambda": p.get("lambda"),
+        "theta": p.get("theta"),
+    }
+
+
 def frame_stats(
     labels: npt.NDArray[np.uint32],
     confidence: npt.NDArray[np.float32] | None,
-    votes: npt.NDArray[np.uint32] | None,
+    votes: npt.NDArray[np.uint8] | None,
     theta: float | None,
+    n_teachers: int | None = None,
 ) -> dict[str, Any]:
     """Summary of one frame: mean confidence, coverage (share with ``c >= theta``),
-    disagreement (share of points where the teachers' votes differ) and the semantic-id
-    histogram ``{id: count}`` (instance bits dropped)."""
+    disagreement (share of points where not all ``n_teachers`` voted ``k*``, i.e.
+    ``votes < T``) and the semantic-id histogram ``{id: count}`` (instance bits dropped).
+
+    ``labels``: (N,) uint32 raw ids; ``confidence``: (N,) float32; ``votes``: (N,) uint8
+    agreement counts."""
     sem = labels & np.uint32(0xFFFF)
     ids, counts = np.unique(sem, return_counts=True)
     stats: dict[str, Any] = {
@@ -62,9 +86,8 @@ def frame_stats(
         stats["mean_confidence"] = float(confidence.mean())
         if theta is not None:
             stats["coverage"] = float((confidence >= theta).mean())
-    if votes is not None and votes.ndim == 2 and votes.shape[1]:
-        v = votes & np.uint32(0xFFFF)
-        stats["disagreement"] = float((v != v[:1]).any(axis=0).mean())
+    if votes is not None and votes.size and n_teachers is not None:
+        stats["disagreement"] = float((votes < n_teachers).mean())
     return stats
 
 
@@ -77,12 +100,15 @@ def write_label_set_frame(
     confidence: npt.ArrayLike | None = None,
     votes: npt.ArrayLike | None = None,
     theta: float | None = None,
+    *,
+    n_teachers: int | None = None,
 ) -> LabelSetFrame:
     """Store one frame's labels in a label set (insert or replace).
 
     ``labels``: (N,) uint32 raw ids; ``confidence``: (N,) float32 in [0, 1];
-    ``votes``: (T, N) uint32 raw ids (one row per teacher). N must equal the frame's point
-    count. Raises ``ValueError`` on a shape mismatch.
+    ``votes``: (N,) agreement counts (teachers whose argmax is ``k*``, ``1..T``; stored as
+    uint8), which need ``n_teachers`` (T). N must equal the frame's point count. Raises
+    ``ValueError`` on a shape mismatch, a missing ``n_teachers`` or a count outside ``0..T``.
     """
     frame = session.get(FrameRow, frame_id)
     if frame is None:
@@ -94,13 +120,8 @@ def write_label_set_frame(
     conf = None if confidence is None else np.ascontiguousarray(confidence, dtype="<f4").reshape(-1)
     if conf is not None and conf.shape != (n,):
         raise ValueError(f"confidence has {conf.size} entries for {n} points")
-    vts = None if votes is None else np.ascontiguousarray(votes, dtype="<u4")
-    if vts is not None:
-        if vts.ndim == 1:  # a single teacher
-            vts = vts.reshape(1, -1)
-        if vts.ndim != 2 or vts.shape[1] != n:
-            raise ValueError(f"votes must be (T, {n}), got {vts.shape}")
-    stats = frame_stats(lab, conf, vts, theta)
+    vts = None if votes is None else _agreement_counts(votes, n, n_teachers)
+    stats = frame_stats(lab, conf, vts, theta, n_teachers)
     row = session.scalar(
         select(LabelSetFrame).where(
             LabelSetFrame.label_set_id == label_set_id, LabelSetFrame.frame_id == frame_id
@@ -118,6 +139,25 @@ def write_label_set_frame(
     row.class_histogram = stats["class_histogram"]
     session.flush()
     return row
+
+
+def _agreement_counts(
+    votes: npt.ArrayLike, n: int, n_teachers: int | None
+) -> npt.NDArray[np.uint8]:
+    """Validate ``votes`` as (n,) counts in ``0..n_teachers`` and return them as uint8."""
+    v = np.asarray(votes)
+    if v.shape != (n,):
+        raise ValueError(f"votes must be ({n},) agreement counts, got shape {v.shape}")
+    if not np.issubdtype(v.dtype, np.integer):
+        raise ValueError(f"votes must be integer agreement counts, got dtype {v.dtype}")
+    if n_teachers is None or not 1 <= n_teachers <= 255:
+        raise ValueError(f"votes need n_teachers in 1..255, got {n_teachers}")
+    if v.size and (int(v.min()) < 0 or int(v.max()) > n_teachers):
+        raise ValueError(
+            f"votes must lie in 0..{n_teachers} (the number of teachers), "
+            f"got {int(v.min())}..{int(v.max())}"
+        )
+    return np.ascontiguousarray(v, dtype=np.uint8)
 
 
 def read_labels(store: BlobStore, row: LabelSetFrame) -> npt.NDArray[np.uint32]:

@@ -225,7 +225,7 @@ class LabelSet(Base):
     )
     params: Mapped[dict[str, Any]] = mapped_column(
         JSON, default=dict
-    )  # e.g. lambda, theta, teachers
+    )  # e.g. lambda, theta, method, teachers (ids), n_teachers
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
@@ -241,10 +241,11 @@ class LabelSetFrame(Base):
     frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id", ondelete="CASCADE"), index=True)
     label_blob: Mapped[str] = mapped_column(String(BLOB_ID_LEN))
     confidence_blob: Mapped[str | None] = mapped_column(String(BLOB_ID_LEN), nullable=True)
+    # .npy (N,) uint8: teachers whose argmax is the chosen label (T is in LabelSet.params).
     votes_blob: Mapped[str | None] = mapped_column(String(BLOB_ID_LEN), nullable=True)
     mean_confidence: Mapped[float | None] = mapped_column(Float, nullable=True)
     coverage: Mapped[float | None] = mapped_column(Float, nullable=True)
-    disagreement: Mapped[float | None] = mapped_column(Float, nullable=True)
+    disagreement: Mapped[float | None] = mapped_column(Float, nullable=True)  # share votes < T
     class_histogram: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 

@@ -3,7 +3,10 @@
 The zip has the SemanticKITTI submission layout the official ``validate_submission.py`` and
 ``evaluate_semantics.py`` read: ``sequences/SS/predictions/NNNNNN.label`` (raw uint32 ids,
 one per point, for every frame), plus ``sequences/SS/confidence/NNNNNN.npy`` (float32),
-``sequences/SS/votes/NNNNNN.npy`` (uint32, teachers x points) and ``manifest.json``.
+``sequences/SS/votes/NNNNNN.npy`` and ``manifest.json`` -- the layout ``concord
+pseudo-label`` writes. Votes are ``(N,)`` uint8 agreement counts: per point, the number of
+teachers whose argmax is the chosen label (``1..T``); the manifest's ``label_sets`` give
+each label set's ``n_teachers`` (T), ``lambda`` and ``theta`` so the counts can be read.
 Points below ``min_confidence`` get raw id 0 (unlabeled, ignored by the evaluation). Frames
 without a pseudo label get their human label (``include_labeled``, confidence 1) or zeros, so
 every scan has a prediction; the manifest records each frame's source.
@@ -26,7 +29,7 @@ from fastapi.responses import StreamingResponse
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.db.labelsets import latest_pseudo
+from app.db.labelsets import label_set_manifest, latest_pseudo
 from app.db.tables import FrameRow, LabelSet, LabelSetFrame, SequenceRow
 from app.deps import (
     MAX_ID,
@@ -151,7 +154,10 @@ def download_confidence(found: PseudoFrame, store: StoreDep) -> Response:
     "/sequences/{sequence_id}/frames/{index}/votes",
     response_class=Response,
     responses={
-        200: {"content": {NPY: {}}, "description": ".npy: (T, N) uint32 raw id per teacher"}
+        200: {
+            "content": {NPY: {}},
+            "description": ".npy: (N,) uint8 number of teachers voting the chosen label",
+        }
     },
 )
 def download_votes(found: PseudoFrame, store: StoreDep) -> Response:
@@ -198,11 +204,12 @@ def export_plan(
     model_version_id: int | None,
     label_set_id: int | None,
     include_labeled: bool,
-) -> tuple[list[ExportFrame], list[dict[str, Any]]]:
-    """Every frame's export entry, and the per-sequence manifest part."""
+) -> tuple[list[ExportFrame], list[dict[str, Any]], list[dict[str, Any]]]:
+    """Every frame's export entry, the per-sequence manifest part and the label sets used."""
     folders = folder_names(seqs)
     plan: list[ExportFrame] = []
     manifest_seqs: list[dict[str, Any]] = []
+    label_sets: dict[int, dict[str, Any]] = {}
     for s in seqs:
         frames = list(
             session.scalars(
@@ -215,6 +222,8 @@ def export_plan(
             hit = pseudo.get(f.id)
             if hit is not None:
                 lsf, ls = hit
+                if ls.id not in label_sets:
+                    label_sets[ls.id] = label_set_manifest(ls)
                 entry = ExportFrame(
                     folders[s.id],
                     f.name,
@@ -248,7 +257,7 @@ def export_plan(
                 "sources": counts,
             }
         )
-    return plan, manifest_seqs
+    return plan, manifest_seqs, [label_sets[k] for k in sorted(label_sets)]
 
 
 class _Sink(io.RawIOBase):
@@ -336,18 +345,23 @@ def zip_response(
     include_labeled: bool,
     filename: str,
 ) -> StreamingResponse:
-    plan, manifest_seqs = export_plan(
+    plan, manifest_seqs, label_sets = export_plan(
         session, seqs, model_version_id, label_set_id, include_labeled
     )
     manifest: dict[str, Any] = {
         "format": "semantickitti-predictions",
         "label_ids": "raw SemanticKITTI ids (uint32), 0 = unlabeled / below min_confidence",
+        "votes": (
+            "uint8 (N,): number of teachers whose argmax is the chosen label "
+            "(1..n_teachers of the frame's label set)"
+        ),
         "project_id": project_id,
         "model_version_id": model_version_id,
         "label_set_id": label_set_id,
         "min_confidence": min_conf,
         "include_labeled": include_labeled,
         "sequences": manifest_seqs,
+        "label_sets": label_sets,
     }
     session.commit()  # everything is planned: release the database before streaming
     return StreamingResponse(

@@ -415,6 +415,6 @@ def item_confidence(
 def item_votes(
     item_id: ItemId, session: SessionDep, store: StoreDep, principal: Annotator
 ) -> Response:
-    """Each teacher's vote: ``.npy`` uint32 (T, N) raw ids."""
+    """Agreement counts: ``.npy`` uint8 (N,), teachers whose argmax is the chosen label."""
     lsf, name = _lsf(session, principal, item_id)
     return _blob_response(store, lsf.votes_blob, "application/octet-stream", f"{name}.npy")

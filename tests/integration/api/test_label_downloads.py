@@ -18,12 +18,14 @@ from app.db.session import dispose_all, session_scope
 from app.db.tables import FrameRow, LabelSetFrame, ModelVersion, SequenceRow
 from app.storage import BlobStore
 from models.classmap import ClassMap
+from models.inference import PseudoLabelPaths
 from models.metrics import SegmentationEvaluator, evaluate_folders
 from models.sequence import Sequence
 from tests.integration.api.archives import copy_sequence, tar_bytes
 from tests.integration.api.conftest import Api, assert_problem
 
 WRONG_SHARE = 0.3  # share of points the second model gets wrong (with low confidence)
+PARAMS = {"theta": 0.5, "lambda": 0.1, "method": "concordance", "n_teachers": 3}
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +47,7 @@ def world(
     store = BlobStore(api.server.storage_dir)
     ckpt = b"checkpoint-bytes" * 100
     rng = np.random.default_rng(3)
-    truth: dict[str, Any] = {"gt": {}, "noisy": {}, "conf": {}, "votes": {}}
+    truth: dict[str, Any] = {"gt": {}, "noisy": {}, "conf": {}, "votes": {}, "votes_exact": {}}
     with session_scope(api.server.database_url) as s:
         mv1 = ModelVersion(
             project_id=pid,
@@ -65,8 +67,8 @@ def world(
         )
         s.add_all([mv1, mv2])
         s.flush()
-        exact = create_label_set(s, pid, "pseudo", model_version_id=mv1.id, params={"theta": 0.5})
-        noisy = create_label_set(s, pid, "pseudo", model_version_id=mv2.id, params={"theta": 0.5})
+        exact = create_label_set(s, pid, "pseudo", model_version_id=mv1.id, params=PARAMS)
+        noisy = create_label_set(s, pid, "pseudo", model_version_id=mv2.id, params=PARAMS)
         frames = list(
             s.query(FrameRow).filter(FrameRow.sequence_id == sid).order_by(FrameRow.index)
         )
@@ -77,13 +79,27 @@ def world(
             wrong = rng.random(n) < WRONG_SHARE
             bad = np.where(wrong, np.where(gt == 40, 50, 40).astype(np.uint32), gt)
             conf = np.where(wrong, 0.2, 0.9).astype(np.float32)
-            votes = np.stack([gt, bad, gt]).astype(np.uint32)
+            # Three teachers voted (gt, bad, gt); votes = how many chose the stored label.
+            teacher_ids = np.stack([gt, bad, gt])
+            votes_exact = (teacher_ids == gt).sum(axis=0).astype(np.uint8)  # 2 or 3
+            votes = (teacher_ids == bad).sum(axis=0).astype(np.uint8)  # 1 or 3
             write_label_set_frame(
-                s, store, exact.id, f.id, gt, np.ones(n, np.float32), votes, theta=0.5
+                s,
+                store,
+                exact.id,
+                f.id,
+                gt,
+                np.ones(n, np.float32),
+                votes_exact,
+                theta=0.5,
+                n_teachers=3,
             )
-            write_label_set_frame(s, store, noisy.id, f.id, bad, conf, votes, theta=0.5)
+            write_label_set_frame(
+                s, store, noisy.id, f.id, bad, conf, votes, theta=0.5, n_teachers=3
+            )
             truth["gt"][f.name], truth["noisy"][f.name] = gt, bad
             truth["conf"][f.name], truth["votes"][f.name] = conf, votes
+            truth["votes_exact"][f.name] = votes_exact
         # Writing a frame again replaces it (the worker's idempotent re-run).
         write_label_set_frame(
             s,
@@ -94,6 +110,7 @@ def world(
             truth["conf"]["000000"],
             truth["votes"]["000000"],
             theta=0.5,
+            n_teachers=3,
         )
         ids = {"mv1": mv1.id, "mv2": mv2.id, "set_exact": exact.id, "set_noisy": noisy.id}
     yield {"pid": pid, "sid": sid, "ckpt": ckpt, **ids, **truth}
@@ -134,6 +151,25 @@ def test_zip_layout_and_official_metrics(
     assert sorted(p.stem for p in (root / "sequences/00/votes").glob("*.npy")) == [
         f"{i:06d}" for i in range(5)
     ]
+    for name, want in world["votes_exact"].items():
+        # The CLI's layout and meaning: (N,) uint8 agreement counts next to the predictions.
+        paths = PseudoLabelPaths.of(root, "00", name)
+        assert paths.labels.is_file() and paths.confidence.is_file()
+        votes = np.load(paths.votes)
+        assert votes.dtype == np.uint8 and votes.shape == (len(want),)
+        assert np.array_equal(votes, want)
+    assert manifest["label_sets"] == [
+        {
+            "label_set_id": world["set_exact"],
+            "model_version_id": world["mv1"],
+            "method": "concordance",
+            "n_teachers": 3,
+            "teachers": None,
+            "lambda": 0.1,
+            "theta": 0.5,
+        }
+    ]
+    assert manifest["votes"].startswith("uint8 (N,)")
     assert manifest["sequences"][0]["sources"] == {"pseudo": 5, "human": 1, "none": 0}
     assert {f["source"] for f in manifest["frames"] if f["frame"] == "000005"} == {"human"}
     exact = evaluate_folders(synth_root, root, cmap)
@@ -203,7 +239,12 @@ def test_single_frame_downloads(api: Api, world: dict[str, Any]) -> None:
         conf = np.load(io.BytesIO(c.get(f"{base}/confidence").content))
         assert conf.dtype == np.float32 and np.array_equal(conf, world["conf"]["000001"])
         votes = np.load(io.BytesIO(c.get(f"{base}/votes").content))
-        assert votes.shape == (3, len(conf)) and np.array_equal(votes, world["votes"]["000001"])
+        assert votes.dtype == np.uint8 and votes.shape == (len(conf),)
+        assert np.array_equal(votes, world["votes"]["000001"])
+        exact_votes = c.get(f"{base}/votes", params={"model_version_id": world["mv1"]})
+        assert np.array_equal(
+            np.load(io.BytesIO(exact_votes.content)), world["votes_exact"]["000001"]
+        )
         missing = f"/api/v1/sequences/{world['sid']}/frames/5/pseudo-label"
         assert_problem(c.get(missing), 404, mentions="pseudo label")
         assert_problem(c.get(f"{base}/pseudo-label", params={"model_version_id": 999999}), 404)
@@ -249,6 +290,32 @@ def test_label_set_rows_are_idempotent(api: Api, world: dict[str, Any]) -> None:
     with session_scope(api.server.database_url) as s:
         n = s.query(SequenceRow).filter(SequenceRow.id == world["sid"]).count()
         rows = s.query(LabelSetFrame).filter(LabelSetFrame.label_set_id == world["set_noisy"]).all()
+        names = {
+            f.id: f.name for f in s.query(FrameRow).filter(FrameRow.sequence_id == world["sid"])
+        }
     assert n == 1 and len(rows) == 5
     assert all(r.coverage is not None and 0.0 < r.coverage < 1.0 for r in rows)
-    assert all(r.disagreement is not None and r.disagreement > 0 for r in rows)
+    for r in rows:  # disagreement = share of points where not all 3 teachers voted k*
+        share = float((world["votes"][names[r.frame_id]] < 3).mean())
+        assert r.disagreement == pytest.approx(share) and 0.0 < share < 1.0
+
+
+def test_write_label_set_frame_rejects_bad_votes(api: Api, world: dict[str, Any]) -> None:
+    with session_scope(api.server.database_url) as s:
+        f = s.query(FrameRow).filter(FrameRow.sequence_id == world["sid"]).first()
+        assert f is not None
+        n = f.point_count
+        lab = np.zeros(n, np.uint32)
+        store = BlobStore(api.server.storage_dir)
+        bad: list[tuple[Any, int | None, str]] = [
+            (np.zeros((3, n), np.uint32), 3, "agreement counts"),  # per-teacher ids: old layout
+            (np.ones(n, np.uint8), None, "n_teachers"),
+            (np.full(n, 4, np.uint8), 3, "0..3"),
+            (np.full(n, 1.0), 3, "integer"),
+        ]
+        for votes, t, msg in bad:
+            with pytest.raises(ValueError, match=msg):
+                write_label_set_frame(
+                    s, store, world["set_noisy"], f.id, lab, None, votes, n_teachers=t
+                )
+        s.rollback()
