@@ -6,6 +6,9 @@ Runs against real uvicorn + a real Celery worker + beat, twice: PostgreSQL with 
 
 from __future__ import annotations
 
+import io
+import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
+from app.storage import BlobStore
 from bench.client import Api
 from tests.integration.worker.conftest import RedisServer, stack
 from tests.support.servers import create_key
@@ -59,6 +63,12 @@ def run_loop(st: Any, data: Path) -> None:
     scan = api.get(first["links"]["scan"])
     labels = np.frombuffer(api.get(first["links"]["pseudo_labels"]), dtype="<u4")
     assert len(scan) == 16 * len(labels) and len(labels) > 0
+    # votes = per-point agreement counts (1..T), the CLI's votes/ file; with T = 2 the review
+    # disagreement 1 - (votes - 1) / (T - 1) is the share of points where one teacher differs.
+    votes = np.load(io.BytesIO(api.get(first["links"]["votes"])))
+    assert votes.dtype == np.uint8 and votes.shape == labels.shape
+    assert votes.min() >= 1 and votes.max() <= 2 and first["stats"]["teachers"] == 2
+    assert first["stats"]["disagreement"] == pytest.approx(float((votes < 2).mean()))
 
     # --- lease conflict: a second reviewer gets 409 until the lease is released
     other = Api(st.base_url, create_key(st.env, "annotator", pid))
@@ -111,9 +121,29 @@ def run_loop(st: Any, data: Path) -> None:
     assert res["promotion"]["teacher"]["incumbent_miou"] is not None
     assert len(api.jobs(pid, type="retrain")) == 1  # no second run from the beat tick
 
+    # --- download: the streamed zip has the CLI's layout and says how to read the votes
+    with zipfile.ZipFile(io.BytesIO(api.get(f"/api/v1/sequences/{s0}/pseudo-labels.zip"))) as zf:
+        manifest = json.loads(zf.read("manifest.json"))
+        sets = {ls["label_set_id"]: ls for ls in manifest["label_sets"]}
+        for ls in sets.values():  # the first pseudo-label run and the retrain's
+            assert ls["n_teachers"] == 2 and ls["theta"] == 0.6
+            assert isinstance(ls["lambda"], float) and ls["method"] == "concordance"
+        pseudo = [f for f in manifest["frames"] if f["source"] == "pseudo"]
+        assert len(pseudo) == 6 and {f["label_set_id"] for f in pseudo} == set(sets)
+        for f in pseudo:
+            v = np.load(io.BytesIO(zf.read(f"sequences/{f['sequence']}/votes/{f['frame']}.npy")))
+            assert v.dtype == np.uint8 and v.shape == (f["points"],) and v.max() <= 2
+
     # --- download: export zip of the latest pseudo-labels
     ex = api.wait_job(api.start_job(pid, "export")["id"], timeout_s=120)
     assert ex["result"]["frames"] == 4  # D^u after retraining: 6 - accepted - corrected
+    store = BlobStore(Path(st.env["CONCORD_STORAGE_DIR"]))
+    with zipfile.ZipFile(io.BytesIO(store.get_bytes(ex["result"]["blob"]))) as zf:
+        (ls,) = json.loads(zf.read("manifest.json"))["label_sets"]
+        assert ls["label_set_id"] == ex["result"]["label_set_id"] and ls["n_teachers"] == 2
+        votes_files = [n for n in zf.namelist() if "/votes/" in n]
+        assert len(votes_files) == 4
+        assert all(np.load(io.BytesIO(zf.read(n))).dtype == np.uint8 for n in votes_files)
 
     # --- job list filters and cancel semantics
     assert {j["type"] for j in api.jobs(pid, status="succeeded")} >= {"train_teachers", "retrain"}
