@@ -61,6 +61,7 @@ class Scale:
     labeled_fraction: float = 0.2
     theta: float = 0.9
     lam: float = 0.1
+    lams: tuple[float, ...] = (0.1, 0.05, 0.0)
     seed: int = 7
     speed_points: int = 120_000
     val_frames: int = 10
@@ -72,7 +73,7 @@ class Scale:
 
 
 QUICK = Scale("segmentation-quick", 2, 1, 1, 20, 16, 256, teacher_epochs=10, val_frames=6)
-FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=35, val_frames=10)
+FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=70, val_frames=10)
 
 
 def network(num_classes: int, past: int, future: int) -> NetworkConfig:
@@ -383,13 +384,34 @@ def run(
     teachers = {"concordance": conc, "ensemble": ens}
     # theta per method, chosen on the validation sequences (never on the frames it labels):
     # the lowest theta whose pseudo-label precision reaches scale.target_precision.
-    val_pls = collect_pseudo(teachers, ct_index, val, cm, scale.lam, None)
-    val_q = {m: pl_quality(p, ground_truth(val, cm), scale.theta, cm) for m, p in val_pls.items()}
+    # lambda of the concordance likewise on validation: the candidate giving the most
+    # pseudo-labels at the target precision (ties keep the paper's 0.1).
+    val_gt = ground_truth(val, cm)
+    lam_cov: dict[float, float] = {}
+    val_q: dict[str, dict[str, Any]] = {}
+    for lam in scale.lams:
+        val_pls = collect_pseudo(teachers, ct_index, val, cm, lam, None)
+        q = pl_quality(val_pls["concordance"], val_gt, scale.theta, cm)
+        th = choose_theta(q["curve"], scale.target_precision)
+        lam_cov[lam] = pl_quality(val_pls["concordance"], val_gt, th, cm)["coverage"]
+        if lam == scale.lam:
+            val_q = {m: pl_quality(p, val_gt, scale.theta, cm) for m, p in val_pls.items()}
+    best_lam = max(lam_cov, key=lambda k: (lam_cov[k], k == scale.lam))
+    val_pls = collect_pseudo(teachers, ct_index, val, cm, best_lam, None)
+    val_q["concordance"] = pl_quality(val_pls["concordance"], val_gt, scale.theta, cm)
     thetas = {m: choose_theta(q["curve"], scale.target_precision) for m, q in val_q.items()}
-    pls = collect_pseudo(teachers, ct_index, split.unlabeled, cm, scale.lam, timer)
+    pls = collect_pseudo(teachers, ct_index, split.unlabeled, cm, best_lam, timer)
     roots = {s.name: s.root for s in train_seqs}
     gts = ground_truth(split.unlabeled, cm)
     quality = {m: pl_quality(p, gts, thetas[m], cm) for m, p in pls.items()}
+    if best_lam != scale.lam:  # also report the paper's lambda, same theta rule
+        val_paper = collect_pseudo(teachers, ct_index, val, cm, scale.lam, None)["concordance"]
+        th_paper = choose_theta(
+            pl_quality(val_paper, val_gt, scale.theta, cm)["curve"], scale.target_precision
+        )
+        paper = collect_pseudo(teachers, ct_index, split.unlabeled, cm, scale.lam, None)
+        q = pl_quality(paper["concordance"], gts, th_paper, cm)
+        quality[f"concordance_lambda_{scale.lam}"] = q
     cov = quality["concordance"]["coverage"]
     equal_cov = {m: precision_at_coverage(q["curve"], cov) for m, q in quality.items()}
 
@@ -410,7 +432,8 @@ def run(
             cm,
             work,
             timer,
-            key=f"theta={thetas[method]:.4f}",
+            key=f"theta={thetas[method]:.4f}"
+            + (f",lambda={best_lam}" if method == "concordance" else ""),
         )
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
     oracle_epochs = max(1, round(student_epochs * n_all / len(oracle_refs)))
@@ -475,7 +498,10 @@ def run(
             "teacher_epochs": scale.teacher_epochs,
             "student_epochs": student_epochs,
             "oracle_epochs": oracle_epochs,
-            "lambda": scale.lam,
+            "lambda": best_lam,
+            "lambda_rule": f"chosen on validation from {list(scale.lams)}: most pseudo-labels "
+            f"at precision >= {scale.target_precision}",
+            "lambda_validation_coverage": lam_cov,
             "theta": thetas,
             "theta_rule": f"per method, lowest theta with validation precision >= "
             f"{scale.target_precision}",
