@@ -562,7 +562,9 @@ def markdown(doc: dict[str, Any]) -> str:
         f"{p['beams']} beams x {p['columns']} columns; {p['labeled_frames']} labeled / "
         f"{p['unlabeled_frames']} unlabeled training frames; "
         f"lambda {p['lambda']}, theta {p['theta']} ({p['theta_rule']}). "
-        f"Total {doc['total_seconds']} s.",
+        f"Wall time of this invocation {doc['total_seconds']} s; sum of stage times "
+        f"{sum(v['seconds'] for v in doc['throughput'].values()):.1f} s (a re-run reuses "
+        "finished trainings with their original timings).",
         "",
         "| model | test mIoU |",
         "|---|---|",
