@@ -24,6 +24,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, File, Path, Query, Request, UploadFile
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 from pydantic import BaseModel
 from sqlalchemy import and_, or_, select
@@ -362,8 +363,11 @@ async def correct(
 ) -> ReviewItemOut:
     """Upload a corrected ``.label``; it becomes the frame's label in D^l."""
     data = await file.read()
-    return _decide(
-        request, session, store, principal, item_id, "correct", data, file.filename or "label"
+    # the decision does blocking database work: keep it off the event loop (SQLite writers
+    # wait on a busy lock, which would stall every other request)
+    return await run_in_threadpool(
+        _decide, request, session, store, principal, item_id, "correct", data,
+        file.filename or "label",
     )
 
 
