@@ -29,17 +29,17 @@ import torch
 from models.atomic import atomic_write_text
 from models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from models.classmap import ClassMap
-from models.concordance import PseudoLabels, apply_threshold
+from models.concordance import IGNORE_ID, PseudoLabels, Theta, apply_threshold, below_threshold
 from models.dataset import FrameRef
 from models.inference import Predictor, PseudoLabelPaths, combine, write_pseudo_labels
-from models.metrics import SegmentationEvaluator, precision_coverage
+from models.metrics import PrecisionCoverage, SegmentationEvaluator, precision_coverage
 from models.networks.config import BackboneConfig, EncoderConfig, NetworkConfig
 from models.networks.registry import build_network, count_parameters
 from models.sequence import Sequence, find_sequences
 from models.splits import make_split
 from models.synth.config import SynthConfig
 from models.synth.generate import generate_dataset
-from models.training import TrainConfig, train
+from models.training import TrainConfig, steps_per_epoch, train
 
 RESULTS = Path(__file__).resolve().parent / "results"
 THETAS = np.round(np.linspace(0.30, 0.99, 24), 4).astype(np.float32)
@@ -69,10 +69,34 @@ class Scale:
     # hundred steps) 5e-3 reached a lower loss in the same steps (docs/ENGINE.md).
     lr: float = 5e-3
     target_precision: float = 0.9
+    # Optimisation steps of every single-scan model (S_20, the three students, the oracle):
+    # the same budget for all, larger than the teachers' (the 90-frame models were
+    # step-limited at 630); epochs are derived per model from its steps per epoch.
+    single_scan_steps: int = 1080
+    # Share of every student batch drawn from D^l (TrainConfig.labeled_fraction_per_batch):
+    # human labels of rare classes are not diluted 5x by the pseudo-labeled frames.
+    student_labeled_fraction: float | None = 0.5
+    # theta per class (lowest theta with validation precision >= target_precision for
+    # that class; classes with fewer than theta_min_points predicted validation points
+    # fall back to the method's global theta), for every method alike.
+    per_class_theta: bool = True
+    theta_min_points: int = 200
     synth: dict[str, Any] = field(default_factory=dict)
 
 
-QUICK = Scale("segmentation-quick", 2, 1, 1, 20, 16, 256, teacher_epochs=10, val_frames=6)
+QUICK = Scale(
+    "segmentation-quick",
+    2,
+    1,
+    1,
+    20,
+    16,
+    256,
+    teacher_epochs=10,
+    val_frames=6,
+    single_scan_steps=40,
+    theta_min_points=50,
+)
 FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=70, val_frames=10)
 
 
@@ -149,7 +173,7 @@ def run_training(
     ckpt.metrics["bench_train_seconds"] = secs
     ckpt.metrics["bench_frames"] = len(refs)
     ckpt.metrics["bench_key"] = key
-    steps = len(ckpt.metrics["loss"]) * -(-len(refs) // cfg.batch_size)
+    steps = len(ckpt.metrics["loss"]) * steps_per_epoch(cfg, refs)
     if cached is None:
         save_checkpoint(path, ckpt)
     timer.add(
@@ -169,7 +193,8 @@ def _cached(path: Path, cfg: TrainConfig, frames: int, key: str) -> Checkpoint |
     if not path.is_file():
         return None
     old = load_checkpoint(path)
-    same = old.train_config == cfg.model_dump(mode="json") and old.epoch == cfg.epochs
+    # validated, so checkpoints from before a new TrainConfig field (at its default) match
+    same = TrainConfig.model_validate(old.train_config) == cfg and old.epoch == cfg.epochs
     same = same and old.metrics.get("bench_frames") == frames
     return old if same and old.metrics.get("bench_key", "") == key else None
 
@@ -225,19 +250,23 @@ def collect_pseudo(
 def pl_quality(
     pls: dict[tuple[str, int], PseudoLabels],
     gts: dict[tuple[str, int], np.ndarray],
-    theta: float,
+    theta: float | np.ndarray,
     classmap: ClassMap,
 ) -> dict[str, Any]:
+    """Quality at ``theta`` (a float or a (K,) per-class array) and the curve over the
+    global THETAS; ``per_class`` holds predicted / correct point counts per class."""
     keys = sorted(pls)
     pred = np.concatenate([pls[k].label for k in keys])
     conf = np.concatenate([pls[k].confidence for k in keys])
     gt = np.concatenate([gts[k] for k in keys])
-    curve = precision_coverage(pred, conf, gt, THETAS, num_classes=classmap.num_classes)
-    at = precision_coverage(
-        pred, conf, gt, np.array([theta], np.float32), num_classes=classmap.num_classes
-    )
+    K = classmap.num_classes
+    curve = precision_coverage(pred, conf, gt, THETAS, num_classes=K)
+    # thresholded labels at theta, then everything non-ignored counts as kept
+    kept = np.where(below_threshold(conf, pred, theta, K), 0, pred)
+    at = precision_coverage(kept, conf, gt, np.array([0.0], np.float32), num_classes=K)
+    th = np.asarray(theta)
     return {
-        "theta": theta,
+        "theta": float(th) if th.ndim == 0 else [round(float(x), 4) for x in th],
         "miou": float(at["miou"][0]),
         "precision": float(at["precision"][0]),
         "coverage": float(at["coverage"][0]),
@@ -251,6 +280,36 @@ def ground_truth(refs: list[FrameRef], classmap: ClassMap) -> dict[tuple[str, in
         (Path(r.sequence).name, r.index): classmap.to_train(Sequence(r.sequence).labels(r.index))
         for r in refs
     }
+
+
+def choose_theta_per_class(
+    pls: dict[tuple[str, int], PseudoLabels],
+    gts: dict[tuple[str, int], np.ndarray],
+    target_precision: float,
+    fallback: float,
+    min_points: int,
+    num_classes: int,
+) -> np.ndarray:
+    """(K,) float32 theta: per class k, the lowest of THETAS at which the points labeled
+    k with c >= theta reach ``target_precision`` on validation (else the most precise
+    theta); ``fallback`` for the ignore class and classes predicted on fewer than
+    ``min_points`` validation points (too few to estimate a precision)."""
+    keys = sorted(pls)
+    pred = np.concatenate([pls[k].label for k in keys])
+    conf = np.concatenate([pls[k].confidence for k in keys])
+    gt = np.concatenate([gts[k] for k in keys])
+    acc = PrecisionCoverage(THETAS, num_classes)
+    acc.add(pred, conf, gt)
+    cm = acc.confusion()  # (J, K, K), rows = prediction; THETAS ascending
+    kept = cm.sum(axis=2)  # (J, K)
+    correct = np.diagonal(cm, axis1=1, axis2=2)  # (J, K)
+    prec = np.where(kept > 0, correct / np.maximum(kept, 1), 0.0)
+    ok = prec >= target_precision
+    first_ok = np.where(ok.any(axis=0), ok.argmax(axis=0), prec.argmax(axis=0))
+    theta = THETAS[first_ok].astype(np.float32)
+    theta[kept[0] < min_points] = fallback
+    theta[IGNORE_ID] = fallback
+    return theta
 
 
 def choose_theta(curve: dict[str, list[float]], target_precision: float) -> float:
@@ -272,7 +331,7 @@ def precision_at_coverage(curve: dict[str, list[float]], coverage: float) -> flo
 def write_pl_folder(
     out: Path,
     pls: dict[tuple[str, int], PseudoLabels],
-    theta: float,
+    theta: Theta,
     classmap: ClassMap,
     roots: dict[str, Path],
 ) -> list[FrameRef]:
@@ -280,7 +339,9 @@ def write_pl_folder(
     for (name, i), pl in sorted(pls.items()):
         seq = Sequence(roots[name])
         fname = seq.frame_names[i]
-        write_pseudo_labels(out, name, fname, apply_threshold(pl, theta), classmap)
+        assert theta is not None
+        thr = apply_threshold(pl, theta, num_classes=classmap.num_classes)
+        write_pseudo_labels(out, name, fname, thr, classmap)
         p = PseudoLabelPaths.of(out, name, fname)
         refs.append(FrameRef(seq.root, i, labels=p.labels, confidence=p.confidence))
     return refs
@@ -357,9 +418,6 @@ def run(
         )
 
     models: dict[str, Predictor] = {}
-    models["supervised_20"] = run_training(
-        "supervised_20", cfg(0, 0, scale.teacher_epochs), split.labeled, val, cm, work, timer
-    )
     for n in (1, 2, 3):
         models[f"teacher_{n}"] = run_training(
             f"teacher_{n}", cfg(n, n, scale.teacher_epochs), split.labeled, val, cm, work, timer
@@ -399,11 +457,21 @@ def run(
     best_lam = max(lam_cov, key=lambda k: (lam_cov[k], k == scale.lam))
     val_pls = collect_pseudo(teachers, ct_index, val, cm, best_lam, None)
     val_q["concordance"] = pl_quality(val_pls["concordance"], val_gt, scale.theta, cm)
-    thetas = {m: choose_theta(q["curve"], scale.target_precision) for m, q in val_q.items()}
+    global_thetas = {m: choose_theta(q["curve"], scale.target_precision) for m, q in val_q.items()}
+    thetas: dict[str, float | np.ndarray] = dict(global_thetas)
+    if scale.per_class_theta:
+        thetas = {
+            m: choose_theta_per_class(
+                p, val_gt, scale.target_precision, global_thetas[m], scale.theta_min_points, K
+            )
+            for m, p in val_pls.items()
+        }
     pls = collect_pseudo(teachers, ct_index, split.unlabeled, cm, best_lam, timer)
     roots = {s.name: s.root for s in train_seqs}
     gts = ground_truth(split.unlabeled, cm)
     quality = {m: pl_quality(p, gts, thetas[m], cm) for m, p in pls.items()}
+    # the same pseudo-labels at each method's single global theta, for comparison
+    quality_global = {m: pl_quality(p, gts, global_thetas[m], cm) for m, p in pls.items()}
     if best_lam != scale.lam:  # also report the paper's lambda, same theta rule
         val_paper = collect_pseudo(teachers, ct_index, val, cm, scale.lam, None)["concordance"]
         th_paper = choose_theta(
@@ -412,34 +480,45 @@ def run(
         paper = collect_pseudo(teachers, ct_index, split.unlabeled, cm, scale.lam, None)
         q = pl_quality(paper["concordance"], gts, th_paper, cm)
         quality[f"concordance_lambda_{scale.lam}"] = q
-    cov = quality["concordance"]["coverage"]
+    # equal-coverage comparison along the global-theta curves, at the coverage the
+    # concordance reaches with its validation-chosen global theta
+    cov = quality_global["concordance"]["coverage"]
     equal_cov = {m: precision_at_coverage(q["curve"], cov) for m, q in quality.items()}
 
     # Every single-scan model (S_20, the three students, the oracle) gets the same number of
     # optimisation steps: at these CPU budgets the networks are step-limited, so unequal
     # steps would measure the budget, not the labels.
-    n_all = len(split.labeled) + len(split.unlabeled)
-    student_epochs = max(1, round(scale.teacher_epochs * len(split.labeled) / n_all))
+    def single_scan(refs: list[FrameRef], **update: Any) -> TrainConfig:
+        c = cfg(0, 0, 1).model_copy(update=update)
+        epochs = max(1, round(scale.single_scan_steps / steps_per_epoch(c, refs)))
+        return c.model_copy(update={"epochs": epochs})
+
+    s20_cfg = single_scan(split.labeled)
+    models["supervised_20"] = run_training(
+        "supervised_20", s20_cfg, split.labeled, val, cm, work, timer
+    )
+    student_epochs = 0
     for method in ("concordance", "ct", "ensemble"):
         refs = split.labeled + write_pl_folder(
             work / f"PL-{method}", pls[method], thetas[method], cm, roots
         )
+        scfg = single_scan(refs, labeled_fraction_per_batch=scale.student_labeled_fraction)
+        student_epochs = scfg.epochs
+        th_key = np.asarray(thetas[method]).round(4).tolist()
         models[f"student_{method}"] = run_training(
             f"student_{method}",
-            cfg(0, 0, student_epochs),
+            scfg,
             refs,
             val,
             cm,
             work,
             timer,
-            key=f"theta={thetas[method]:.4f}"
-            + (f",lambda={best_lam}" if method == "concordance" else ""),
+            key=f"theta={th_key}" + (f",lambda={best_lam}" if method == "concordance" else ""),
         )
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
-    oracle_epochs = max(1, round(student_epochs * n_all / len(oracle_refs)))
-    models["oracle"] = run_training(
-        "oracle", cfg(0, 0, oracle_epochs), oracle_refs, val, cm, work, timer
-    )
+    oracle_cfg = single_scan(oracle_refs)
+    oracle_epochs = oracle_cfg.epochs
+    models["oracle"] = run_training("oracle", oracle_cfg, oracle_refs, val, cm, work, timer)
 
     ens_pred = ens  # E^{3,3,3} evaluated as the mean of its members' probabilities
     miou: dict[str, float] = {}
@@ -502,9 +581,18 @@ def run(
             "lambda_rule": f"chosen on validation from {list(scale.lams)}: most pseudo-labels "
             f"at precision >= {scale.target_precision}",
             "lambda_validation_coverage": lam_cov,
-            "theta": thetas,
-            "theta_rule": f"per method, lowest theta with validation precision >= "
-            f"{scale.target_precision}",
+            "theta": {m: np.asarray(t).round(4).tolist() for m, t in thetas.items()},
+            "theta_global": global_thetas,
+            "theta_rule": (
+                f"per method and per class, lowest theta with validation precision >= "
+                f"{scale.target_precision} for that class (global rule for classes with < "
+                f"{scale.theta_min_points} predicted validation points)"
+                if scale.per_class_theta
+                else f"per method, lowest theta with validation precision >= "
+                f"{scale.target_precision}"
+            ),
+            "single_scan_steps": scale.single_scan_steps,
+            "student_labeled_fraction_per_batch": scale.student_labeled_fraction,
             "seed": scale.seed,
             "synth_overrides": scale.synth,
             "absent_classes": split.absent_classes,
@@ -513,15 +601,10 @@ def run(
         },
         "miou": {k: round(v, 4) for k, v in miou.items()},
         "pseudo_labels": {
-            m: {
-                "miou": round(q["miou"], 4),
-                "coverage": round(q["coverage"], 4),
-                "precision": round(q["precision"], 4),
-                "theta": q["theta"],
-                "precision_at_concordance_coverage": round(equal_cov[m], 4),
-            }
+            m: {**_pl_summary(q), "precision_at_concordance_coverage": round(equal_cov[m], 4)}
             for m, q in quality.items()
         },
+        "pseudo_labels_global_theta": {m: _pl_summary(q) for m, q in quality_global.items()},
         "pseudo_label_curves": {m: q["curve"] for m, q in quality.items()},
         "gap_closure": round(gap, 4),
         "throughput": timer.stages,
@@ -547,8 +630,21 @@ def run(
     return doc
 
 
+def _pl_summary(q: dict[str, Any]) -> dict[str, Any]:
+    return {
+        k: q[k] if k == "theta" else round(q[k], 4)
+        for k in ("miou", "coverage", "precision", "theta")
+    }
+
+
 def _details(stage: dict[str, Any]) -> str:
     return ", ".join(f"{a}={b}" for a, b in stage.items() if a != "seconds")
+
+
+def _theta_text(theta: float | list[float]) -> str:
+    if isinstance(theta, list):
+        return f"per class {min(theta[1:])}-{max(theta[1:])}"
+    return str(theta)
 
 
 def markdown(doc: dict[str, Any]) -> str:
@@ -561,7 +657,10 @@ def markdown(doc: dict[str, Any]) -> str:
         f"{p['test_sequences']} test sequences x {p['frames_per_sequence']} frames, "
         f"{p['beams']} beams x {p['columns']} columns; {p['labeled_frames']} labeled / "
         f"{p['unlabeled_frames']} unlabeled training frames; "
-        f"lambda {p['lambda']}, theta {p['theta']} ({p['theta_rule']}). "
+        f"lambda {p['lambda']}; theta {p['theta_rule']}, global theta "
+        f"{p.get('theta_global', p['theta'])}; {p.get('single_scan_steps', '?')} steps per "
+        f"single-scan model, student batches {p.get('student_labeled_fraction_per_batch')} "
+        "from D^l. "
         f"Wall time of this invocation {doc['total_seconds']} s; sum of stage times "
         f"{sum(v['seconds'] for v in doc['throughput'].values()):.1f} s (a re-run reuses "
         "finished trainings with their original timings).",
@@ -576,9 +675,18 @@ def markdown(doc: dict[str, Any]) -> str:
         "|---|---|---|---|---|---|",
         *[
             f"| {m} | {q['miou']:.4f} | {q['precision']:.4f} | {q['coverage']:.4f} | "
-            f"{q['theta']} | "
+            f"{_theta_text(q['theta'])} | "
             f"{q['precision_at_concordance_coverage']:.4f} |"
             for m, q in doc["pseudo_labels"].items()
+        ],
+        "",
+        "At each method's single global theta (same pseudo-labels):",
+        "",
+        "| pseudo-labels | mIoU | precision | coverage | theta |",
+        "|---|---|---|---|---|",
+        *[
+            f"| {m} | {q['miou']:.4f} | {q['precision']:.4f} | {q['coverage']:.4f} | {q['theta']} |"
+            for m, q in doc.get("pseudo_labels_global_theta", {}).items()
         ],
         "",
         "| stage | seconds | details |",

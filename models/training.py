@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from models.checkpoint import Checkpoint, save_checkpoint
 from models.classmap import ClassMap
@@ -51,6 +51,19 @@ class TrainConfig(BaseModel):
     )
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     search_workers: int = Field(1, ge=-1, description="cKDTree query workers (-1: all cores).")
+    labeled_fraction_per_batch: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="Share of every batch drawn from the human-labeled frames (FrameRef "
+        "without a confidence file), oversampled; None: plain shuffling of all frames.",
+    )
+
+    @model_validator(mode="after")
+    def _mixing_needs_two_per_batch(self) -> TrainConfig:
+        if self.labeled_fraction_per_batch is not None and self.batch_size < 2:
+            raise ValueError("labeled_fraction_per_batch needs batch_size >= 2")
+        return self
 
 
 def _autocast(cfg: TrainConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:
@@ -67,6 +80,51 @@ def _epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
 def _batches(order: np.ndarray, size: int) -> Iterator[np.ndarray]:
     for s in range(0, len(order), size):
         yield order[s : s + size]
+
+
+def _mix_split(config: TrainConfig, data: list[FrameRef]) -> tuple[np.ndarray, np.ndarray, int]:
+    """Indices of human-labeled (no confidence file) and pseudo-labeled frames, and the
+    number of labeled frames per batch (0: no mixing, plain batches over all frames)."""
+    frac = config.labeled_fraction_per_batch
+    labeled = np.array([r.confidence is None for r in data], dtype=bool)
+    lab, pseudo = np.flatnonzero(labeled), np.flatnonzero(~labeled)
+    if frac is None or len(lab) == 0 or len(pseudo) == 0:
+        return lab, pseudo, 0
+    b = config.batch_size
+    return lab, pseudo, min(b - 1, max(1, round(frac * b)))
+
+
+def steps_per_epoch(config: TrainConfig, data: list[FrameRef]) -> int:
+    """Optimisation steps in one epoch of ``data`` under ``config``.
+
+    Plain batches: ``ceil(len(data) / batch_size)``. With ``labeled_fraction_per_batch``
+    an epoch is one pass over the pseudo-labeled frames, ``batch_size - n_l`` of them per
+    batch, while the ``n_l`` labeled frames per batch cycle (oversampled) through D^l.
+    """
+    _, pseudo, n_l = _mix_split(config, data)
+    if n_l == 0:
+        return -(-len(data) // config.batch_size)
+    return -(-len(pseudo) // (config.batch_size - n_l))
+
+
+def epoch_batches(config: TrainConfig, data: list[FrameRef], epoch: int) -> list[np.ndarray]:
+    """Index batches of ``epoch`` (deterministic in (seed, epoch) alone: resumable).
+
+    Plain: a permutation of all frames cut into ``batch_size`` chunks. Mixed: each batch
+    holds ``n_l`` labeled frames (consecutive permutations of D^l, so each labeled frame
+    recurs about equally often) and ``batch_size - n_l`` pseudo-labeled ones.
+    """
+    lab, pseudo, n_l = _mix_split(config, data)
+    if n_l == 0:
+        return list(_batches(_epoch_order(len(data), config.seed, epoch), config.batch_size))
+    steps = steps_per_epoch(config, data)
+    rng = np.random.default_rng([config.seed, epoch, 2])
+    reps = -(-steps * n_l // len(lab))
+    lab_order = lab[np.concatenate([rng.permutation(len(lab)) for _ in range(reps)])]
+    ps = list(
+        _batches(pseudo[_epoch_order(len(pseudo), config.seed, epoch)], config.batch_size - n_l)
+    )
+    return [np.concatenate([lab_order[s * n_l : (s + 1) * n_l], p]) for s, p in enumerate(ps)]
 
 
 def evaluate_refs(
@@ -109,8 +167,8 @@ def train(
     torch.manual_seed(config.seed)
     net = build_network(config.network).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    steps_per_epoch = -(-len(data) // config.batch_size)
-    total = steps_per_epoch * config.epochs
+    per_epoch = steps_per_epoch(config, data)
+    total = per_epoch * config.epochs
     sched: torch.optim.lr_scheduler.LRScheduler = (
         torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=config.lr * 0.02)
         if config.schedule == "cosine"
@@ -130,13 +188,13 @@ def train(
         start_epoch = resume.epoch
     ds = WindowDataset(data, config.network, classmap, workers=config.search_workers)
     ckpt = Checkpoint(config.network, classmap.to_yaml(), {}, config.model_dump(mode="json"))
-    step = start_epoch * steps_per_epoch
+    step = start_epoch * per_epoch
     for epoch in range(start_epoch, config.epochs):
         t0 = time.perf_counter()
         net.train()
         rng = np.random.default_rng([config.seed, epoch, 1])
         losses = []
-        for idx in _batches(_epoch_order(len(ds), config.seed, epoch), config.batch_size):
+        for idx in epoch_batches(config, data, epoch):
             batch = collate([augment(ds[int(i)], config.augment, rng) for i in idx])
             assert batch.labels is not None and batch.weights is not None
             inp = batch.inp.to(device)

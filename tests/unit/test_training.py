@@ -13,7 +13,7 @@ from models.classmap import ClassMap
 from models.dataset import AugmentConfig, FrameRef, WindowDataset, load_targets
 from models.errors import DataError, LabelCountError
 from models.formats.semantickitti import write_label
-from models.training import TrainConfig, train
+from models.training import TrainConfig, epoch_batches, steps_per_epoch, train
 from tests.unit.engine_data import make_sequence, tiny_network
 
 CM = ClassMap.builtin()
@@ -129,3 +129,49 @@ def test_label_override_and_bad_sizes_are_named(seq: Path, tmp_path: Path) -> No
 def test_class_count_mismatch_is_refused(seq: Path) -> None:
     with pytest.raises(ValueError, match="classes"):
         train(_cfg(network=tiny_network(num_classes=5)), [FrameRef(seq, 0)], CM)
+
+
+def _mixed_refs(seq: Path, tmp_path: Path) -> list[FrameRef]:
+    """Frame 0 human-labeled, frames 1-3 pseudo-labeled (own labels, c = 0.5)."""
+    refs = [FrameRef(seq, 0)]
+    for i in (1, 2, 3):
+        n = len(np.fromfile(seq / "velodyne" / f"{i:06d}.bin", dtype=np.float32)) // 4
+        conf = tmp_path / f"c{i}.npy"
+        np.save(conf, np.full(n, 0.5, np.float32))
+        refs.append(FrameRef(seq, i, confidence=conf))
+    return refs
+
+
+def test_labeled_fraction_per_batch_mixes_every_batch(seq: Path, tmp_path: Path) -> None:
+    refs = _mixed_refs(seq, tmp_path)
+    fake = refs + [FrameRef(seq, 9, confidence=refs[1].confidence) for _ in range(5)]  # 1 + 8
+    cfg = _cfg(batch_size=4, labeled_fraction_per_batch=0.5)
+    assert steps_per_epoch(cfg, fake) == 4  # 8 pseudo frames, 2 per batch
+    for epoch in (0, 1):
+        batches = epoch_batches(cfg, fake, epoch)
+        assert [len(b) for b in batches] == [4, 4, 4, 4]
+        assert all((b[:2] == 0).all() for b in batches)  # the one labeled frame, oversampled
+        assert sorted(np.concatenate([b[2:] for b in batches])) == list(range(1, 9))
+    assert not all(
+        (a == b).all()
+        for a, b in zip(epoch_batches(cfg, fake, 0), epoch_batches(cfg, fake, 1), strict=True)
+    )
+    plain = _cfg(batch_size=4)
+    assert steps_per_epoch(plain, fake) == 3
+    assert sorted(np.concatenate(epoch_batches(plain, fake, 0))) == list(range(9))
+    # only one kind of frame present: plain batches, whatever the option says
+    assert steps_per_epoch(cfg, refs[1:]) == 1
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=1, labeled_fraction_per_batch=0.5)
+
+
+def test_labeled_fraction_per_batch_trains_deterministically(seq: Path, tmp_path: Path) -> None:
+    refs = _mixed_refs(seq, tmp_path)
+    cfg = _cfg(epochs=1, batch_size=2, labeled_fraction_per_batch=0.5)
+    seen: list[tuple[int, int]] = []
+    a = train(cfg, refs, CM, progress=lambda e, s, t, loss: seen.append((s, t)))
+    assert seen == [(1, 3), (2, 3), (3, 3)]  # 3 pseudo frames, 1 per batch
+    b = train(cfg, refs, CM)
+    assert _same_weights(a.state_dict, b.state_dict)
+    c = train(_cfg(epochs=1, batch_size=2), refs, CM)
+    assert not _same_weights(a.state_dict, c.state_dict)
