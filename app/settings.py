@@ -64,6 +64,26 @@ class Settings(BaseSettings):
     review_rare_class_freq: float = 0.01
     demo_sequences: int = 3
     demo_frames: int = 20
+    # Training budget (issue 5). CPU trainings are step-limited, so a step budget keeps the
+    # cost of a run fixed as D^l grows; None keeps ``train_epochs``.
+    train_steps: int | None = Field(
+        None, ge=1, description="Optimiser steps per training run (overrides train_epochs)."
+    )
+    train_lr: float = Field(1e-3, gt=0, description="Adam learning rate of worker trainings.")
+    train_batch_size: int = Field(2, ge=1, description="Windows per step of worker trainings.")
+    # `make demo` (bench/demo.py): sized to run the loop in well under 10 min on 2 cores
+    # with models that visibly learn (bench/segmentation.py's scan size and lr).
+    demo_beams: int = 16
+    demo_columns: int = 256
+    # Measured on the demo data (T_{-1:1}, 8 labeled frames, equal compute): batch 1 x 240
+    # steps reached val mIoU 0.110 at lr 5e-3 and 0.135 at 1e-2; batch 2 x 120: 0.060.
+    demo_train_steps: int = 320
+    demo_train_lr: float = 1e-2
+    demo_train_batch_size: int = 1
+    demo_theta: float = 0.9
+    demo_accept_agreement: float = Field(
+        0.8, description="Stand-in reviewer accepts a frame whose kept points agree this much."
+    )
 
     # Data validation (issue 2): |R^T R - I| and |det R - 1| allowed in a rigid pose or Tr;
     # poses on disk carry ~7 significant digits, so 1e-3 only flags real scale/shear.

@@ -37,11 +37,10 @@ from bench.client import Api
 BIN = Path(sys.executable).parent
 CONCORD = str(BIN / "concord")
 ROOT = Path("demo-data")
-AGREE_ACCEPT = 0.85  # stand-in reviewer: accept when >= 85 % of kept points match the truth
-REJECT_BELOW_COVERAGE = 0.05  # ...and reject frames where almost every point is don't-care
+# Stand-in reviewer: accept when >= settings.demo_accept_agreement of the kept points match
+# the truth, correct otherwise, and reject frames where almost every point is don't-care.
+REJECT_BELOW_COVERAGE = 0.05
 MAX_REJECTS = 2
-# Few epochs on few frames give soft teachers: a lower theta keeps some pseudo-labels.
-DEMO_THETA = 0.4
 
 
 def _free_port() -> int:
@@ -52,14 +51,17 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _env(data: Path, port: int) -> dict[str, str]:
+def _env(data: Path, port: int, cfg: Any) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("CONCORD_")}
     env.update(
         {
             "CONCORD_DATA_DIR": str(data.resolve()),
             "CONCORD_PORT": str(port),
             "CONCORD_TORCH_THREADS": "1",
-            "CONCORD_TRAIN_EPOCHS": os.environ.get("CONCORD_TRAIN_EPOCHS", "6"),
+            # A fixed step budget per training (teachers, student, retraining alike).
+            "CONCORD_TRAIN_STEPS": str(cfg.demo_train_steps),
+            "CONCORD_TRAIN_LR": str(cfg.demo_train_lr),
+            "CONCORD_TRAIN_BATCH_SIZE": str(cfg.demo_train_batch_size),
             "CONCORD_RETRAIN_CHECK_INTERVAL_S": "5",
             "CONCORD_LOG_LEVEL": "WARNING",
             "CONCORD_DEVICE": "cpu",
@@ -144,7 +146,8 @@ def run(root: Path = ROOT) -> dict[str, Any]:
     ):
         subprocess.run(
             [CONCORD, "synth", str(out), "--sequences", str(seqs_n), "--frames", str(frames_n),
-             "--seed", str(seed), "--beams", "32", "--columns", "512", "--quiet"],
+             "--seed", str(seed), "--beams", str(cfg.demo_beams),
+             "--columns", str(cfg.demo_columns), "--quiet"],
             check=True,
         )  # fmt: skip
     shutil.move(
@@ -153,7 +156,7 @@ def run(root: Path = ROOT) -> dict[str, Any]:
     shutil.rmtree(root / "val")
     seq_dirs = sorted((synth / "sequences").iterdir())
     port = _free_port()
-    env = _env(data, port)
+    env = _env(data, port, cfg)
     log = open(root / "concord-up.log", "wb")  # noqa: SIM115 (closed in finally)
     up = subprocess.Popen(
         [CONCORD, "up"], env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
@@ -169,7 +172,7 @@ def run(root: Path = ROOT) -> dict[str, Any]:
         api = Api(base, key, timeout=300)
         review_n = max(4, n_frames // 4)
         project = api.create_project(
-            "demo", teacher_ranges=[1, 2, 3], student_past=1, theta=DEMO_THETA,
+            "demo", teacher_ranges=[1, 2, 3], student_past=1, theta=cfg.demo_theta,
             retrain_after_n_accepted=review_n,
         )  # fmt: skip
         pid = project["id"]
@@ -240,6 +243,7 @@ def run(root: Path = ROOT) -> dict[str, Any]:
         t0 = time.perf_counter()
         decisions = {"accept": 0, "correct": 0, "reject": 0}
         reviewed = 0
+        agreements: list[float] = []
         for item in list(api.review_queue(pid)):
             if decisions["accept"] + decisions["correct"] >= review_n:
                 break
@@ -253,10 +257,11 @@ def run(root: Path = ROOT) -> dict[str, Any]:
                 float(np.mean((pred[keep] & 0xFFFF) == (gt[keep] & 0xFFFF))) if keep.any() else 0.0
             )
             coverage = float(keep.mean())
+            agreements.append(round(agree, 3))
             if coverage < REJECT_BELOW_COVERAGE and decisions["reject"] < MAX_REJECTS:
                 api.decide(item["id"], "reject")
                 decisions["reject"] += 1
-            elif agree >= AGREE_ACCEPT:
+            elif agree >= cfg.demo_accept_agreement:
                 api.decide(item["id"], "accept")
                 decisions["accept"] += 1
             else:
@@ -287,8 +292,10 @@ def run(root: Path = ROOT) -> dict[str, Any]:
         new_ids = set(rt["result"]["teachers"])
         report: dict[str, Any] = {
             "dataset": {"training_sequences": n_seq - 1, "frames_per_sequence": n_frames,
-                        "validation_frames": n_val, "beams": 32, "columns": 512,
-                        "epochs": int(env["CONCORD_TRAIN_EPOCHS"])},
+                        "validation_frames": n_val, "beams": cfg.demo_beams,
+                        "columns": cfg.demo_columns, "train_steps": cfg.demo_train_steps,
+                        "train_lr": cfg.demo_train_lr,
+                        "train_batch_size": cfg.demo_train_batch_size},
             "frames_per_split": splits,
             "miou": {
                 "teachers_before": _mean_val(first_teachers, "teacher"),
@@ -309,7 +316,9 @@ def run(root: Path = ROOT) -> dict[str, Any]:
             },
             "pseudo_labels": {"before_retraining": quality0, "after_retraining": quality1,
                               "theta": project["theta"]},
-            "review": {"reviewed": reviewed, **decisions, "policy_n": review_n},
+            "review": {"reviewed": reviewed, **decisions, "policy_n": review_n,
+                       "accept_agreement": cfg.demo_accept_agreement,
+                       "agreement_per_item": agreements},
             "retraining": {"job": rt["id"], "trigger": rt["result"]["trigger"],
                            "promotion": rt["result"]["promotion"]},
             "download": {"zip_bytes": len(final_zip), "path": str(root / "pseudo-labels.zip")},
@@ -323,6 +332,62 @@ def run(root: Path = ROOT) -> dict[str, Any]:
         log.close()
 
 
+def _f(v: float | None, nd: int = 3) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The printed report: short tables of what ``demo-report.json`` holds."""
+    m, q, r, d = report["miou"], report["pseudo_labels"], report["review"], report["dataset"]
+    prom = report["retraining"]["promotion"]
+    lines = [
+        "Concord demo report (also in demo-report.json)",
+        f"data: {d['training_sequences']} training sequences x {d['frames_per_sequence']} "
+        f"frames + {d['validation_frames']} validation frames, {d['beams']} beams x "
+        f"{d['columns']} columns; {d['train_steps']} Adam steps of {d['train_batch_size']} "
+        f"window(s) per training, lr {d['train_lr']}",
+        "frames per split: " + ", ".join(f"{k} {v}" for k, v in report["frames_per_split"].items()),
+        "",
+        "| validation mIoU | first training | retraining (candidate) | promoted now |",
+        "|---|---|---|---|",
+        f"| teachers (mean) | {_f(m['teachers_before'])} | {_f(m['teachers_after_candidate'])} "
+        f"| {_f(m['teachers_promoted_now'])} |",
+        f"| student | {_f(m['student_before'])} | {_f(m['student_after_candidate'])} "
+        f"| {_f(m['student_promoted_now'])} |",
+        "teachers before, each: "
+        + ", ".join(f"T{k} {_f(v)}" for k, v in m["teachers_before_each"].items()),
+        "",
+        f"| pseudo-labels (D^u, theta {q['theta']}) | frames | coverage | mIoU vs truth "
+        "| precision |",
+        "|---|---|---|---|---|",
+    ]
+    for when in ("before_retraining", "after_retraining"):
+        x = q[when]
+        lines.append(
+            f"| {when.replace('_', ' ')} | {x['frames']} | {_f(x['coverage'])} "
+            f"| {_f(x['miou_on_kept'])} | {_f(x['precision_on_kept'])} |"
+        )
+    lines += [
+        "",
+        f"review (stand-in reviewer: accept when >= {r['accept_agreement']:.0%} of kept points "
+        f"agree with the truth, else correct): {r['reviewed']} reviewed, {r['accept']} "
+        f"accepted, {r['correct']} corrected, {r['reject']} rejected; agreement per item "
+        f"{r['agreement_per_item']}",
+        f"retraining: job {report['retraining']['job']} triggered by "
+        f"{report['retraining']['trigger']} (policy N = {r['policy_n']})",
+    ]
+    for role in ("teacher", "student"):
+        p = prom[role]
+        verdict = "promoted" if p.get("promote") else "kept the current one"
+        lines.append(
+            f"  {role}: candidate {_f(p.get('candidate_miou'))} vs promoted "
+            f"{_f(p.get('incumbent_miou'))} -> {verdict} ({p.get('reason')})"
+        )
+    lines += ["", "| job / stage | seconds |", "|---|---|"]
+    lines += [f"| {k.removesuffix('_s')} | {v:.1f} |" for k, v in report["timings_s"].items()]
+    return "\n".join(lines)
+
+
 def main() -> None:
     try:
         report = run()
@@ -331,23 +396,7 @@ def main() -> None:
         raise SystemExit(1) from None
     text = json.dumps(report, indent=2)
     Path("demo-report.json").write_text(text + "\n", "utf-8")
-    m, q = report["miou"], report["pseudo_labels"]
-    print("\nConcord demo report (also in demo-report.json)")
-    print(f"  frames per split: {report['frames_per_split']}")
-    print(
-        f"  teacher mIoU (val) before: {m['teachers_before']}"
-        f"  after: {m['teachers_after_candidate']}"
-    )
-    print(
-        f"  student mIoU (val) before: {m['student_before']}  after: {m['student_after_candidate']}"
-    )
-    for when in ("before_retraining", "after_retraining"):
-        print(f"  pseudo-labels {when}: coverage {q[when]['coverage']:.3f}, "
-              f"mIoU on kept points {q[when]['miou_on_kept']}, "
-              f"precision {q[when]['precision_on_kept']}")  # fmt: skip
-    print(f"  review: {report['review']}")
-    print(f"  promotion: {json.dumps(report['retraining']['promotion'])}")
-    print(f"  timings (s): {report['timings_s']}")
+    print("\n" + format_report(report))
 
 
 if __name__ == "__main__":

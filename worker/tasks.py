@@ -122,8 +122,17 @@ def _val_refs(view: ProjectView, store: BlobStore) -> list[FrameRef]:
     ]
 
 
-def _epochs(ctx: JobContext) -> int:
-    return int(ctx.job.params.get("epochs") or ctx.settings.train_epochs)
+def _epochs(ctx: JobContext, n_frames: int, batch_size: int) -> int:
+    """Epochs of a run on ``n_frames``: job param ``epochs``, else a step budget (job param
+    or ``train_steps``) spread over ``ceil(n_frames / batch_size)`` steps per epoch, else
+    ``train_epochs``."""
+    if ctx.job.params.get("epochs"):
+        return int(ctx.job.params["epochs"])
+    steps = ctx.job.params.get("steps") or ctx.settings.train_steps
+    if steps:
+        per_epoch = max(1, -(-n_frames // batch_size))
+        return max(1, round(int(steps) / per_epoch))
+    return ctx.settings.train_epochs
 
 
 def _train_one(
@@ -134,9 +143,12 @@ def _train_one(
     val: list[FrameRef],
     classmap: ClassMap,
 ) -> Checkpoint:
+    batch = int(ctx.job.params.get("batch_size") or ctx.settings.train_batch_size)
     cfg = TrainConfig(
         network=net,
-        epochs=_epochs(ctx),
+        epochs=_epochs(ctx, len(data), batch),
+        batch_size=batch,
+        lr=float(ctx.job.params.get("lr") or ctx.settings.train_lr),
         seed=int(ctx.job.params.get("seed", 0)),
         device=ctx.settings.device,
     )
