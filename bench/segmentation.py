@@ -79,7 +79,7 @@ class Scale:
     # theta per class (lowest theta with validation precision >= target_precision for
     # that class; classes with fewer than theta_min_points predicted validation points
     # fall back to the method's global theta), for every method alike.
-    per_class_theta: bool = True
+    per_class_theta: bool = False
     theta_min_points: int = 200
     synth: dict[str, Any] = field(default_factory=dict)
 
