@@ -32,6 +32,7 @@ test-fast: install services
 lint: install
 	$(BIN)/ruff check .
 	$(BIN)/mypy models
+	$(BIN)/mypy app worker
 
 bench-quick: install
 	$(BIN)/python -m bench.run --quick

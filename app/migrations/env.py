@@ -8,8 +8,9 @@ from app.db.session import get_engine
 from app.db.tables import Base
 
 config = context.config
-url = config.attributes.get("database_url") or config.get_main_option("sqlalchemy.url")
-assert url, "no database URL given to the migration environment"
+_url = config.attributes.get("database_url") or config.get_main_option("sqlalchemy.url")
+assert _url, "no database URL given to the migration environment"
+url: str = str(_url)
 
 
 def run_migrations_offline() -> None:
