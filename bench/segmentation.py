@@ -69,9 +69,9 @@ class Scale:
     # hundred steps) 5e-3 reached a lower loss in the same steps (docs/ENGINE.md).
     lr: float = 5e-3
     target_precision: float = 0.9
-    # Optimisation steps of every single-scan model (S_20, the three students, the oracle):
-    # the same budget for all, larger than the teachers' (the 90-frame models were
-    # step-limited at 630); epochs are derived per model from its steps per epoch.
+    # Optimisation steps of every single-scan model (S_20, the three students, the oracle);
+    # the full run gives the teachers the same budget (teacher_epochs x 9 steps), since
+    # under-trained teachers held the students back; epochs derived per model.
     single_scan_steps: int = 1080
     # Share of every student batch drawn from D^l (TrainConfig.labeled_fraction_per_batch):
     # human labels of rare classes are not diluted 5x by the pseudo-labeled frames.
@@ -97,7 +97,7 @@ QUICK = Scale(
     single_scan_steps=40,
     theta_min_points=50,
 )
-FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=70, val_frames=10)
+FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=120, val_frames=10)
 
 
 def network(num_classes: int, past: int, future: int) -> NetworkConfig:
@@ -505,6 +505,10 @@ def run(
         scfg = single_scan(refs, labeled_fraction_per_batch=scale.student_labeled_fraction)
         student_epochs = scfg.epochs
         th_key = np.asarray(thetas[method]).round(4).tolist()
+        # the pseudo-labels depend on the teachers' weights too: retrained teachers must
+        # never reuse a student trained on the previous teachers' labels
+        source = teachers["ensemble" if method == "ensemble" else "concordance"]
+        teacher_key = ",".join(t.version[:12] for t in source)
         models[f"student_{method}"] = run_training(
             f"student_{method}",
             scfg,
@@ -513,7 +517,8 @@ def run(
             cm,
             work,
             timer,
-            key=f"theta={th_key}" + (f",lambda={best_lam}" if method == "concordance" else ""),
+            key=f"theta={th_key},teachers={teacher_key}"
+            + (f",lambda={best_lam}" if method == "concordance" else ""),
         )
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
     oracle_cfg = single_scan(oracle_refs)
