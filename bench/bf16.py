@@ -38,7 +38,7 @@ def _ctx(bf16: bool) -> contextlib.AbstractContextManager[Any]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=20)
-    ap.add_argument("--work", type=Path, default=Path("bench/work/bf16"))
+    ap.add_argument("--work", type=Path, default=Path("bench/cache/bf16"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     data = args.work / "data"

@@ -18,7 +18,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     scale = QUICK if args.quick else FULL
-    work = args.work or Path("bench") / "work" / scale.name
+    work = args.work or Path("bench") / "cache" / scale.name
     doc = run(scale, work, threads=args.threads)
     print(
         json.dumps(
