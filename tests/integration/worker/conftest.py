@@ -202,11 +202,9 @@ def sqlite_db(tmp_path: Path) -> str:
     return sqlite_url(tmp_path)
 
 
-@pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Two tiny synthetic sequences: 00 (8 frames, training) and 01 (4 frames, validation)."""
-    root = tmp_path_factory.mktemp("synth")
-    for seq, frames, seed in (("00", 8, 1), ("01", 4, 2)):
+def make_dataset(root: Path, spec: tuple[tuple[str, int, int], ...]) -> Path:
+    """Synthetic sequences ``(name, frames, seed)`` at ``TINY`` size, as ``root/<name>``."""
+    for seq, frames, seed in spec:
         out = root / f"d{seq}"
         subprocess.run(
             [CONCORD, "synth", str(out), "--sequences", "1", "--frames", str(frames),
@@ -217,3 +215,9 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
         shutil.move(str(out / "sequences" / "00"), str(root / seq))
         shutil.rmtree(out)
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two tiny synthetic sequences: 00 (8 frames, training) and 01 (4 frames, validation)."""
+    return make_dataset(tmp_path_factory.mktemp("synth"), (("00", 8, 1), ("01", 4, 2)))

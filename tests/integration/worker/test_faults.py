@@ -6,7 +6,6 @@ touches nothing of other test runs.
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -15,9 +14,8 @@ import pytest
 from sqlalchemy import create_engine, func, select
 
 from app.db.tables import LabelSet, LabelSetFrame, ReviewItem
-from tests.integration.worker.conftest import TINY, RedisServer, stack
+from tests.integration.worker.conftest import RedisServer, make_dataset, stack
 from tests.integration.worker.test_loop import setup_project
-from tests.support.servers import CONCORD, REPO
 
 pytestmark = pytest.mark.slow
 
@@ -25,18 +23,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def long_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """00: 40 frames (4 labeled, 36 to pseudo-label: long enough to kill mid-way); 01: 4."""
-    root = tmp_path_factory.mktemp("synth-long")
-    for seq, frames, seed in (("00", 40, 3), ("01", 4, 4)):
-        out = root / f"d{seq}"
-        subprocess.run(
-            [CONCORD, "synth", str(out), "--sequences", "1", "--frames", str(frames),
-             "--seed", str(seed), "--beams", str(TINY["beams"]), "--columns",
-             str(TINY["columns"]), "--quiet"],
-            check=True, cwd=REPO,
-        )  # fmt: skip
-        shutil.move(str(out / "sequences" / "00"), str(root / seq))
-        shutil.rmtree(out)
-    return root
+    return make_dataset(tmp_path_factory.mktemp("synth-long"), (("00", 40, 3), ("01", 4, 4)))
 
 
 def test_sigkill_mid_pseudo_label_finishes_with_one_label_set(
