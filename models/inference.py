@@ -41,12 +41,23 @@ Method = Literal["concordance", "ct", "ensemble"]
 METHODS: tuple[str, ...] = ("concordance", "ct", "ensemble")
 
 
-def probabilities(net: torch.nn.Module, prep: Prepared, device: torch.device) -> F32:
-    """Softmax of ``net`` on one prepared window: (N, K) float32 (eval mode, no grad)."""
+def logits_of(net: torch.nn.Module, prep: Prepared, device: torch.device) -> F32:
+    """Raw logits of ``net`` on one prepared window: (N, K) float32 (eval mode, no grad)."""
     net.eval()
     with torch.inference_mode():
-        logits = net(collate([prep]).inp.to(device))
-        return torch.softmax(logits.float(), dim=1).cpu().numpy()
+        out: F32 = net(collate([prep]).inp.to(device)).float().cpu().numpy()
+        return out
+
+
+def probabilities(
+    net: torch.nn.Module, prep: Prepared, device: torch.device, temperature: float = 1.0
+) -> F32:
+    """``softmax(logits / temperature)`` of ``net`` on one prepared window: (N, K) float32
+    (eval mode, no grad); ``temperature`` from calibration (``models.calibration``)."""
+    net.eval()
+    with torch.inference_mode():
+        logits = net(collate([prep]).inp.to(device)).float()
+        return torch.softmax(logits / temperature, dim=1).cpu().numpy()
 
 
 class Predictor:
@@ -59,6 +70,8 @@ class Predictor:
         self.device = resolve_device(device)
         self.path = path
         self.version = file_sha256(path) if path is not None else ""
+        # fitted on validation frames by train() (models.calibration); 1.0 = uncalibrated
+        self.temperature = float(ckpt.metrics.get("temperature", 1.0))
         net = build_network(self.config)
         net.load_state_dict(ckpt.state_dict)
         self.net = net.to(self.device).eval()
@@ -87,6 +100,7 @@ class Predictor:
             "sha256": self.version,
             "window": self.config.window_name,
             "val_miou": self.checkpoint.metrics.get("val_miou"),
+            "temperature": self.temperature,
         }
 
     def predict_window(self, window: Window) -> F32:
@@ -95,7 +109,7 @@ class Predictor:
 
     def predict_prepared(self, prep: Prepared) -> F32:
         """(P, K) float32 for a window already prepared for this network's config."""
-        return probabilities(self.net, prep, self.device)
+        return probabilities(self.net, prep, self.device, self.temperature)
 
     def predict_probs(self, sequence: Sequence, index: int) -> F32:
         """(P, K) float32 class probabilities for every point of frame ``index``."""

@@ -15,18 +15,23 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from models.calibration import fit_temperature
+from models.calibration import nll as calibration_nll
 from models.checkpoint import Checkpoint, save_checkpoint
 from models.classmap import ClassMap
 from models.dataset import AugmentConfig, FrameRef, WindowDataset, augment, collate
-from models.inference import probabilities
+from models.inference import logits_of
 from models.losses import student_loss
 from models.metrics import SegmentationEvaluator
 from models.networks.config import NetworkConfig
 from models.networks.device import resolve_device
 from models.networks.registry import build_network
+
+F32 = npt.NDArray[np.float32]
 
 # (epoch, step, total_steps, loss) — the Celery worker reports these.
 Progress = Callable[[int, int, int, float], None]
@@ -51,6 +56,11 @@ class TrainConfig(BaseModel):
     )
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     search_workers: int = Field(1, ge=-1, description="cKDTree query workers (-1: all cores).")
+    calibrate: bool = Field(
+        True,
+        description="Fit a softmax temperature on the validation frames (when given) and "
+        "store it in the checkpoint; the concordance compares confidences across teachers.",
+    )
     labeled_fraction_per_batch: float | None = Field(
         None,
         gt=0,
@@ -129,14 +139,20 @@ def epoch_batches(config: TrainConfig, data: list[FrameRef], epoch: int) -> list
 
 def evaluate_refs(
     net: torch.nn.Module, ds: WindowDataset, device: torch.device, classmap: ClassMap
-) -> dict[str, Any]:
-    """Official-style mIoU of ``net`` on the labeled references of ``ds``."""
+) -> tuple[dict[str, Any], F32, npt.NDArray[np.int64]]:
+    """Official-style mIoU of ``net`` on the labeled references of ``ds``, plus the
+    concatenated logits (N, K) float32 and training-id labels (N,) for calibration."""
     ev = SegmentationEvaluator(classmap.num_classes, classmap.ignore)
+    zs, ys = [], []
     for i in range(len(ds)):
         prep = ds[i]
         assert prep.labels is not None
-        ev.add(probabilities(net, prep, device).argmax(1), prep.labels)
-    return ev.result(classmap)
+        z = logits_of(net, prep, device)
+        labels = np.asarray(prep.labels, dtype=np.int64)
+        ev.add(z.argmax(1), labels)
+        zs.append(z)
+        ys.append(labels)
+    return ev.result(classmap), np.concatenate(zs), np.concatenate(ys)
 
 
 def train(
@@ -231,9 +247,16 @@ def train(
             save_checkpoint(checkpoint_path, ckpt)
     if val:
         val_ds = WindowDataset(val, config.network, classmap, workers=config.search_workers)
-        res = evaluate_refs(net, val_ds, device, classmap)
+        res, z, y = evaluate_refs(net, val_ds, device, classmap)
         ckpt.metrics["val_miou"] = res["miou"]
         ckpt.metrics["val_iou"] = res["iou"]
+        if config.calibrate:
+            temp = fit_temperature(z, y, ignore=classmap.ignore)
+            ckpt.metrics["temperature"] = temp
+            ckpt.metrics["val_nll"] = {
+                "raw": calibration_nll(z, y, 1.0, classmap.ignore),
+                "calibrated": calibration_nll(z, y, temp, classmap.ignore),
+            }
     if checkpoint_path is not None:
         save_checkpoint(checkpoint_path, ckpt)
     return ckpt
