@@ -16,10 +16,13 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (data, checkpoints)")
     # 1 thread: on 2 shared cores, 2 torch threads per process thrash (measured 2-3x slower).
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--processes", type=int, default=2, help="independent trainings run in parallel"
+    )
     args = ap.parse_args()
     scale = QUICK if args.quick else FULL
     work = args.work or Path("bench") / "cache" / scale.name
-    doc = run(scale, work, threads=args.threads)
+    doc = run(scale, work, threads=args.threads, processes=args.processes)
     print(
         json.dumps(
             {k: doc[k] for k in ("miou", "pseudo_labels", "gap_closure", "floors")}, indent=2

@@ -12,9 +12,13 @@ truth exists in the synthetic world but is never used for training).
 
 from __future__ import annotations
 
+import copy
+import functools
+import hashlib
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -53,10 +57,20 @@ class Scale:
     train_sequences: int
     val_sequences: int
     test_sequences: int
+    # Frames per training sequence. 100-frame drives (D^l and D^u on different stretches of
+    # street, as in SemanticKITTI) were measured and dropped: with 60 labeled frames the
+    # single-scan S_20 came within 0.02-0.03 mIoU of every teacher, temporal context no
+    # longer paid, and no pseudo-label could teach the student anything
+    # (bench/results/experiments/segmentation-long-drives-*, docs/ENGINE.md).
     frames: int
     beams: int
     columns: int
-    teacher_epochs: int
+    # Optimisation steps of every model (teachers, S_20, the three students, the oracle);
+    # epochs derived per model. At CPU budgets the networks are step-limited, so unequal
+    # steps would measure the budget, not the labels.
+    steps: int
+    # Frames per validation / test sequence.
+    eval_frames: int = 60
     batch_size: int = 2
     labeled_fraction: float = 0.2
     theta: float = 0.9
@@ -64,18 +78,19 @@ class Scale:
     lams: tuple[float, ...] = (0.1, 0.05, 0.0)
     seed: int = 7
     speed_points: int = 120_000
-    val_frames: int = 10
+    # Validation frames, evenly spaced over the validation sequences (theta, lambda and the
+    # teachers' temperatures are chosen on them).
+    val_frames: int = 20
     # Adam lr: the package default is 1e-3 (paper); at these short budgets (tens to a few
-    # hundred steps) 5e-3 reached a lower loss in the same steps (docs/ENGINE.md).
+    # thousand steps) 5e-3 reached a lower loss in the same steps (docs/ENGINE.md).
     lr: float = 5e-3
     target_precision: float = 0.9
-    # Optimisation steps of every single-scan model (S_20, the three students, the oracle);
-    # the full run gives the teachers the same budget (teacher_epochs x 9 steps), since
-    # under-trained teachers held the students back; epochs derived per model.
-    single_scan_steps: int = 1080
-    # Share of every student batch drawn from D^l (TrainConfig.labeled_fraction_per_batch):
-    # human labels of rare classes are not diluted 5x by the pseudo-labeled frames.
+    # Share of every student batch drawn from D^l (TrainConfig.labeled_fraction_per_batch);
+    # None: students sample D^l and D^p uniformly, exactly as the oracle samples its frames.
     student_labeled_fraction: float | None = 0.5
+    # Teachers calibrated by temperature scaling on the validation frames (TrainConfig.
+    # calibrate); the uncalibrated concordance is reported beside it.
+    calibrate: bool = True
     # theta per class (lowest theta with validation precision >= target_precision for
     # that class; classes with fewer than theta_min_points predicted validation points
     # fall back to the method's global theta), for every method alike.
@@ -92,12 +107,12 @@ QUICK = Scale(
     20,
     16,
     256,
-    teacher_epochs=10,
+    steps=40,
+    eval_frames=12,
     val_frames=6,
-    single_scan_steps=40,
     theta_min_points=50,
 )
-FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, teacher_epochs=120, val_frames=10)
+FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, steps=1080, eval_frames=30, val_frames=15)
 
 
 def network(num_classes: int, past: int, future: int) -> NetworkConfig:
@@ -134,8 +149,17 @@ def ensure_data(root: Path, scale: Scale) -> dict[str, Path]:
         ]
     ):
         d = root / part
-        if not (d / "synth.json").is_file():
-            generate_dataset(d, n, scale.frames, scale.seed * 100 + i, cfg)
+        frames = scale.frames if part == "train" else scale.eval_frames
+        want = {"seed": scale.seed * 100 + i, "sequences": n, "frames": frames}
+        meta = d / "synth.json"
+        have = json.loads(meta.read_text()) if meta.is_file() else None
+        if (
+            have is None
+            or {k: have.get(k) for k in want} != want
+            or have.get("config") != json.loads(json.dumps(cfg.model_dump()))
+        ):
+            shutil.rmtree(d, ignore_errors=True)  # another scale's data: regenerate
+            generate_dataset(d, n, frames, want["seed"], cfg)
         out[part] = d
     return out
 
@@ -187,6 +211,54 @@ def run_training(
         final_loss=round(ckpt.metrics["loss"][-1], 4),
     )
     return Predictor(ckpt, device=cfg.device, path=path)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One training of the benchmark: trained in a worker process, cached as ``name.pt``."""
+
+    name: str
+    cfg: TrainConfig
+    refs: list[FrameRef]
+    key: str = ""
+
+
+def _train_job(job: Job, val: list[FrameRef], work: Path, threads: int) -> str:
+    """Worker-process body: train ``job`` and save its checkpoint (what
+    :func:`run_training` would do uncached), so the parent only loads it."""
+    torch.set_num_threads(threads)
+    cm = ClassMap.builtin()
+    t0 = time.perf_counter()
+    ckpt = train(job.cfg, job.refs, cm, val=val)
+    ckpt.metrics["bench_train_seconds"] = time.perf_counter() - t0
+    ckpt.metrics["bench_frames"] = len(job.refs)
+    ckpt.metrics["bench_key"] = job.key
+    save_checkpoint(work / f"{job.name}.pt", ckpt)
+    return job.name
+
+
+def train_all(jobs: list[Job], val: list[FrameRef], work: Path, processes: int) -> None:
+    """Train every job without a valid cached checkpoint, ``processes`` at a time.
+
+    Independent trainings run in parallel processes of one torch thread each: on the
+    2-core machine two 1-thread processes finish about twice as fast as one process,
+    while one 2-thread process gains little (small per-op work)."""
+    todo = [j for j in jobs if _cached(work / f"{j.name}.pt", j.cfg, len(j.refs), j.key) is None]
+    if not todo:
+        return
+    if processes <= 1 or len(todo) == 1:
+        for j in todo:
+            _train_job(j, val, work, 1)
+        return
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    # longest first, so the pool does not end on one long job
+    todo.sort(key=lambda j: -(j.cfg.network.past + j.cfg.network.future))
+    with ProcessPoolExecutor(processes, mp_context=get_context("spawn")) as pool:
+        body = functools.partial(_train_job, val=val, work=work, threads=1)
+        for name in pool.map(body, todo):
+            print(f"[bench] trained {name}", flush=True)
 
 
 def _cached(path: Path, cfg: TrainConfig, frames: int, key: str) -> Checkpoint | None:
@@ -328,6 +400,13 @@ def precision_at_coverage(curve: dict[str, list[float]], coverage: float) -> flo
     return float(np.interp(coverage, cov[order], prec[order]))
 
 
+def _raw(p: Predictor) -> Predictor:
+    """``p`` without its calibration temperature (same network, shared weights)."""
+    out = copy.copy(p)
+    out.temperature = 1.0
+    return out
+
+
 def write_pl_folder(
     out: Path,
     pls: dict[tuple[str, int], PseudoLabels],
@@ -388,9 +467,15 @@ def speed_at_scale(checkpoints: list[Path], scale: Scale, work: Path) -> dict[st
 
 
 def run(
-    scale: Scale, work: Path, threads: int = 2, log: Callable[[str], None] = print
+    scale: Scale,
+    work: Path,
+    threads: int = 2,
+    processes: int = 2,
+    log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Run the protocol at ``scale``; returns the result document (also written to results/)."""
+    """Run the protocol at ``scale``; returns the result document (also written to results/).
+
+    ``processes`` independent trainings run at a time (one torch thread each)."""
     torch.set_num_threads(threads)
     t_start = time.perf_counter()
     timer = Timer()
@@ -402,39 +487,57 @@ def run(
     K = cm.num_classes
     train_seqs = find_sequences(data["train"])
     split = make_split(train_seqs, scale.labeled_fraction, classmap=cm)
-    val = refs_all(data["val"])[: scale.val_frames]
+    all_val = refs_all(data["val"])
+    pick = np.linspace(0, len(all_val) - 1, min(scale.val_frames, len(all_val))).round()
+    val = [all_val[int(i)] for i in pick]
+    # models trained on other data (an older scale or world) must never be reused
+    data_key = hashlib.sha256(
+        b"".join((data[p] / "synth.json").read_bytes() for p in ("train", "val", "test"))
+    ).hexdigest()[:12]
     base = TrainConfig(
         network=network(K, 0, 0),
-        epochs=scale.teacher_epochs,
         batch_size=scale.batch_size,
         seed=0,
         device="cpu",
         lr=scale.lr,
+        calibrate=scale.calibrate,
     )
 
-    def cfg(past: int, future: int, epochs: int, seed: int = 0) -> TrainConfig:
-        return base.model_copy(
-            update={"network": network(K, past, future), "epochs": epochs, "seed": seed}
+    def with_steps(c: TrainConfig, refs: list[FrameRef]) -> TrainConfig:
+        """``c`` with the epochs that give ``refs`` the benchmark's step budget."""
+        return c.model_copy(
+            update={"epochs": max(1, round(scale.steps / steps_per_epoch(c, refs)))}
         )
 
+    def teacher(n: int, seed: int = 0) -> TrainConfig:
+        c = base.model_copy(update={"network": network(K, n, n), "seed": seed})
+        return with_steps(c, split.labeled)
+
+    def single_scan(refs: list[FrameRef], **update: Any) -> TrainConfig:
+        return with_steps(base.model_copy(update=update), refs)
+
+    oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
+    s20_cfg = single_scan(split.labeled)
+    oracle_cfg = single_scan(oracle_refs)
+    oracle_epochs = oracle_cfg.epochs
+    teacher_epochs = teacher(1).epochs
+    # everything that does not depend on pseudo-labels trains first, in parallel
+    first = [
+        # the concordance's teachers are independent trainings (seeds 1, 2, 0: no shared
+        # initialisation or data order, whose correlated errors would read as agreement);
+        # T_{-3:3} seed 0 is also the first member of the same-range ensemble
+        *(Job(f"teacher_{n}", teacher(n, n % 3), split.labeled, data_key) for n in (1, 2, 3)),
+        *(Job(f"teacher_3_seed{s}", teacher(3, s), split.labeled, data_key) for s in (1, 2)),
+        Job("supervised_20", s20_cfg, split.labeled, data_key),
+        Job("oracle", oracle_cfg, oracle_refs, data_key),
+    ]
+    train_all(first, val, work, processes)
     models: dict[str, Predictor] = {}
-    for n in (1, 2, 3):
-        models[f"teacher_{n}"] = run_training(
-            f"teacher_{n}", cfg(n, n, scale.teacher_epochs), split.labeled, val, cm, work, timer
-        )
-    ens = [models["teacher_3"]]
-    for s in (1, 2):
-        ens.append(
-            run_training(
-                f"teacher_3_seed{s}",
-                cfg(3, 3, scale.teacher_epochs, seed=s),
-                split.labeled,
-                val,
-                cm,
-                work,
-                timer,
-            )
-        )
+    trained = {
+        j.name: run_training(j.name, j.cfg, j.refs, val, cm, work, timer, key=j.key) for j in first
+    }
+    models.update({f"teacher_{n}": trained[f"teacher_{n}"] for n in (1, 2, 3)})
+    ens = [trained["teacher_3"], trained["teacher_3_seed1"], trained["teacher_3_seed2"]]
     conc = [models["teacher_1"], models["teacher_2"], models["teacher_3"]]
     val_mious = [t.checkpoint.metrics["val_miou"] for t in conc]
     ct_index = int(np.argmax(val_mious))
@@ -480,50 +583,40 @@ def run(
         paper = collect_pseudo(teachers, ct_index, split.unlabeled, cm, scale.lam, None)
         q = pl_quality(paper["concordance"], gts, th_paper, cm)
         quality[f"concordance_lambda_{scale.lam}"] = q
+    if scale.calibrate:  # ablation: the same rules on the raw (uncalibrated) probabilities
+        raw = {"concordance": [_raw(t) for t in conc], "ensemble": [_raw(t) for t in ens]}
+        val_raw = collect_pseudo(raw, ct_index, val, cm, best_lam, None)
+        unl_raw = collect_pseudo(raw, ct_index, split.unlabeled, cm, best_lam, None)
+        for m in ("concordance", "ct"):
+            curve = pl_quality(val_raw[m], val_gt, scale.theta, cm)["curve"]
+            th_raw = choose_theta(curve, scale.target_precision)
+            quality[f"{m}_uncalibrated"] = pl_quality(unl_raw[m], gts, th_raw, cm)
     # equal-coverage comparison along the global-theta curves, at the coverage the
     # concordance reaches with its validation-chosen global theta
     cov = quality_global["concordance"]["coverage"]
     equal_cov = {m: precision_at_coverage(q["curve"], cov) for m, q in quality.items()}
 
-    # Every single-scan model (S_20, the three students, the oracle) gets the same number of
-    # optimisation steps: at these CPU budgets the networks are step-limited, so unequal
-    # steps would measure the budget, not the labels.
-    def single_scan(refs: list[FrameRef], **update: Any) -> TrainConfig:
-        c = cfg(0, 0, 1).model_copy(update=update)
-        epochs = max(1, round(scale.single_scan_steps / steps_per_epoch(c, refs)))
-        return c.model_copy(update={"epochs": epochs})
-
-    s20_cfg = single_scan(split.labeled)
-    models["supervised_20"] = run_training(
-        "supervised_20", s20_cfg, split.labeled, val, cm, work, timer
-    )
-    student_epochs = 0
+    models["supervised_20"] = trained["supervised_20"]
+    student_jobs = []
     for method in ("concordance", "ct", "ensemble"):
         refs = split.labeled + write_pl_folder(
             work / f"PL-{method}", pls[method], thetas[method], cm, roots
         )
-        scfg = single_scan(refs, labeled_fraction_per_batch=scale.student_labeled_fraction)
-        student_epochs = scfg.epochs
         th_key = np.asarray(thetas[method]).round(4).tolist()
         # the pseudo-labels depend on the teachers' weights too: retrained teachers must
         # never reuse a student trained on the previous teachers' labels
         source = teachers["ensemble" if method == "ensemble" else "concordance"]
         teacher_key = ",".join(t.version[:12] for t in source)
-        models[f"student_{method}"] = run_training(
-            f"student_{method}",
-            scfg,
-            refs,
-            val,
-            cm,
-            work,
-            timer,
-            key=f"theta={th_key},teachers={teacher_key}"
-            + (f",lambda={best_lam}" if method == "concordance" else ""),
+        key = f"data={data_key},theta={th_key},teachers={teacher_key}" + (
+            f",lambda={best_lam}" if method == "concordance" else ""
         )
-    oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
-    oracle_cfg = single_scan(oracle_refs)
-    oracle_epochs = oracle_cfg.epochs
-    models["oracle"] = run_training("oracle", oracle_cfg, oracle_refs, val, cm, work, timer)
+        scfg = single_scan(refs, labeled_fraction_per_batch=scale.student_labeled_fraction)
+        student_jobs.append(Job(f"student_{method}", scfg, refs, key))
+    student_epochs = student_jobs[0].cfg.epochs
+    train_all(student_jobs, val, work, processes)
+    for j in student_jobs:
+        models[j.name] = run_training(j.name, j.cfg, j.refs, val, cm, work, timer, key=j.key)
+    models["oracle"] = trained["oracle"]
 
     ens_pred = ens  # E^{3,3,3} evaluated as the mean of its members' probabilities
     miou: dict[str, float] = {}
@@ -579,7 +672,7 @@ def run(
             "labeled_fraction": scale.labeled_fraction,
             "labeled_frames": len(split.labeled),
             "unlabeled_frames": len(split.unlabeled),
-            "teacher_epochs": scale.teacher_epochs,
+            "teacher_epochs": teacher_epochs,
             "student_epochs": student_epochs,
             "oracle_epochs": oracle_epochs,
             "lambda": best_lam,
@@ -596,7 +689,13 @@ def run(
                 else f"per method, lowest theta with validation precision >= "
                 f"{scale.target_precision}"
             ),
-            "single_scan_steps": scale.single_scan_steps,
+            "steps": scale.steps,
+            "eval_frames_per_sequence": scale.eval_frames,
+            "val_frames": len(val),
+            "calibrated_teachers": scale.calibrate,
+            "temperatures": {
+                k: round(v.temperature, 4) for k, v in trained.items() if k.startswith("teacher")
+            },
             "student_labeled_fraction_per_batch": scale.student_labeled_fraction,
             "seed": scale.seed,
             "synth_overrides": scale.synth,
@@ -652,6 +751,12 @@ def _theta_text(theta: float | list[float]) -> str:
     return str(theta)
 
 
+def _mixing_text(fraction: float | None) -> str:
+    if fraction is None:
+        return "drawn uniformly from D^l and D^p (as the oracle draws its frames)"
+    return f"{fraction} from D^l"
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The result table in Markdown."""
     p = doc["protocol"]
@@ -659,13 +764,16 @@ def markdown(doc: dict[str, Any]) -> str:
         f"# {doc['scale']}",
         "",
         f"Synthetic data: {p['train_sequences']} train / {p['val_sequences']} val / "
-        f"{p['test_sequences']} test sequences x {p['frames_per_sequence']} frames, "
+        f"{p['test_sequences']} test sequences, {p['frames_per_sequence']} frames per training "
+        f"sequence, {p.get('eval_frames_per_sequence', p['frames_per_sequence'])} per "
+        "validation / test sequence, "
         f"{p['beams']} beams x {p['columns']} columns; {p['labeled_frames']} labeled / "
         f"{p['unlabeled_frames']} unlabeled training frames; "
         f"lambda {p['lambda']}; theta {p['theta_rule']}, global theta "
-        f"{p.get('theta_global', p['theta'])}; {p.get('single_scan_steps', '?')} steps per "
-        f"single-scan model, student batches {p.get('student_labeled_fraction_per_batch')} "
-        "from D^l. "
+        f"{p.get('theta_global', p['theta'])}; {p.get('steps', '?')} steps per "
+        f"model, student batches {_mixing_text(p.get('student_labeled_fraction_per_batch'))}"
+        f"; teachers calibrated: {p.get('calibrated_teachers')} "
+        f"(temperatures {p.get('temperatures')}). "
         f"Wall time of this invocation {doc['total_seconds']} s; sum of stage times "
         f"{sum(v['seconds'] for v in doc['throughput'].values()):.1f} s (a re-run reuses "
         "finished trainings with their original timings).",
