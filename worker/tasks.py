@@ -164,7 +164,8 @@ def _register(
 ) -> int:
     """Upsert the model version of this job, role and window; returns its id."""
     blob = store.put_bytes(ckpt.to_bytes())
-    metrics = {k: v for k, v in ckpt.metrics.items() if k in ("val_miou", "val_iou", "loss")}
+    keep = ("val_miou", "val_iou", "loss", "temperature")
+    metrics = {k: v for k, v in ckpt.metrics.items() if k in keep}
     metrics.update(extra)
     with ctx.session() as db:
         mv = db.scalar(
