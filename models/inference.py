@@ -41,12 +41,18 @@ Method = Literal["concordance", "ct", "ensemble"]
 METHODS: tuple[str, ...] = ("concordance", "ct", "ensemble")
 
 
-def logits_of(net: torch.nn.Module, prep: Prepared, device: torch.device) -> F32:
-    """Raw logits of ``net`` on one prepared window: (N, K) float32 (eval mode, no grad)."""
+def _forward(net: torch.nn.Module, prep: Prepared, device: torch.device) -> torch.Tensor:
+    """(N, K) float32 logits on the CPU (eval mode, no grad)."""
     net.eval()
     with torch.inference_mode():
-        out: F32 = net(collate([prep]).inp.to(device)).float().cpu().numpy()
-        return out
+        out: torch.Tensor = net(collate([prep]).inp.to(device)).float().cpu()
+    return out
+
+
+def logits_of(net: torch.nn.Module, prep: Prepared, device: torch.device) -> F32:
+    """Raw logits of ``net`` on one prepared window: (N, K) float32 (eval mode, no grad)."""
+    out: F32 = _forward(net, prep, device).numpy()
+    return out
 
 
 def probabilities(
@@ -54,10 +60,9 @@ def probabilities(
 ) -> F32:
     """``softmax(logits / temperature)`` of ``net`` on one prepared window: (N, K) float32
     (eval mode, no grad); ``temperature`` from calibration (``models.calibration``)."""
-    net.eval()
     with torch.inference_mode():
-        logits = net(collate([prep]).inp.to(device)).float()
-        return torch.softmax(logits / temperature, dim=1).cpu().numpy()
+        out: F32 = torch.softmax(_forward(net, prep, device) / temperature, dim=1).numpy()
+    return out
 
 
 class Predictor:
