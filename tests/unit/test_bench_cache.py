@@ -1,0 +1,39 @@
+"""The benchmark's caches: data is regenerated when the scale changes, and a cached model
+is reused only for the same config, frame count and data key."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from bench.segmentation import QUICK, Job, _cached, ensure_data, train_all
+from models.dataset import FrameRef
+from models.training import TrainConfig
+from tests.unit.engine_data import make_sequence, tiny_network
+
+
+def test_data_is_regenerated_when_the_scale_changes(tmp_path: Path) -> None:
+    small = dataclasses.replace(QUICK, frames=3, eval_frames=2, beams=4, columns=32)
+    first = ensure_data(tmp_path, small)
+    meta = json.loads((first["train"] / "synth.json").read_text())
+    assert meta["frames"] == 3
+    stamp = (first["train"] / "synth.json").stat().st_mtime_ns
+    again = ensure_data(tmp_path, small)  # same scale: kept as it is
+    assert (again["train"] / "synth.json").stat().st_mtime_ns == stamp
+    longer = ensure_data(tmp_path, dataclasses.replace(small, frames=4))
+    assert json.loads((longer["train"] / "synth.json").read_text())["frames"] == 4
+    assert json.loads((longer["val"] / "synth.json").read_text())["frames"] == 2
+
+
+def test_cached_model_needs_same_config_frames_and_key(tmp_path: Path) -> None:
+    seq = make_sequence(tmp_path / "00", frames=2, points=300)
+    refs = [FrameRef(seq, 0), FrameRef(seq, 1)]
+    cfg = TrainConfig(network=tiny_network(), epochs=1, device="cpu")
+    train_all([Job("m", cfg, refs, "data=a")], refs[:1], tmp_path, processes=1)
+    path = tmp_path / "m.pt"
+    assert _cached(path, cfg, 2, "data=a") is not None
+    assert _cached(path, cfg, 2, "data=b") is None  # other data: never reused
+    assert _cached(path, cfg, 1, "data=a") is None
+    assert _cached(path, cfg.model_copy(update={"seed": 1}), 2, "data=a") is None
+    assert "temperature" in _cached(path, cfg, 2, "data=a").metrics  # type: ignore[union-attr]
