@@ -178,41 +178,6 @@ def evaluate(pred: Predictor, data: Path, classmap: ClassMap) -> dict[str, Any]:
     return ev.result(classmap)
 
 
-def run_training(
-    name: str,
-    cfg: TrainConfig,
-    refs: list[FrameRef],
-    val: list[FrameRef],
-    classmap: ClassMap,
-    work: Path,
-    timer: Timer,
-    key: str = "",
-) -> Predictor:
-    path = work / f"{name}.pt"
-    cached = _cached(path, cfg, len(refs), key)
-    t0 = time.perf_counter()
-    ckpt: Checkpoint = cached or train(cfg, refs, classmap, val=val)
-    # A re-run after a crash in a later stage reuses finished trainings (and their timings).
-    secs = ckpt.metrics.get("bench_train_seconds", time.perf_counter() - t0)
-    ckpt.metrics["bench_train_seconds"] = secs
-    ckpt.metrics["bench_frames"] = len(refs)
-    ckpt.metrics["bench_key"] = key
-    steps = len(ckpt.metrics["loss"]) * steps_per_epoch(cfg, refs)
-    if cached is None:
-        save_checkpoint(path, ckpt)
-    timer.add(
-        f"train_{name}",
-        secs,
-        frames=len(refs),
-        epochs=cfg.epochs,
-        steps=steps,
-        step_seconds=round(secs / max(steps, 1), 4),
-        val_miou=round(ckpt.metrics["val_miou"], 4),
-        final_loss=round(ckpt.metrics["loss"][-1], 4),
-    )
-    return Predictor(ckpt, device=cfg.device, path=path)
-
-
 @dataclass(frozen=True)
 class Job:
     """One training of the benchmark: trained in a worker process, cached as ``name.pt``."""
@@ -224,8 +189,8 @@ class Job:
 
 
 def _train_job(job: Job, val: list[FrameRef], work: Path, threads: int) -> str:
-    """Worker-process body: train ``job`` and save its checkpoint (what
-    :func:`run_training` would do uncached), so the parent only loads it."""
+    """Worker-process body: train ``job`` and save its checkpoint with the benchmark's
+    cache fields, so the parent only loads it."""
     torch.set_num_threads(threads)
     cm = ClassMap.builtin()
     t0 = time.perf_counter()
@@ -237,28 +202,53 @@ def _train_job(job: Job, val: list[FrameRef], work: Path, threads: int) -> str:
     return job.name
 
 
-def train_all(jobs: list[Job], val: list[FrameRef], work: Path, processes: int) -> None:
-    """Train every job without a valid cached checkpoint, ``processes`` at a time.
+def train_all(
+    jobs: list[Job], val: list[FrameRef], work: Path, processes: int
+) -> dict[str, Checkpoint]:
+    """The checkpoint of every job: a valid cached one, else trained, ``processes`` at a
+    time.
 
     Independent trainings run in parallel processes of one torch thread each: on the
     2-core machine two 1-thread processes finish about twice as fast as one process,
     while one 2-thread process gains little (small per-op work)."""
-    todo = [j for j in jobs if _cached(work / f"{j.name}.pt", j.cfg, len(j.refs), j.key) is None]
-    if not todo:
-        return
-    if processes <= 1 or len(todo) == 1:
+    done = {j.name: _cached(work / f"{j.name}.pt", j.cfg, len(j.refs), j.key) for j in jobs}
+    todo = [j for j in jobs if done[j.name] is None]
+    if processes <= 1 or len(todo) <= 1:
         for j in todo:
             _train_job(j, val, work, 1)
-        return
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
 
-    # longest first, so the pool does not end on one long job
-    todo.sort(key=lambda j: -(j.cfg.network.past + j.cfg.network.future))
-    with ProcessPoolExecutor(processes, mp_context=get_context("spawn")) as pool:
-        body = functools.partial(_train_job, val=val, work=work, threads=1)
-        for name in pool.map(body, todo):
-            print(f"[bench] trained {name}", flush=True)
+        # longest first, so the pool does not end on one long job
+        todo.sort(key=lambda j: -(j.cfg.network.past + j.cfg.network.future))
+        with ProcessPoolExecutor(processes, mp_context=get_context("spawn")) as pool:
+            body = functools.partial(_train_job, val=val, work=work, threads=1)
+            for name in pool.map(body, todo):
+                print(f"[bench] trained {name}", flush=True)
+    out: dict[str, Checkpoint] = {}
+    for j in jobs:
+        ckpt = done[j.name]
+        out[j.name] = ckpt if ckpt is not None else load_checkpoint(work / f"{j.name}.pt")
+    return out
+
+
+def trained_predictor(job: Job, ckpt: Checkpoint, work: Path, timer: Timer) -> Predictor:
+    """Record ``job``'s training stage (timings from the run that produced ``ckpt``, also
+    when it came from the cache) and load it for prediction."""
+    secs = ckpt.metrics["bench_train_seconds"]
+    steps = len(ckpt.metrics["loss"]) * steps_per_epoch(job.cfg, job.refs)
+    timer.add(
+        f"train_{job.name}",
+        secs,
+        frames=len(job.refs),
+        epochs=job.cfg.epochs,
+        steps=steps,
+        step_seconds=round(secs / max(steps, 1), 4),
+        val_miou=round(ckpt.metrics["val_miou"], 4),
+        final_loss=round(ckpt.metrics["loss"][-1], 4),
+    )
+    return Predictor(ckpt, device=job.cfg.device, path=work / f"{job.name}.pt")
 
 
 def _cached(path: Path, cfg: TrainConfig, frames: int, key: str) -> Checkpoint | None:
@@ -531,11 +521,9 @@ def run(
         Job("supervised_20", s20_cfg, split.labeled, data_key),
         Job("oracle", oracle_cfg, oracle_refs, data_key),
     ]
-    train_all(first, val, work, processes)
+    ckpts = train_all(first, val, work, processes)
     models: dict[str, Predictor] = {}
-    trained = {
-        j.name: run_training(j.name, j.cfg, j.refs, val, cm, work, timer, key=j.key) for j in first
-    }
+    trained = {j.name: trained_predictor(j, ckpts[j.name], work, timer) for j in first}
     models.update({f"teacher_{n}": trained[f"teacher_{n}"] for n in (1, 2, 3)})
     ens = [trained["teacher_3"], trained["teacher_3_seed1"], trained["teacher_3_seed2"]]
     conc = [models["teacher_1"], models["teacher_2"], models["teacher_3"]]
@@ -613,9 +601,9 @@ def run(
         scfg = single_scan(refs, labeled_fraction_per_batch=scale.student_labeled_fraction)
         student_jobs.append(Job(f"student_{method}", scfg, refs, key))
     student_epochs = student_jobs[0].cfg.epochs
-    train_all(student_jobs, val, work, processes)
+    ckpts = train_all(student_jobs, val, work, processes)
     for j in student_jobs:
-        models[j.name] = run_training(j.name, j.cfg, j.refs, val, cm, work, timer, key=j.key)
+        models[j.name] = trained_predictor(j, ckpts[j.name], work, timer)
     models["oracle"] = trained["oracle"]
 
     ens_pred = ens  # E^{3,3,3} evaluated as the mean of its members' probabilities
