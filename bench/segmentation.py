@@ -69,6 +69,8 @@ class Scale:
     # epochs derived per model. At CPU budgets the networks are step-limited, so unequal
     # steps would measure the budget, not the labels.
     steps: int
+    # Steps of the teachers when they differ from ``steps`` (None: the same budget).
+    teacher_steps: int | None = None
     # Frames per validation / test sequence.
     eval_frames: int = 60
     batch_size: int = 2
@@ -99,6 +101,11 @@ class Scale:
     synth: dict[str, Any] = field(default_factory=dict)
 
 
+# The world loses 30 % of returns at random (SynthConfig.dropout, default 0.05): at the
+# default a single scan is so complete that, trained to 2,160 steps, S_20 matched every
+# teacher and there was nothing for pseudo-labels to teach (docs/ENGINE.md, item 11).
+WORLD: dict[str, Any] = {"dropout": 0.3}
+
 QUICK = Scale(
     "segmentation-quick",
     2,
@@ -111,8 +118,11 @@ QUICK = Scale(
     eval_frames=12,
     val_frames=6,
     theta_min_points=50,
+    synth=WORLD,
 )
-FULL = Scale("segmentation", 3, 1, 2, 30, 16, 256, steps=1080, eval_frames=30, val_frames=15)
+FULL = Scale(
+    "segmentation", 3, 1, 4, 30, 16, 256, steps=2160, eval_frames=30, val_frames=15, synth=WORLD
+)
 
 
 def network(num_classes: int, past: int, future: int) -> NetworkConfig:
@@ -162,6 +172,14 @@ def ensure_data(root: Path, scale: Scale) -> dict[str, Path]:
             generate_dataset(d, n, frames, want["seed"], cfg)
         out[part] = d
     return out
+
+
+def data_key(data: dict[str, Path]) -> str:
+    """Key of the data every cached model was trained on: the training and validation
+    sequences' synth.json (models from an older scale or world must never be reused; the
+    test sequences reach no training, so adding some keeps every cached model)."""
+    blob = b"".join((data[p] / "synth.json").read_bytes() for p in ("train", "val"))
+    return hashlib.sha256(blob).hexdigest()[:12]
 
 
 def refs_all(data: Path) -> list[FrameRef]:
@@ -480,10 +498,7 @@ def run(
     all_val = refs_all(data["val"])
     pick = np.linspace(0, len(all_val) - 1, min(scale.val_frames, len(all_val))).round()
     val = [all_val[int(i)] for i in pick]
-    # models trained on other data (an older scale or world) must never be reused
-    data_key = hashlib.sha256(
-        b"".join((data[p] / "synth.json").read_bytes() for p in ("train", "val", "test"))
-    ).hexdigest()[:12]
+    dkey = data_key(data)
     base = TrainConfig(
         network=network(K, 0, 0),
         batch_size=scale.batch_size,
@@ -493,15 +508,13 @@ def run(
         calibrate=scale.calibrate,
     )
 
-    def with_steps(c: TrainConfig, refs: list[FrameRef]) -> TrainConfig:
-        """``c`` with the epochs that give ``refs`` the benchmark's step budget."""
-        return c.model_copy(
-            update={"epochs": max(1, round(scale.steps / steps_per_epoch(c, refs)))}
-        )
+    def with_steps(c: TrainConfig, refs: list[FrameRef], steps: int = scale.steps) -> TrainConfig:
+        """``c`` with the epochs that give ``refs`` ``steps`` optimisation steps."""
+        return c.model_copy(update={"epochs": max(1, round(steps / steps_per_epoch(c, refs)))})
 
     def teacher(n: int, seed: int = 0) -> TrainConfig:
         c = base.model_copy(update={"network": network(K, n, n), "seed": seed})
-        return with_steps(c, split.labeled)
+        return with_steps(c, split.labeled, scale.teacher_steps or scale.steps)
 
     def single_scan(refs: list[FrameRef], **update: Any) -> TrainConfig:
         return with_steps(base.model_copy(update=update), refs)
@@ -516,10 +529,10 @@ def run(
         # the concordance's teachers are independent trainings (seeds 1, 2, 0: no shared
         # initialisation or data order, whose correlated errors would read as agreement);
         # T_{-3:3} seed 0 is also the first member of the same-range ensemble
-        *(Job(f"teacher_{n}", teacher(n, n % 3), split.labeled, data_key) for n in (1, 2, 3)),
-        *(Job(f"teacher_3_seed{s}", teacher(3, s), split.labeled, data_key) for s in (1, 2)),
-        Job("supervised_20", s20_cfg, split.labeled, data_key),
-        Job("oracle", oracle_cfg, oracle_refs, data_key),
+        *(Job(f"teacher_{n}", teacher(n, n % 3), split.labeled, dkey) for n in (1, 2, 3)),
+        *(Job(f"teacher_3_seed{s}", teacher(3, s), split.labeled, dkey) for s in (1, 2)),
+        Job("supervised_20", s20_cfg, split.labeled, dkey),
+        Job("oracle", oracle_cfg, oracle_refs, dkey),
     ]
     ckpts = train_all(first, val, work, processes)
     models: dict[str, Predictor] = {}
@@ -595,11 +608,11 @@ def run(
         # never reuse a student trained on the previous teachers' labels
         source = teachers["ensemble" if method == "ensemble" else "concordance"]
         teacher_key = ",".join(t.version[:12] for t in source)
-        key = f"data={data_key},theta={th_key},teachers={teacher_key}" + (
+        student_key = f"data={dkey},theta={th_key},teachers={teacher_key}" + (
             f",lambda={best_lam}" if method == "concordance" else ""
         )
         scfg = single_scan(refs, labeled_fraction_per_batch=scale.student_labeled_fraction)
-        student_jobs.append(Job(f"student_{method}", scfg, refs, key))
+        student_jobs.append(Job(f"student_{method}", scfg, refs, student_key))
     student_epochs = student_jobs[0].cfg.epochs
     ckpts = train_all(student_jobs, val, work, processes)
     for j in student_jobs:

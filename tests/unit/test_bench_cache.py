@@ -7,7 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from bench.segmentation import QUICK, Job, _cached, ensure_data, train_all
+from bench.segmentation import QUICK, Job, _cached, data_key, ensure_data, train_all
 from models.dataset import FrameRef
 from models.training import TrainConfig
 from tests.unit.engine_data import make_sequence, tiny_network
@@ -24,6 +24,17 @@ def test_data_is_regenerated_when_the_scale_changes(tmp_path: Path) -> None:
     longer = ensure_data(tmp_path, dataclasses.replace(small, frames=4))
     assert json.loads((longer["train"] / "synth.json").read_text())["frames"] == 4
     assert json.loads((longer["val"] / "synth.json").read_text())["frames"] == 2
+
+
+def test_data_key_follows_training_and_validation_data_only(tmp_path: Path) -> None:
+    small = dataclasses.replace(QUICK, frames=3, eval_frames=2, beams=4, columns=32)
+    key = data_key(ensure_data(tmp_path, small))
+    more_test = ensure_data(tmp_path, dataclasses.replace(small, test_sequences=2))
+    assert data_key(more_test) == key  # test data reaches no training: models stay valid
+    longer = ensure_data(tmp_path, dataclasses.replace(small, frames=4))
+    assert data_key(longer) != key
+    other_val = ensure_data(tmp_path, dataclasses.replace(small, val_sequences=2))
+    assert data_key(other_val) != key
 
 
 def test_cached_model_needs_same_config_frames_and_key(tmp_path: Path) -> None:
