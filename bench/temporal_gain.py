@@ -1,0 +1,125 @@
+"""``python -m bench.temporal_gain NAME [--synth JSON] [--steps N]``: how much temporal
+context pays in a synthetic world, before spending a full ``make bench`` on it.
+
+Trains the two models whose difference the whole method lives on, the single-scan
+``S_20`` and the teacher ``T_{-1:1}``, on the benchmark's labeled frames (same seeds, step
+budget and protocol as ``bench.segmentation``), and reports both on the unlabeled training
+frames (what the pseudo-labels would be) and the test sequences. A world where the teacher
+does not beat S_20 on the unlabeled frames gives the students nothing to learn. One seed
+per model: differences under ~0.02 are noise. Each run is stored under NAME in
+``bench/results/temporal-gain.json`` (and ``.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench.segmentation import FULL, RESULTS, Job, ensure_data, network, refs_all, train_all
+from models.atomic import atomic_write_text
+from models.classmap import ClassMap
+from models.inference import Predictor
+from models.metrics import SegmentationEvaluator
+from models.sequence import Sequence, find_sequences
+from models.splits import make_split
+from models.training import TrainConfig, steps_per_epoch
+
+OUT = RESULTS / "temporal-gain.json"
+
+
+def _miou(pred: Predictor, frames: list[tuple[Sequence, int]], cm: ClassMap) -> float:
+    ev = SegmentationEvaluator(cm.num_classes, cm.ignore)
+    for seq, i in frames:
+        ev.add(pred.predict_probs(seq, i).argmax(1), cm.to_train(seq.labels(i)))
+    return round(float(ev.result(cm)["miou"]), 4)
+
+
+def measure(synth: dict[str, Any], steps: int, work: Path, **scale: Any) -> dict[str, Any]:
+    """S_20 and T_{-1:1} mIoU on the unlabeled training frames, test and validation."""
+    sc = dataclasses.replace(FULL, synth=synth, steps=steps, **scale)
+    data = ensure_data(work / "data", sc)
+    cm = ClassMap.builtin()
+    train = find_sequences(data["train"])
+    split = make_split(train, sc.labeled_fraction, classmap=cm)
+    all_val = refs_all(data["val"])
+    val = [all_val[int(i)] for i in np.linspace(0, len(all_val) - 1, sc.val_frames).round()]
+    base = TrainConfig(
+        network=network(cm.num_classes, 0, 0), batch_size=sc.batch_size, seed=0, device="cpu",
+        lr=sc.lr, calibrate=sc.calibrate,
+    )  # fmt: skip
+
+    def budget(c: TrainConfig) -> TrainConfig:
+        epochs = max(1, round(steps / steps_per_epoch(c, split.labeled)))
+        return c.model_copy(update={"epochs": epochs})
+
+    teacher = base.model_copy(update={"network": network(cm.num_classes, 1, 1), "seed": 1})
+    jobs = [
+        Job("teacher_1", budget(teacher), split.labeled),
+        Job("supervised_20", budget(base), split.labeled),
+    ]
+    ckpts = train_all(jobs, val, work, processes=2)
+    by_root = {str(s.root): s for s in train}
+    unl = [(by_root[str(r.sequence)], r.index) for r in split.unlabeled]
+    test = [(s, i) for s in find_sequences(data["test"]) for i in range(len(s))]
+    row: dict[str, Any] = {"synth": synth, "steps": steps, **scale}
+    row["test_sequences"] = sc.test_sequences
+    row["points_per_scan"] = round(float(np.mean([len(s.labels(i)) for s, i in test])))
+    for j in jobs:
+        pred = Predictor(ckpts[j.name], device="cpu")
+        row[j.name] = {
+            "unlabeled": _miou(pred, unl, cm),
+            "test": _miou(pred, test, cm),
+            "val": round(float(ckpts[j.name].metrics["val_miou"]), 4),
+        }
+    for part in ("unlabeled", "test"):
+        row[f"gain_{part}"] = round(row["teacher_1"][part] - row["supervised_20"][part], 4)
+    return row
+
+
+def markdown(runs: dict[str, dict[str, Any]]) -> str:
+    lines = [
+        "# temporal gain: T_{-1:1} minus S_20 (mIoU), one seed each",
+        "",
+        "| world | steps | points/scan | S_20 unlabeled / test | T_{-1:1} unlabeled / test "
+        "| gain unlabeled | gain test |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, r in runs.items():
+        s, t = r["supervised_20"], r["teacher_1"]
+        lines.append(
+            f"| {name} `{json.dumps(r['synth'])}` | {r['steps']} | {r['points_per_scan']} "
+            f"| {s['unlabeled']} / {s['test']} | {t['unlabeled']} / {t['test']} "
+            f"| {r['gain_unlabeled']:+.4f} | {r['gain_test']:+.4f} |"
+        )
+    notes = [f"- {name}: {r['note']}" for name, r in runs.items() if r.get("note")]
+    return "\n".join(lines + (["", *notes] if notes else [])) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("name", help="key of this run in temporal-gain.json")
+    ap.add_argument("--synth", default="{}", help="SynthConfig overrides as JSON")
+    ap.add_argument("--steps", type=int, default=FULL.steps)
+    ap.add_argument("--beams", type=int, default=FULL.beams)
+    ap.add_argument("--columns", type=int, default=FULL.columns)
+    ap.add_argument("--work", type=Path, default=Path("bench/cache/temporal-gain"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    extra = {k: v for k in ("beams", "columns") if (v := getattr(args, k)) != getattr(FULL, k)}
+    row = measure(json.loads(args.synth), args.steps, args.work / args.name, **extra)
+    runs = json.loads(OUT.read_text()) if OUT.is_file() else {}
+    runs[args.name] = row
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(OUT, json.dumps(runs, indent=2) + "\n")
+    atomic_write_text(OUT.with_suffix(".md"), markdown(runs))
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()

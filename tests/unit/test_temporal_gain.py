@@ -1,0 +1,29 @@
+"""bench.temporal_gain: one tiny world, both models measured on the same frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from bench.temporal_gain import markdown, measure
+
+
+def test_measure_reports_both_models_and_their_difference(tmp_path: Path) -> None:
+    row = measure(
+        {"dropout": 0.3},
+        2,
+        tmp_path,
+        frames=5,
+        beams=4,
+        columns=32,
+        eval_frames=3,
+        val_frames=2,
+        test_sequences=1,
+    )
+    assert row["synth"] == {"dropout": 0.3} and row["steps"] == 2 and row["beams"] == 4
+    assert row["points_per_scan"] > 0
+    for part in ("unlabeled", "test"):
+        t, s = row["teacher_1"][part], row["supervised_20"][part]
+        assert 0.0 <= t <= 1.0 and 0.0 <= s <= 1.0
+        assert row[f"gain_{part}"] == round(t - s, 4)
+    table = markdown({"tiny": row})
+    assert '| tiny `{"dropout": 0.3}` | 2 |' in table
