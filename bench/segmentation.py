@@ -71,6 +71,9 @@ class Scale:
     steps: int
     # Steps of the teachers when they differ from ``steps`` (None: the same budget).
     teacher_steps: int | None = None
+    # Seed of the single-scan models (S_20, the students, the oracle); the teachers keep
+    # their own (1, 2, 0 and the ensemble's 1, 2), so another value reuses them.
+    single_scan_seed: int = 0
     # Frames per validation / test sequence.
     eval_frames: int = 60
     batch_size: int = 2
@@ -517,6 +520,7 @@ def run(
         return with_steps(c, split.labeled, scale.teacher_steps or scale.steps)
 
     def single_scan(refs: list[FrameRef], **update: Any) -> TrainConfig:
+        update = {"seed": scale.single_scan_seed, **update}
         return with_steps(base.model_copy(update=update), refs)
 
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
@@ -699,6 +703,7 @@ def run(
             },
             "student_labeled_fraction_per_batch": scale.student_labeled_fraction,
             "seed": scale.seed,
+            "single_scan_seed": scale.single_scan_seed,
             "synth_overrides": scale.synth,
             "absent_classes": split.absent_classes,
             "students": "S_{0:0} (single scan)",
