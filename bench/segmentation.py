@@ -189,14 +189,28 @@ def refs_all(data: Path) -> list[FrameRef]:
     return [FrameRef(s.root, i) for s in find_sequences(data) for i in range(len(s))]
 
 
+def validation_frames(val_data: Path, n: int) -> list[FrameRef]:
+    """``n`` frames evenly spaced over the validation sequences (theta, lambda and the
+    teachers' temperatures are chosen on them)."""
+    frames = refs_all(val_data)
+    pick = np.linspace(0, len(frames) - 1, min(n, len(frames))).round()
+    return [frames[int(i)] for i in pick]
+
+
+def evaluate_frames(
+    pred: Predictor, frames: list[tuple[Sequence, int]], classmap: ClassMap
+) -> dict[str, Any]:
+    """Official-style mIoU of one network over ``(sequence, frame index)`` pairs."""
+    ev = SegmentationEvaluator(classmap.num_classes, classmap.ignore)
+    for seq, i in frames:
+        ev.add(pred.predict_probs(seq, i).argmax(1), classmap.to_train(seq.labels(i)))
+    return ev.result(classmap)
+
+
 def evaluate(pred: Predictor, data: Path, classmap: ClassMap) -> dict[str, Any]:
     """Official-style mIoU of one network over every frame of ``data``."""
-    ev = SegmentationEvaluator(classmap.num_classes, classmap.ignore)
-    for seq in find_sequences(data):
-        for i in range(len(seq)):
-            gt = classmap.to_train(seq.labels(i))
-            ev.add(pred.predict_probs(seq, i).argmax(1), gt)
-    return ev.result(classmap)
+    frames = [(seq, i) for seq in find_sequences(data) for i in range(len(seq))]
+    return evaluate_frames(pred, frames, classmap)
 
 
 @dataclass(frozen=True)
@@ -498,9 +512,7 @@ def run(
     K = cm.num_classes
     train_seqs = find_sequences(data["train"])
     split = make_split(train_seqs, scale.labeled_fraction, classmap=cm)
-    all_val = refs_all(data["val"])
-    pick = np.linspace(0, len(all_val) - 1, min(scale.val_frames, len(all_val))).round()
-    val = [all_val[int(i)] for i in pick]
+    val = validation_frames(data["val"], scale.val_frames)
     dkey = data_key(data)
     base = TrainConfig(
         network=network(K, 0, 0),

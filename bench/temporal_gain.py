@@ -21,11 +21,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from bench.segmentation import FULL, RESULTS, Job, ensure_data, network, refs_all, train_all
+from bench.segmentation import (
+    FULL,
+    RESULTS,
+    Job,
+    ensure_data,
+    evaluate_frames,
+    network,
+    train_all,
+    validation_frames,
+)
 from models.atomic import atomic_write_text
 from models.classmap import ClassMap
 from models.inference import Predictor
-from models.metrics import SegmentationEvaluator
 from models.sequence import Sequence, find_sequences
 from models.splits import make_split
 from models.training import TrainConfig, steps_per_epoch
@@ -34,10 +42,7 @@ OUT = RESULTS / "temporal-gain.json"
 
 
 def _miou(pred: Predictor, frames: list[tuple[Sequence, int]], cm: ClassMap) -> float:
-    ev = SegmentationEvaluator(cm.num_classes, cm.ignore)
-    for seq, i in frames:
-        ev.add(pred.predict_probs(seq, i).argmax(1), cm.to_train(seq.labels(i)))
-    return round(float(ev.result(cm)["miou"]), 4)
+    return round(float(evaluate_frames(pred, frames, cm)["miou"]), 4)
 
 
 def measure(synth: dict[str, Any], steps: int, work: Path, **scale: Any) -> dict[str, Any]:
@@ -47,8 +52,7 @@ def measure(synth: dict[str, Any], steps: int, work: Path, **scale: Any) -> dict
     cm = ClassMap.builtin()
     train = find_sequences(data["train"])
     split = make_split(train, sc.labeled_fraction, classmap=cm)
-    all_val = refs_all(data["val"])
-    val = [all_val[int(i)] for i in np.linspace(0, len(all_val) - 1, sc.val_frames).round()]
+    val = validation_frames(data["val"], sc.val_frames)
     base = TrainConfig(
         network=network(cm.num_classes, 0, 0), batch_size=sc.batch_size, seed=0, device="cpu",
         lr=sc.lr, calibrate=sc.calibrate,
