@@ -139,6 +139,23 @@ def network(num_classes: int, past: int, future: int) -> NetworkConfig:
     )
 
 
+def base_config(scale: Scale, num_classes: int) -> TrainConfig:
+    """The benchmark's training config of a single-scan model, seed 0 (epochs unset)."""
+    return TrainConfig(
+        network=network(num_classes, 0, 0),
+        batch_size=scale.batch_size,
+        seed=0,
+        device="cpu",
+        lr=scale.lr,
+        calibrate=scale.calibrate,
+    )
+
+
+def with_steps(c: TrainConfig, refs: list[FrameRef], steps: int) -> TrainConfig:
+    """``c`` with the epochs that give ``refs`` ``steps`` optimisation steps."""
+    return c.model_copy(update={"epochs": max(1, round(steps / steps_per_epoch(c, refs)))})
+
+
 class Timer:
     """Wall time and counts per stage."""
 
@@ -207,10 +224,14 @@ def evaluate_frames(
     return ev.result(classmap)
 
 
+def frames_of(data: Path) -> list[tuple[Sequence, int]]:
+    """Every ``(sequence, frame index)`` of the dataset folder ``data``."""
+    return [(seq, i) for seq in find_sequences(data) for i in range(len(seq))]
+
+
 def evaluate(pred: Predictor, data: Path, classmap: ClassMap) -> dict[str, Any]:
     """Official-style mIoU of one network over every frame of ``data``."""
-    frames = [(seq, i) for seq in find_sequences(data) for i in range(len(seq))]
-    return evaluate_frames(pred, frames, classmap)
+    return evaluate_frames(pred, frames_of(data), classmap)
 
 
 @dataclass(frozen=True)
@@ -514,18 +535,7 @@ def run(
     split = make_split(train_seqs, scale.labeled_fraction, classmap=cm)
     val = validation_frames(data["val"], scale.val_frames)
     dkey = data_key(data)
-    base = TrainConfig(
-        network=network(K, 0, 0),
-        batch_size=scale.batch_size,
-        seed=0,
-        device="cpu",
-        lr=scale.lr,
-        calibrate=scale.calibrate,
-    )
-
-    def with_steps(c: TrainConfig, refs: list[FrameRef], steps: int = scale.steps) -> TrainConfig:
-        """``c`` with the epochs that give ``refs`` ``steps`` optimisation steps."""
-        return c.model_copy(update={"epochs": max(1, round(steps / steps_per_epoch(c, refs)))})
+    base = base_config(scale, K)
 
     def teacher(n: int, seed: int = 0) -> TrainConfig:
         c = base.model_copy(update={"network": network(K, n, n), "seed": seed})
@@ -533,7 +543,7 @@ def run(
 
     def single_scan(refs: list[FrameRef], **update: Any) -> TrainConfig:
         update = {"seed": scale.single_scan_seed, **update}
-        return with_steps(base.model_copy(update=update), refs)
+        return with_steps(base.model_copy(update=update), refs, scale.steps)
 
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
     s20_cfg = single_scan(split.labeled)

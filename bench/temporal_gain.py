@@ -25,18 +25,20 @@ from bench.segmentation import (
     FULL,
     RESULTS,
     Job,
+    base_config,
     ensure_data,
     evaluate_frames,
+    frames_of,
     network,
     train_all,
     validation_frames,
+    with_steps,
 )
 from models.atomic import atomic_write_text
 from models.classmap import ClassMap
 from models.inference import Predictor
 from models.sequence import Sequence, find_sequences
 from models.splits import make_split
-from models.training import TrainConfig, steps_per_epoch
 
 OUT = RESULTS / "temporal-gain.json"
 
@@ -53,24 +55,16 @@ def measure(synth: dict[str, Any], steps: int, work: Path, **scale: Any) -> dict
     train = find_sequences(data["train"])
     split = make_split(train, sc.labeled_fraction, classmap=cm)
     val = validation_frames(data["val"], sc.val_frames)
-    base = TrainConfig(
-        network=network(cm.num_classes, 0, 0), batch_size=sc.batch_size, seed=0, device="cpu",
-        lr=sc.lr, calibrate=sc.calibrate,
-    )  # fmt: skip
-
-    def budget(c: TrainConfig) -> TrainConfig:
-        epochs = max(1, round(steps / steps_per_epoch(c, split.labeled)))
-        return c.model_copy(update={"epochs": epochs})
-
+    base = base_config(sc, cm.num_classes)
     teacher = base.model_copy(update={"network": network(cm.num_classes, 1, 1), "seed": 1})
     jobs = [
-        Job("teacher_1", budget(teacher), split.labeled),
-        Job("supervised_20", budget(base), split.labeled),
+        Job("teacher_1", with_steps(teacher, split.labeled, steps), split.labeled),
+        Job("supervised_20", with_steps(base, split.labeled, steps), split.labeled),
     ]
     ckpts = train_all(jobs, val, work, processes=2)
     by_root = {str(s.root): s for s in train}
     unl = [(by_root[str(r.sequence)], r.index) for r in split.unlabeled]
-    test = [(s, i) for s in find_sequences(data["test"]) for i in range(len(s))]
+    test = frames_of(data["test"])
     row: dict[str, Any] = {"synth": synth, "steps": steps, **scale}
     row["test_sequences"] = sc.test_sequences
     row["points_per_scan"] = round(float(np.mean([len(s.labels(i)) for s, i in test])))
