@@ -71,9 +71,12 @@ class Scale:
     steps: int
     # Steps of the teachers when they differ from ``steps`` (None: the same budget).
     teacher_steps: int | None = None
-    # Seed of the single-scan models (S_20, the students, the oracle); the teachers keep
-    # their own (1, 2, 0 and the ensemble's 1, 2), so another value reuses them.
-    single_scan_seed: int = 0
+    # Seeds of the single-scan models (S_20, the three students, the oracle): each is
+    # trained once per seed on the same pseudo-labels, and every reported single-scan
+    # mIoU (and the gap closure, and the floors) is the mean over the seeds. One seed moves
+    # a single-scan model by up to 0.04 (docs/ENGINE.md, item 12), more than the gaps the
+    # floors compare. The teachers keep their own seeds (1, 2, 0 and the ensemble's 1, 2).
+    single_scan_seeds: tuple[int, ...] = (0,)
     # Frames per validation / test sequence.
     eval_frames: int = 60
     batch_size: int = 2
@@ -121,11 +124,32 @@ QUICK = Scale(
     eval_frames=12,
     val_frames=6,
     theta_min_points=50,
+    single_scan_seeds=(0, 1),
     synth=WORLD,
 )
 FULL = Scale(
-    "segmentation", 3, 1, 4, 30, 16, 256, steps=2160, eval_frames=30, val_frames=15, synth=WORLD
+    "segmentation",
+    3,
+    1,
+    4,
+    30,
+    16,
+    256,
+    steps=2160,
+    eval_frames=30,
+    val_frames=15,
+    single_scan_seeds=(0, 1, 2),
+    synth=WORLD,
 )
+
+
+def seed_suffix(seed: int) -> str:
+    """Name suffix of a single-scan model trained with ``seed`` (none for seed 0, whose
+    cached checkpoints keep their names)."""
+    return "" if seed == 0 else f"_seed{seed}"
+
+
+SINGLE_SCAN = ("supervised_20", "student_concordance", "student_ct", "student_ensemble", "oracle")
 
 
 def network(num_classes: int, past: int, future: int) -> NetworkConfig:
@@ -154,6 +178,15 @@ def base_config(scale: Scale, num_classes: int) -> TrainConfig:
 def with_steps(c: TrainConfig, refs: list[FrameRef], steps: int) -> TrainConfig:
     """``c`` with the epochs that give ``refs`` ``steps`` optimisation steps."""
     return c.model_copy(update={"epochs": max(1, round(steps / steps_per_epoch(c, refs)))})
+
+
+def pool_seeds(miou: dict[str, float], seeds: tuple[int, ...]) -> dict[str, list[float]]:
+    """Replace, in ``miou``, every single-scan model's per-seed entries (``oracle``,
+    ``oracle_seed1``, ...) by their mean under the plain name; returns the per-seed values
+    in ``seeds`` order."""
+    per_seed = {b: [miou.pop(f"{b}{seed_suffix(s)}") for s in seeds] for b in SINGLE_SCAN}
+    miou.update({b: float(np.mean(v)) for b, v in per_seed.items()})
+    return per_seed
 
 
 class Timer:
@@ -541,14 +574,13 @@ def run(
         c = base.model_copy(update={"network": network(K, n, n), "seed": seed})
         return with_steps(c, split.labeled, scale.teacher_steps or scale.steps)
 
-    def single_scan(refs: list[FrameRef], **update: Any) -> TrainConfig:
-        update = {"seed": scale.single_scan_seed, **update}
+    def single_scan(refs: list[FrameRef], seed: int, **update: Any) -> TrainConfig:
+        update = {"seed": seed, **update}
         return with_steps(base.model_copy(update=update), refs, scale.steps)
 
+    seeds = scale.single_scan_seeds
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]
-    s20_cfg = single_scan(split.labeled)
-    oracle_cfg = single_scan(oracle_refs)
-    oracle_epochs = oracle_cfg.epochs
+    oracle_epochs = single_scan(oracle_refs, 0).epochs
     teacher_epochs = teacher(1).epochs
     # everything that does not depend on pseudo-labels trains first, in parallel
     first = [
@@ -557,8 +589,11 @@ def run(
         # T_{-3:3} seed 0 is also the first member of the same-range ensemble
         *(Job(f"teacher_{n}", teacher(n, n % 3), split.labeled, dkey) for n in (1, 2, 3)),
         *(Job(f"teacher_3_seed{s}", teacher(3, s), split.labeled, dkey) for s in (1, 2)),
-        Job("supervised_20", s20_cfg, split.labeled, dkey),
-        Job("oracle", oracle_cfg, oracle_refs, dkey),
+        *(
+            Job(f"{name}{seed_suffix(s)}", single_scan(refs, s), refs, dkey)
+            for s in seeds
+            for name, refs in (("supervised_20", split.labeled), ("oracle", oracle_refs))
+        ),
     ]
     ckpts = train_all(first, val, work, processes)
     models: dict[str, Predictor] = {}
@@ -623,7 +658,9 @@ def run(
     cov = quality_global["concordance"]["coverage"]
     equal_cov = {m: precision_at_coverage(q["curve"], cov) for m, q in quality.items()}
 
-    models["supervised_20"] = trained["supervised_20"]
+    models.update(
+        {f"supervised_20{seed_suffix(s)}": trained[f"supervised_20{seed_suffix(s)}"] for s in seeds}
+    )
     student_jobs = []
     for method in ("concordance", "ct", "ensemble"):
         refs = split.labeled + write_pl_folder(
@@ -637,13 +674,14 @@ def run(
         student_key = f"data={dkey},theta={th_key},teachers={teacher_key}" + (
             f",lambda={best_lam}" if method == "concordance" else ""
         )
-        scfg = single_scan(refs, labeled_fraction_per_batch=scale.student_labeled_fraction)
-        student_jobs.append(Job(f"student_{method}", scfg, refs, student_key))
+        for s in seeds:
+            scfg = single_scan(refs, s, labeled_fraction_per_batch=scale.student_labeled_fraction)
+            student_jobs.append(Job(f"student_{method}{seed_suffix(s)}", scfg, refs, student_key))
     student_epochs = student_jobs[0].cfg.epochs
     ckpts = train_all(student_jobs, val, work, processes)
     for j in student_jobs:
         models[j.name] = trained_predictor(j, ckpts[j.name], work, timer)
-    models["oracle"] = trained["oracle"]
+    models.update({f"oracle{seed_suffix(s)}": trained[f"oracle{seed_suffix(s)}"] for s in seeds})
 
     ens_pred = ens  # E^{3,3,3} evaluated as the mean of its members' probabilities
     miou: dict[str, float] = {}
@@ -653,6 +691,7 @@ def run(
         res = evaluate(pred, data["test"], cm)
         miou[name] = res["miou"]
         test_points, test_scans = res["points"], res["scans"]
+    per_seed = pool_seeds(miou, seeds)
     ev = SegmentationEvaluator(K, cm.ignore)
     for seq in find_sequences(data["test"]):
         for i in range(len(seq)):
@@ -668,7 +707,15 @@ def run(
     )
 
     s20, so, sc = miou["supervised_20"], miou["oracle"], miou["student_concordance"]
-    gap = (sc - s20) / (so - s20) if so != s20 else float("nan")
+    gap = _gap_closure(sc, s20, so)
+    gap_per_seed = [
+        _gap_closure(*(per_seed[b][i] for b in ("student_concordance", "supervised_20", "oracle")))
+        for i in range(len(seeds))
+    ]
+    wins = sum(
+        c > e
+        for c, e in zip(per_seed["student_concordance"], per_seed["student_ensemble"], strict=True)
+    )
     speed = speed_at_scale(
         [work / "teacher_1.pt", work / "teacher_2.pt", work / "teacher_3.pt"], scale, work
     )
@@ -725,13 +772,15 @@ def run(
             },
             "student_labeled_fraction_per_batch": scale.student_labeled_fraction,
             "seed": scale.seed,
-            "single_scan_seed": scale.single_scan_seed,
+            "single_scan_seeds": list(seeds),
             "synth_overrides": scale.synth,
             "absent_classes": split.absent_classes,
             "students": "S_{0:0} (single scan)",
+            "single_scan_miou": f"mean over {len(seeds)} seeds (miou_per_seed)",
             "ct_teacher": f"teacher_{ct_index + 1}",
         },
         "miou": {k: round(v, 4) for k, v in miou.items()},
+        "miou_per_seed": {b: [round(x, 4) for x in v] for b, v in per_seed.items()},
         "pseudo_labels": {
             m: {**_pl_summary(q), "precision_at_concordance_coverage": round(equal_cov[m], 4)}
             for m, q in quality.items()
@@ -739,6 +788,8 @@ def run(
         "pseudo_labels_global_theta": {m: _pl_summary(q) for m, q in quality_global.items()},
         "pseudo_label_curves": {m: q["curve"] for m, q in quality.items()},
         "gap_closure": round(gap, 4),
+        "gap_closure_per_seed": [round(g, 4) for g in gap_per_seed],
+        "seeds_student_concordance_beats_student_ensemble": f"{wins}/{len(seeds)}",
         "throughput": timer.stages,
         "floors": floors,
         "network": {
@@ -762,6 +813,11 @@ def run(
     return doc
 
 
+def _gap_closure(student: float, s20: float, oracle: float) -> float:
+    """(student - S_20) / (oracle - S_20); NaN when the oracle does not differ from S_20."""
+    return (student - s20) / (oracle - s20) if oracle != s20 else float("nan")
+
+
 def _pl_summary(q: dict[str, Any]) -> dict[str, Any]:
     return {
         k: q[k] if k == "theta" else round(q[k], 4)
@@ -777,6 +833,10 @@ def _theta_text(theta: float | list[float]) -> str:
     if isinstance(theta, list):
         return f"per class {min(theta[1:])}-{max(theta[1:])}"
     return str(theta)
+
+
+def _seeds_text(values: list[float] | None) -> str:
+    return " / ".join(f"{x:.4f}" for x in values) if values else ""
 
 
 def _mixing_text(fraction: float | None) -> str:
@@ -806,11 +866,19 @@ def markdown(doc: dict[str, Any]) -> str:
         f"{sum(v['seconds'] for v in doc['throughput'].values()):.1f} s (a re-run reuses "
         "finished trainings with their original timings).",
         "",
-        "| model | test mIoU |",
-        "|---|---|",
-        *[f"| {k} | {v:.4f} |" for k, v in doc["miou"].items()],
+        f"Single-scan models: {p.get('single_scan_miou', 'one seed')}.",
         "",
-        f"Gap closure (S_concord - S_20) / (S_oracle - S_20): **{doc['gap_closure']:.3f}**",
+        "| model | test mIoU | per seed |",
+        "|---|---|---|",
+        *[
+            f"| {k} | {v:.4f} | {_seeds_text(doc.get('miou_per_seed', {}).get(k))} |"
+            for k, v in doc["miou"].items()
+        ],
+        "",
+        f"Gap closure (S_concord - S_20) / (S_oracle - S_20): **{doc['gap_closure']:.3f}**"
+        f" (per seed: {_seeds_text(doc.get('gap_closure_per_seed'))}); concordance student "
+        f"ahead of the ensemble student in "
+        f"{doc.get('seeds_student_concordance_beats_student_ensemble', '?')} seeds",
         "",
         "| pseudo-labels | mIoU | precision | coverage | theta | precision @ conc. coverage |",
         "|---|---|---|---|---|---|",

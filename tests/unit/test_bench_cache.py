@@ -7,7 +7,19 @@ import dataclasses
 import json
 from pathlib import Path
 
-from bench.segmentation import QUICK, Job, _cached, data_key, ensure_data, train_all
+import pytest
+
+from bench.segmentation import (
+    QUICK,
+    SINGLE_SCAN,
+    Job,
+    _cached,
+    data_key,
+    ensure_data,
+    pool_seeds,
+    seed_suffix,
+    train_all,
+)
 from models.dataset import FrameRef
 from models.training import TrainConfig
 from tests.unit.engine_data import make_sequence, tiny_network
@@ -48,3 +60,16 @@ def test_cached_model_needs_same_config_frames_and_key(tmp_path: Path) -> None:
     assert _cached(path, cfg, 1, "data=a") is None
     assert _cached(path, cfg.model_copy(update={"seed": 1}), 2, "data=a") is None
     assert "temperature" in _cached(path, cfg, 2, "data=a").metrics  # type: ignore[union-attr]
+
+
+def test_single_scan_models_are_reported_as_their_mean_over_seeds() -> None:
+    miou = {"teacher_1": 0.5}
+    for i, s in enumerate((0, 2)):
+        miou.update(
+            {f"{b}{seed_suffix(s)}": 0.1 * (i + 1) + 0.01 * j for j, b in enumerate(SINGLE_SCAN)}
+        )
+    per_seed = pool_seeds(miou, (0, 2))
+    assert set(miou) == {"teacher_1", *SINGLE_SCAN}  # seed-suffixed names are gone
+    assert per_seed["oracle"] == pytest.approx([0.14, 0.24])
+    assert miou["oracle"] == pytest.approx(0.19)
+    assert miou["teacher_1"] == 0.5  # not a single-scan model: untouched
