@@ -6,9 +6,11 @@ from __future__ import annotations
 import typer
 
 from app.cli import data, engine, evaluate, service, synth, up
+from app.cli.errors import OneLineGroup
 
 cli = typer.Typer(
     name="concord",
+    cls=OneLineGroup,
     help="Concord: pseudo-label LiDAR sequences with a concordance of temporal teachers.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
