@@ -231,6 +231,30 @@ def augment(p: Prepared, aug: AugmentConfig, rng: np.random.Generator) -> Prepar
     return Prepared(**{**p.__dict__, "window_xyz": wx, "ref_xyz": p.ref_xyz @ rot.T, "points": pts})
 
 
+def rigid_view(p: Prepared, view: int, views: int) -> Prepared:
+    """View ``view`` of ``views`` for test-time augmentation: ``p`` rotated about z by
+    ``2 pi view / views``, mirrored (y -> -y) on odd views. Rigid, so the neighbour
+    indices stay valid; view 0 is ``p`` itself."""
+    if view == 0:
+        return p
+    angle = 2 * np.pi * view / views
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    if view % 2:
+        rot = rot @ np.diag([1.0, -1.0, 1.0])
+    rot = rot.astype(np.float32)
+    pts = p.points.copy()
+    pts[:, :3] = pts[:, :3] @ rot.T
+    return Prepared(
+        **{
+            **p.__dict__,
+            "window_xyz": p.window_xyz @ rot.T,
+            "ref_xyz": p.ref_xyz @ rot.T,
+            "points": pts,
+        }
+    )
+
+
 @dataclass(frozen=True)
 class Batch:
     """Network input plus flattened targets: ``labels`` (N,) int64, ``weights`` (N,) float32."""

@@ -28,7 +28,7 @@ from models.atomic import atomic_write_bytes, atomic_write_text
 from models.checkpoint import Checkpoint, file_sha256, load_checkpoint
 from models.classmap import ClassMap
 from models.concordance import PseudoLabels, concordance, confidence_threshold, ensemble
-from models.dataset import Prepared, collate, prepare_window, select_offsets
+from models.dataset import Prepared, collate, prepare_window, rigid_view, select_offsets
 from models.errors import DataError
 from models.formats.semantickitti import write_label
 from models.networks.config import NetworkConfig
@@ -56,20 +56,38 @@ def logits_of(net: torch.nn.Module, prep: Prepared, device: torch.device) -> F32
 
 
 def probabilities(
-    net: torch.nn.Module, prep: Prepared, device: torch.device, temperature: float = 1.0
+    net: torch.nn.Module,
+    prep: Prepared,
+    device: torch.device,
+    temperature: float = 1.0,
+    views: int = 1,
 ) -> F32:
     """``softmax(logits / temperature)`` of ``net`` on one prepared window: (N, K) float32
-    (eval mode, no grad); ``temperature`` from calibration (``models.calibration``)."""
+    (eval mode, no grad); ``temperature`` from calibration (``models.calibration``).
+
+    ``views`` > 1: the mean of the probabilities over that many rotated / mirrored copies
+    of the window (``models.dataset.rigid_view``; test-time augmentation). One view at a
+    time, so memory stays that of a single forward pass."""
     with torch.inference_mode():
-        out: F32 = torch.softmax(_forward(net, prep, device) / temperature, dim=1).numpy()
+        total = torch.zeros(())
+        for v in range(views):
+            z = _forward(net, rigid_view(prep, v, views), device)
+            total = total + torch.softmax(z / temperature, dim=1)
+        out: F32 = (total / views).numpy()
     return out
 
 
 class Predictor:
     """A network loaded once from a checkpoint, ready to predict probabilities."""
 
-    def __init__(self, ckpt: Checkpoint, device: str = "auto", path: Path | None = None) -> None:
+    def __init__(
+        self, ckpt: Checkpoint, device: str = "auto", path: Path | None = None, views: int = 1
+    ) -> None:
+        if views < 1:
+            raise ValueError(f"views must be >= 1, got {views}")
         self.checkpoint = ckpt
+        # test-time augmentation: probabilities averaged over this many rigid views
+        self.views = views
         self.config: NetworkConfig = ckpt.network
         self.classmap: ClassMap = ckpt.classmap()
         self.device = resolve_device(device)
@@ -82,9 +100,10 @@ class Predictor:
         self.net = net.to(self.device).eval()
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "auto") -> Predictor:
-        """Load ``path`` (a checkpoint file); :class:`DataError` naming it when unreadable."""
-        return cls(load_checkpoint(path), device=device, path=Path(path))
+    def load(cls, path: str | Path, device: str = "auto", views: int = 1) -> Predictor:
+        """Load ``path`` (a checkpoint file); :class:`DataError` naming it when unreadable.
+        ``views``: test-time augmentation (see :func:`probabilities`)."""
+        return cls(load_checkpoint(path), device=device, path=Path(path), views=views)
 
     @property
     def past(self) -> int:
@@ -106,6 +125,7 @@ class Predictor:
             "window": self.config.window_name,
             "val_miou": self.checkpoint.metrics.get("val_miou"),
             "temperature": self.temperature,
+            "views": self.views,
         }
 
     def predict_window(self, window: Window) -> F32:
@@ -114,7 +134,7 @@ class Predictor:
 
     def predict_prepared(self, prep: Prepared) -> F32:
         """(P, K) float32 for a window already prepared for this network's config."""
-        return probabilities(self.net, prep, self.device, self.temperature)
+        return probabilities(self.net, prep, self.device, self.temperature, self.views)
 
     def predict_probs(self, sequence: Sequence, index: int) -> F32:
         """(P, K) float32 class probabilities for every point of frame ``index``."""

@@ -302,6 +302,15 @@ def pseudo_label_cmd(
     method: Annotated[
         str, typer.Option("--method", help="concordance, ct (best single teacher) or ensemble.")
     ] = "concordance",
+    views: Annotated[
+        int,
+        typer.Option(
+            "--views",
+            min=1,
+            help="Test-time augmentation: average each teacher over this many rotated / "
+            "mirrored copies of every window (1: off; cost grows with it).",
+        ),
+    ] = 1,
     device: DeviceOpt = None,
 ) -> None:
     """Pseudo-label every unlabeled frame of DATA with the teachers of a run."""
@@ -315,7 +324,7 @@ def pseudo_label_cmd(
     s = get_settings()
     run = _load_run(teachers)
     dev = _settings_device(device)
-    preds = [Predictor.load(teachers / t["file"], dev) for t in run["teachers"]]
+    preds = [Predictor.load(teachers / t["file"], dev, views) for t in run["teachers"]]
     labeled = _labeled_by_name(run.get("split", {}))
     frames = {
         seq.root: [i for i in range(len(seq)) if i not in labeled.get(seq.name, set())]

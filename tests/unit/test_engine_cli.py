@@ -92,13 +92,17 @@ def test_full_chain(workdir: Path) -> None:
         str(run),
         "--method",
         "ensemble",
+        "--views",
+        "2",
         "--out",
         str(workdir / "pl-ens"),
         "--device",
         "cpu",
     )
     assert code == 0, err
-    assert json.loads((workdir / "pl-ens" / "manifest.json").read_text())["method"] == "ensemble"
+    ens = json.loads((workdir / "pl-ens" / "manifest.json").read_text())
+    assert ens["method"] == "ensemble"
+    assert [t["views"] for t in ens["teachers"]] == [2, 2]  # test-time augmentation recorded
 
     code, out, err = _run(
         "train-student",
@@ -162,6 +166,10 @@ def test_errors_are_one_line(workdir: Path) -> None:
         ),
         ("predict", "--model", str(workdir / "tiny.yaml"), str(d), "--out", str(workdir / "p")),
         ("pseudo-label", str(d), "--teachers", str(workdir), "--method", "vote", "--out", "q"),
+        # the parser's own errors are one line too
+        ("pseudo-label", str(d), "--teachers", str(workdir), "--views", "0", "--out", "q"),
+        ("pseudo-label", str(d), "--out", "q"),
+        ("no-such-command",),
     ]
     (workdir / "empty").mkdir(exist_ok=True)
     for args in cases:

@@ -11,7 +11,7 @@ import pytest
 from models.checkpoint import save_checkpoint
 from models.classmap import ClassMap
 from models.concordance import concordance
-from models.dataset import FrameRef
+from models.dataset import FrameRef, prepare_window, rigid_view
 from models.errors import DataError
 from models.formats.semantickitti import read_label
 from models.inference import Predictor, pseudo_label_dataset, pseudo_label_frames
@@ -47,6 +47,42 @@ def test_predict_probs_shape_and_normalised(setup: tuple[Path, list[Path]]) -> N
     lone = pred.predict_scan(Sequence(seq).scan(3))
     assert lone.shape == (500, 20)
     assert len(pred.version) == 64
+
+
+def test_rigid_views_keep_every_distance_and_view_zero_is_the_window(
+    setup: tuple[Path, list[Path]],
+) -> None:
+    seq, paths = setup
+    pred = Predictor.load(paths[1], device="cpu")
+    prep = prepare_window(Sequence(seq).window(2, 2, 2), pred.config)
+    assert rigid_view(prep, 0, 4) is prep
+    for v in (1, 2, 3):
+        view = rigid_view(prep, v, 4)
+        assert not np.allclose(view.window_xyz, prep.window_xyz)
+        # rigid: distances from each reference point to its neighbours are unchanged, so
+        # the neighbour indices found on the original window stay valid
+        d0 = np.linalg.norm(prep.window_xyz[prep.nbr_idx] - prep.ref_xyz[:, None], axis=2)
+        d1 = np.linalg.norm(view.window_xyz[view.nbr_idx] - view.ref_xyz[:, None], axis=2)
+        np.testing.assert_allclose(d0, d1, atol=1e-4)
+        np.testing.assert_array_equal(view.points[:, 3], prep.points[:, 3])  # intensity
+
+
+def test_views_average_the_probabilities_of_rigid_copies(
+    setup: tuple[Path, list[Path]],
+) -> None:
+    seq, paths = setup
+    plain = Predictor.load(paths[1], device="cpu")
+    tta = Predictor.load(paths[1], device="cpu", views=4)
+    s = Sequence(seq)
+    prep = prepare_window(s.window(3, 2, 2), plain.config)
+    want = np.mean([plain.predict_prepared(rigid_view(prep, v, 4)) for v in range(4)], axis=0)
+    got = tta.predict_probs(s, 3)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    np.testing.assert_allclose(got.sum(1), 1.0, atol=1e-5)
+    assert not np.allclose(got, plain.predict_probs(s, 3))  # the views do differ
+    assert tta.describe()["views"] == 4
+    with pytest.raises(ValueError, match="views"):
+        Predictor.load(paths[1], device="cpu", views=0)
 
 
 def test_pseudo_label_frames_is_the_concordance_of_teacher_probs(
