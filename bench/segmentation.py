@@ -74,7 +74,7 @@ class Scale:
     # Seeds of the single-scan models (S_20, the three students, the oracle): each is
     # trained once per seed on the same pseudo-labels, and every reported single-scan
     # mIoU (and the gap closure, and the floors) is the mean over the seeds. One seed moves
-    # a single-scan model by up to 0.04 (docs/ENGINE.md, item 12), more than the gaps the
+    # a single-scan model by up to 0.07 (docs/ENGINE.md, item 12), more than the gaps the
     # floors compare. The teachers keep their own seeds (1, 2, 0 and the ensemble's 1, 2).
     single_scan_seeds: tuple[int, ...] = (0,)
     # Frames per validation / test sequence.
@@ -658,9 +658,8 @@ def run(
     cov = quality_global["concordance"]["coverage"]
     equal_cov = {m: precision_at_coverage(q["curve"], cov) for m, q in quality.items()}
 
-    models.update(
-        {f"supervised_20{seed_suffix(s)}": trained[f"supervised_20{seed_suffix(s)}"] for s in seeds}
-    )
+    # S_20 and the oracle of every seed (pool_seeds orders the reported models)
+    models.update({k: v for k, v in trained.items() if not k.startswith("teacher")})
     student_jobs = []
     for method in ("concordance", "ct", "ensemble"):
         refs = split.labeled + write_pl_folder(
@@ -681,7 +680,6 @@ def run(
     ckpts = train_all(student_jobs, val, work, processes)
     for j in student_jobs:
         models[j.name] = trained_predictor(j, ckpts[j.name], work, timer)
-    models.update({f"oracle{seed_suffix(s)}": trained[f"oracle{seed_suffix(s)}"] for s in seeds})
 
     ens_pred = ens  # E^{3,3,3} evaluated as the mean of its members' probabilities
     miou: dict[str, float] = {}
