@@ -77,6 +77,9 @@ class Scale:
     # a single-scan model by up to 0.07 (docs/ENGINE.md, item 12), more than the gaps the
     # floors compare. The teachers keep their own seeds (1, 2, 0 and the ensemble's 1, 2).
     single_scan_seeds: tuple[int, ...] = (0,)
+    # Test-time views of every teacher (concordance, CT and ensemble alike) when it
+    # pseudo-labels and when it is evaluated (Predictor views; 1: none).
+    teacher_views: int = 1
     # Frames per validation / test sequence.
     eval_frames: int = 60
     batch_size: int = 2
@@ -322,9 +325,12 @@ def train_all(
     return out
 
 
-def trained_predictor(job: Job, ckpt: Checkpoint, work: Path, timer: Timer) -> Predictor:
+def trained_predictor(
+    job: Job, ckpt: Checkpoint, work: Path, timer: Timer, views: int = 1
+) -> Predictor:
     """Record ``job``'s training stage (timings from the run that produced ``ckpt``, also
-    when it came from the cache) and load it for prediction."""
+    when it came from the cache) and load it for prediction (``views``: test-time
+    augmentation, ``Predictor``)."""
     secs = ckpt.metrics["bench_train_seconds"]
     steps = len(ckpt.metrics["loss"]) * steps_per_epoch(job.cfg, job.refs)
     timer.add(
@@ -337,7 +343,7 @@ def trained_predictor(job: Job, ckpt: Checkpoint, work: Path, timer: Timer) -> P
         val_miou=round(ckpt.metrics["val_miou"], 4),
         final_loss=round(ckpt.metrics["loss"][-1], 4),
     )
-    return Predictor(ckpt, device=job.cfg.device, path=work / f"{job.name}.pt")
+    return Predictor(ckpt, device=job.cfg.device, path=work / f"{job.name}.pt", views=views)
 
 
 def _cached(path: Path, cfg: TrainConfig, frames: int, key: str) -> Checkpoint | None:
@@ -551,6 +557,7 @@ def run(
     threads: int = 2,
     processes: int = 2,
     log: Callable[[str], None] = print,
+    results: Path = RESULTS,
 ) -> dict[str, Any]:
     """Run the protocol at ``scale``; returns the result document (also written to results/).
 
@@ -597,7 +604,16 @@ def run(
     ]
     ckpts = train_all(first, val, work, processes)
     models: dict[str, Predictor] = {}
-    trained = {j.name: trained_predictor(j, ckpts[j.name], work, timer) for j in first}
+    trained = {
+        j.name: trained_predictor(
+            j,
+            ckpts[j.name],
+            work,
+            timer,
+            scale.teacher_views if j.name.startswith("teacher") else 1,
+        )
+        for j in first
+    }
     models.update({f"teacher_{n}": trained[f"teacher_{n}"] for n in (1, 2, 3)})
     ens = [trained["teacher_3"], trained["teacher_3_seed1"], trained["teacher_3_seed2"]]
     conc = [models["teacher_1"], models["teacher_2"], models["teacher_3"]]
@@ -673,6 +689,8 @@ def run(
         student_key = f"data={dkey},theta={th_key},teachers={teacher_key}" + (
             f",lambda={best_lam}" if method == "concordance" else ""
         )
+        if scale.teacher_views != 1:  # other views, other pseudo-labels
+            student_key += f",views={scale.teacher_views}"
         for s in seeds:
             scfg = single_scan(refs, s, labeled_fraction_per_batch=scale.student_labeled_fraction)
             student_jobs.append(Job(f"student_{method}{seed_suffix(s)}", scfg, refs, student_key))
@@ -771,6 +789,7 @@ def run(
             "student_labeled_fraction_per_batch": scale.student_labeled_fraction,
             "seed": scale.seed,
             "single_scan_seeds": list(seeds),
+            "teacher_views": scale.teacher_views,
             "synth_overrides": scale.synth,
             "absent_classes": split.absent_classes,
             "students": "S_{0:0} (single scan)",
@@ -802,12 +821,12 @@ def run(
         },
         "total_seconds": round(time.perf_counter() - t_start, 1),
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(RESULTS / f"{scale.name}.json", json.dumps(doc, indent=2) + "\n")
+    results.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(results / f"{scale.name}.json", json.dumps(doc, indent=2) + "\n")
     plot(
-        RESULTS / f"{scale.name}.png", quality, f"Pseudo-labels on unlabeled frames ({scale.name})"
+        results / f"{scale.name}.png", quality, f"Pseudo-labels on unlabeled frames ({scale.name})"
     )
-    atomic_write_text(RESULTS / f"{scale.name}.md", markdown(doc))
+    atomic_write_text(results / f"{scale.name}.md", markdown(doc))
     return doc
 
 
