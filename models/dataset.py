@@ -218,14 +218,27 @@ class WindowDataset:
 def augment(p: Prepared, aug: AugmentConfig, rng: np.random.Generator) -> Prepared:
     """Same random similarity transform for window, reference points and scan; jitter per point."""
     angle = rng.uniform(0, 2 * np.pi) if aug.rotate else 0.0
+    mirror = bool(aug.flip and rng.random() < 0.5)
+    rot = (_z_rotation(angle, mirror) * rng.uniform(*aug.scale)).astype(np.float32)
+    jitter = None
+    if aug.jitter > 0:
+        jitter = rng.normal(0, aug.jitter, p.window_xyz.shape).astype(np.float32)
+    return _transformed(p, rot, jitter)
+
+
+def _z_rotation(angle: float, mirror: bool) -> npt.NDArray[np.float64]:
+    """(3, 3) rotation about z by ``angle`` rad, after y -> -y when ``mirror``."""
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    if aug.flip and rng.random() < 0.5:
-        rot = rot @ np.diag([1.0, -1.0, 1.0])
-    rot = (rot * rng.uniform(*aug.scale)).astype(np.float32)
+    return rot @ np.diag([1.0, -1.0, 1.0]) if mirror else rot
+
+
+def _transformed(p: Prepared, rot: F32, jitter: F32 | None = None) -> Prepared:
+    """``p`` with window, reference points and scan xyz multiplied by ``rot`` (3, 3), plus
+    ``jitter`` (M, 3) on the window points; neighbour indices and features unchanged."""
     wx = p.window_xyz @ rot.T
-    if aug.jitter > 0:
-        wx = wx + rng.normal(0, aug.jitter, wx.shape).astype(np.float32)
+    if jitter is not None:
+        wx = wx + jitter
     pts = p.points.copy()
     pts[:, :3] = pts[:, :3] @ rot.T
     return Prepared(**{**p.__dict__, "window_xyz": wx, "ref_xyz": p.ref_xyz @ rot.T, "points": pts})
@@ -237,22 +250,8 @@ def rigid_view(p: Prepared, view: int, views: int) -> Prepared:
     indices stay valid; view 0 is ``p`` itself."""
     if view == 0:
         return p
-    angle = 2 * np.pi * view / views
-    c, s = np.cos(angle), np.sin(angle)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    if view % 2:
-        rot = rot @ np.diag([1.0, -1.0, 1.0])
-    rot = rot.astype(np.float32)
-    pts = p.points.copy()
-    pts[:, :3] = pts[:, :3] @ rot.T
-    return Prepared(
-        **{
-            **p.__dict__,
-            "window_xyz": p.window_xyz @ rot.T,
-            "ref_xyz": p.ref_xyz @ rot.T,
-            "points": pts,
-        }
-    )
+    rot = _z_rotation(2 * np.pi * view / views, mirror=view % 2 == 1)
+    return _transformed(p, rot.astype(np.float32))
 
 
 @dataclass(frozen=True)
