@@ -36,6 +36,7 @@ from bench.segmentation import (
 )
 from models.atomic import atomic_write_text
 from models.classmap import ClassMap
+from models.dataset import FrameRef
 from models.inference import Predictor
 from models.sequence import Sequence, find_sequences
 from models.splits import make_split
@@ -47,8 +48,11 @@ def _miou(pred: Predictor, frames: list[tuple[Sequence, int]], cm: ClassMap) -> 
     return round(float(evaluate_frames(pred, frames, cm)["miou"]), 4)
 
 
-def measure(synth: dict[str, Any], steps: int, work: Path, **scale: Any) -> dict[str, Any]:
-    """S_20 and T_{-1:1} mIoU on the unlabeled training frames, test and validation."""
+def measure(
+    synth: dict[str, Any], steps: int, work: Path, extra: tuple[str, ...] = (), **scale: Any
+) -> dict[str, Any]:
+    """S_20 and T_{-1:1} mIoU on the unlabeled training frames, test and validation; with
+    ``extra`` also ``teacher_3`` (T_{-3:3}) and / or ``oracle`` (S_{0:0} on every frame)."""
     sc = dataclasses.replace(FULL, synth=synth, steps=steps, **scale)
     data = ensure_data(work / "data", sc)
     cm = ClassMap.builtin()
@@ -61,6 +65,12 @@ def measure(synth: dict[str, Any], steps: int, work: Path, **scale: Any) -> dict
         Job("teacher_1", with_steps(teacher, split.labeled, steps), split.labeled),
         Job("supervised_20", with_steps(base, split.labeled, steps), split.labeled),
     ]
+    if "teacher_3" in extra:
+        t3 = base.model_copy(update={"network": network(cm.num_classes, 3, 3)})
+        jobs.append(Job("teacher_3", with_steps(t3, split.labeled, steps), split.labeled))
+    if "oracle" in extra:
+        every = [FrameRef(s.root, i) for s in train for i in range(len(s))]
+        jobs.append(Job("oracle", with_steps(base, every, steps), every))
     ckpts = train_all(jobs, val, work, processes=2)
     by_root = {str(s.root): s for s in train}
     unl = [(by_root[str(r.sequence)], r.index) for r in split.unlabeled]
@@ -85,15 +95,19 @@ def markdown(runs: dict[str, dict[str, Any]]) -> str:
         "# temporal gain: T_{-1:1} minus S_20 (mIoU), one seed each",
         "",
         "| world | steps | points/scan | S_20 unlabeled / test | T_{-1:1} unlabeled / test "
-        "| gain unlabeled | gain test |",
-        "|---|---|---|---|---|---|---|",
+        "| gain unlabeled | gain test | T_{-3:3} unlabeled / test | oracle test |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in runs.items():
         s, t = r["supervised_20"], r["teacher_1"]
+        t3 = (
+            f"{r['teacher_3']['unlabeled']} / {r['teacher_3']['test']}" if "teacher_3" in r else "-"
+        )
+        oracle = str(r["oracle"]["test"]) if "oracle" in r else "-"
         lines.append(
             f"| {name} `{json.dumps(r['synth'])}` | {r['steps']} | {r['points_per_scan']} "
             f"| {s['unlabeled']} / {s['test']} | {t['unlabeled']} / {t['test']} "
-            f"| {r['gain_unlabeled']:+.4f} | {r['gain_test']:+.4f} |"
+            f"| {r['gain_unlabeled']:+.4f} | {r['gain_test']:+.4f} | {t3} | {oracle} |"
         )
     notes = [f"- {name}: {r['note']}" for name, r in runs.items() if r.get("note")]
     return "\n".join(lines + (["", *notes] if notes else [])) + "\n"
@@ -106,11 +120,19 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=FULL.steps)
     ap.add_argument("--beams", type=int, default=FULL.beams)
     ap.add_argument("--columns", type=int, default=FULL.columns)
+    ap.add_argument(
+        "--extra",
+        default="",
+        help="comma list of further models to train: teacher_3, oracle",
+    )
     ap.add_argument("--work", type=Path, default=Path("bench/cache/temporal-gain"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     extra = {k: v for k in ("beams", "columns") if (v := getattr(args, k)) != getattr(FULL, k)}
-    row = measure(json.loads(args.synth), args.steps, args.work / args.name, **extra)
+    more = tuple(m for m in args.extra.split(",") if m)
+    if unknown := set(more) - {"teacher_3", "oracle"}:
+        ap.error(f"--extra: unknown model(s) {sorted(unknown)}; known: teacher_3, oracle")
+    row = measure(json.loads(args.synth), args.steps, args.work / args.name, more, **extra)
     runs = json.loads(OUT.read_text()) if OUT.is_file() else {}
     runs[args.name] = row
     RESULTS.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,7 @@ def test_measure_reports_both_models_and_their_difference(tmp_path: Path) -> Non
         {"dropout": 0.3},
         2,
         tmp_path,
+        ("teacher_3", "oracle"),
         frames=5,
         beams=4,
         columns=32,
@@ -25,5 +26,8 @@ def test_measure_reports_both_models_and_their_difference(tmp_path: Path) -> Non
         t, s = row["teacher_1"][part], row["supervised_20"][part]
         assert 0.0 <= t <= 1.0 and 0.0 <= s <= 1.0
         assert row[f"gain_{part}"] == round(t - s, 4)
+    for extra in ("teacher_3", "oracle"):
+        assert 0.0 <= row[extra]["test"] <= 1.0
     table = markdown({"tiny": row})
     assert '| tiny `{"dropout": 0.3}` | 2 |' in table
+    assert table.splitlines()[-1].endswith(f"| {row['oracle']['test']} |")
