@@ -43,6 +43,7 @@ from models.sequence import Sequence, find_sequences
 from models.splits import make_split
 from models.synth.config import SynthConfig
 from models.synth.generate import generate_dataset
+from models.theta_choice import lowest_theta_at_precision
 from models.training import TrainConfig, steps_per_epoch, train
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -470,11 +471,9 @@ def choose_theta_per_class(
 
 
 def choose_theta(curve: dict[str, list[float]], target_precision: float) -> float:
-    """Lowest theta of ``curve`` whose precision reaches the target (else the most precise)."""
-    th = np.asarray(curve["theta"])
-    prec = np.nan_to_num(np.asarray(curve["precision"]), nan=0.0)
-    ok = np.flatnonzero(prec >= target_precision)
-    return round(float(th[ok[0]] if len(ok) else th[int(np.argmax(prec))]), 4)
+    """Lowest theta of ``curve`` whose precision reaches the target (else the most precise):
+    the product's rule (``concord pseudo-label --target-precision``)."""
+    return round(lowest_theta_at_precision(curve["theta"], curve["precision"], target_precision), 4)
 
 
 def precision_at_coverage(curve: dict[str, list[float]], coverage: float) -> float:

@@ -22,6 +22,8 @@ from app.cli.errors import fail, one_line_errors
 if TYPE_CHECKING:
     from models.classmap import ClassMap
     from models.dataset import FrameRef
+    from models.inference import Predictor
+    from models.theta_choice import ThetaChoice
     from models.training import Progress, TrainConfig
 
 RUN_FILE = "run.json"
@@ -311,6 +313,20 @@ def pseudo_label_cmd(
             "mirrored copies of every window (1: off; cost grows with it).",
         ),
     ] = 1,
+    target_precision: Annotated[
+        float | None,
+        typer.Option(
+            "--target-precision",
+            min=0.01,
+            max=1.0,
+            help="Instead of --theta: the lowest theta whose pseudo-labels on the labeled "
+            "frames of --val reach this precision (e.g. 0.9).",
+        ),
+    ] = None,
+    val: Annotated[
+        Path | None,
+        typer.Option("--val", help="Labeled validation dataset for --target-precision (not D^l)."),
+    ] = None,
     device: DeviceOpt = None,
 ) -> None:
     """Pseudo-label every unlabeled frame of DATA with the teachers of a run."""
@@ -320,11 +336,26 @@ def pseudo_label_cmd(
 
     if method not in METHODS:
         raise fail(f"--method {method!r}: choose from {', '.join(METHODS)}")
+    if target_precision is not None and theta is not None:
+        raise fail("--theta and --target-precision: give one (the target chooses theta)")
+    if (target_precision is None) != (val is None):
+        raise fail("--target-precision and --val go together (theta is chosen on --val)")
     _setup_torch()
     s = get_settings()
     run = _load_run(teachers)
     dev = _settings_device(device)
     preds = [Predictor.load(teachers / t["file"], dev, views) for t in run["teachers"]]
+    lam = s.concordance_lambda if lam is None else lam
+    extra: dict[str, Any] = {"labeled": run.get("split", {}).get("labeled", {})}
+    if target_precision is not None and val is not None:
+        choice = _choose_theta(preds, val, run, target_precision, lam, method)
+        theta = choice.theta
+        extra["theta_choice"] = {**choice.describe(), "val": str(val)}
+        met = "" if choice.met else f" (target {target_precision} not reached: most precise)"
+        typer.echo(
+            f"theta {choice.theta:g} chosen on {choice.frames} validation frames: precision "
+            f"{choice.precision:.3f} at coverage {choice.coverage:.3f}{met}"
+        )
     labeled = _labeled_by_name(run.get("split", {}))
     frames = {
         seq.root: [i for i in range(len(seq)) if i not in labeled.get(seq.name, set())]
@@ -337,17 +368,47 @@ def pseudo_label_cmd(
         preds,
         frames,
         out,
-        lam=s.concordance_lambda if lam is None else lam,
+        lam=lam,
         theta=s.concordance_theta if theta is None else theta,
         method=method,  # type: ignore[arg-type]
         progress=lambda done, total: bar.update(1),
-        extra={"labeled": run.get("split", {}).get("labeled", {})},
+        extra=extra,
     )
     bar.close()
     typer.echo(
         f"wrote {manifest['counts']['frames']} frames to {out} "
         f"(coverage {manifest['coverage']:.3f})"
     )
+
+
+def _choose_theta(
+    preds: list[Predictor],
+    val: Path,
+    run: dict[str, Any],
+    target: float,
+    lam: float,
+    method: str,
+) -> ThetaChoice:
+    """theta for ``target`` precision on the labeled frames of ``val`` that the teachers were
+    not trained on (frames of the run's labeled split would flatter the teachers)."""
+    from models.sequence import find_sequences
+    from models.theta_choice import choose_theta
+
+    trained = {
+        str(Path(k).resolve()): set(v)
+        for k, v in (run.get("split", {}).get("labeled") or {}).items()
+    }
+    frames = {
+        seq.root: [
+            i
+            for i in range(len(seq))
+            if seq.has_labels(i) and i not in trained.get(str(seq.root.resolve()), set())
+        ]
+        for seq in find_sequences(val)
+    }
+    if not any(frames.values()):
+        raise ValueError(f"{val}: --val has no labeled frames outside the teachers' training split")
+    return choose_theta(preds, frames, target, lam=lam, method=method)  # type: ignore[arg-type]
 
 
 @one_line_errors

@@ -67,3 +67,22 @@ def tiny_network(num_classes: int = 20, past: int = 0, future: int = 0) -> Netwo
             extent=24.0, cell_size=1.5, channels=(16, 16), point_channels=16, head_channels=16
         ),
     )
+
+
+def tiny_teachers(root: Path, ranges: tuple[int, ...] = (1, 2)) -> tuple[Path, list[Path]]:
+    """A 5-frame sequence under ``root`` and one tiny teacher ``T_{-n:n}`` per range, trained
+    for 2 epochs on frames 0-1 (frame 2 validates); returns the sequence and checkpoints."""
+    from models.checkpoint import save_checkpoint
+    from models.classmap import ClassMap
+    from models.dataset import FrameRef
+    from models.training import TrainConfig, train
+
+    seq = make_sequence(root / "sequences" / "00", frames=5, points=500)
+    paths = []
+    for n in ranges:
+        cfg = TrainConfig(network=tiny_network(past=n, future=n), epochs=2, device="cpu")
+        refs = [FrameRef(seq, 0), FrameRef(seq, 1)]
+        ckpt = train(cfg, refs, ClassMap.builtin(), val=[FrameRef(seq, 2)])
+        save_checkpoint(root / f"t{n}.pt", ckpt)
+        paths.append(root / f"t{n}.pt")
+    return seq, paths

@@ -36,6 +36,20 @@ def _run(*args: str) -> tuple[int, str, str]:
     return res.exit_code, res.stdout, res.stderr
 
 
+def _pseudo_label(data: Path, run: Path, out: Path, *options: str) -> tuple[int, str, str]:
+    return _run(
+        "pseudo-label",
+        str(data),
+        "--teachers",
+        str(run),
+        "--out",
+        str(out),
+        *options,
+        "--device",
+        "cpu",
+    )
+
+
 @pytest.mark.slow
 def test_full_chain(workdir: Path) -> None:
     d, run, pl, st, pred = (workdir / n for n in ("data", "run", "pl", "st", "pred"))
@@ -64,20 +78,7 @@ def test_full_chain(workdir: Path) -> None:
     assert all(t["val_miou"] is not None for t in meta["teachers"])
     assert meta["split"]["labeled"] and (run / "teacher-p2-f2.pt").is_file()
 
-    code, out, err = _run(
-        "pseudo-label",
-        str(d),
-        "--teachers",
-        str(run),
-        "--lambda",
-        "0.1",
-        "--theta",
-        "0.2",
-        "--out",
-        str(pl),
-        "--device",
-        "cpu",
-    )
+    code, out, err = _pseudo_label(d, run, pl, "--lambda", "0.1", "--theta", "0.2")
     assert code == 0, err
     man = json.loads((pl / "manifest.json").read_text())
     assert man["counts"]["frames"] == 6  # 5 frames x 2 sequences, first 2 of each labeled
@@ -85,24 +86,23 @@ def test_full_chain(workdir: Path) -> None:
     lab = read_label(pl / "sequences" / "00" / "predictions" / "000002.label")
     assert lab.shape == (400,) and lab.dtype == np.uint32
 
-    code, out, err = _run(
-        "pseudo-label",
-        str(d),
-        "--teachers",
-        str(run),
-        "--method",
-        "ensemble",
-        "--views",
-        "2",
-        "--out",
-        str(workdir / "pl-ens"),
-        "--device",
-        "cpu",
+    code, out, err = _pseudo_label(
+        d, run, workdir / "pl-ens", "--method", "ensemble", "--views", "2"
     )
     assert code == 0, err
     ens = json.loads((workdir / "pl-ens" / "manifest.json").read_text())
     assert ens["method"] == "ensemble"
     assert [t["views"] for t in ens["teachers"]] == [2, 2]  # test-time augmentation recorded
+
+    # theta from a precision target on labeled frames the teachers were not trained on
+    pl_target = workdir / "pl-target"
+    code, out, err = _pseudo_label(d, run, pl_target, "--target-precision", "0.3", "--val", str(d))
+    assert code == 0, err
+    tgt = json.loads((workdir / "pl-target" / "manifest.json").read_text())
+    choice = tgt["theta_choice"]
+    assert tgt["theta"] == choice["theta"] and choice["target_precision"] == 0.3
+    assert choice["frames"] == 6  # frames 2-4 of both sequences; 0-1 trained the teachers
+    assert f"theta {choice['theta']:g} chosen on 6 validation frames" in out
 
     code, out, err = _run(
         "train-student",
@@ -149,6 +149,7 @@ def test_full_chain(workdir: Path) -> None:
 
 def test_errors_are_one_line(workdir: Path) -> None:
     d = workdir / "data"
+    pl = ("pseudo-label", str(d), "--teachers", str(workdir))
     cases = [
         ("pseudo-label", str(d), "--teachers", str(workdir / "nope"), "--out", str(workdir / "x")),
         ("train-teachers", str(d), "--ranges", "1,x", "--out", str(workdir / "y")),
@@ -166,6 +167,8 @@ def test_errors_are_one_line(workdir: Path) -> None:
         ),
         ("predict", "--model", str(workdir / "tiny.yaml"), str(d), "--out", str(workdir / "p")),
         ("pseudo-label", str(d), "--teachers", str(workdir), "--method", "vote", "--out", "q"),
+        (*pl, "--target-precision", "0.9", "--out", "q"),  # no --val
+        (*pl, "--target-precision", "0.9", "--theta", "0.5", "--val", str(d), "--out", "q"),
         # the parser's own errors are one line too
         ("pseudo-label", str(d), "--teachers", str(workdir), "--views", "0", "--out", "q"),
         ("pseudo-label", str(d), "--out", "q"),

@@ -8,32 +8,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.checkpoint import save_checkpoint
 from models.classmap import ClassMap
 from models.concordance import concordance
-from models.dataset import FrameRef, prepare_window, rigid_view
+from models.dataset import prepare_window, rigid_view
 from models.errors import DataError
 from models.formats.semantickitti import read_label
 from models.inference import Predictor, pseudo_label_dataset, pseudo_label_frames
 from models.sequence import Sequence
-from models.training import TrainConfig, train
-from tests.unit.engine_data import make_sequence, tiny_network
+from tests.unit.engine_data import tiny_teachers
 
 CM = ClassMap.builtin()
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Path]]:
-    root = tmp_path_factory.mktemp("inf")
-    seq = make_sequence(root / "sequences" / "00", frames=5, points=500)
-    paths = []
-    for n in (1, 2):
-        cfg = TrainConfig(network=tiny_network(past=n, future=n), epochs=2, device="cpu")
-        ckpt = train(cfg, [FrameRef(seq, 0), FrameRef(seq, 1)], CM, val=[FrameRef(seq, 2)])
-        p = root / f"t{n}.pt"
-        save_checkpoint(p, ckpt)
-        paths.append(p)
-    return seq, paths
+    return tiny_teachers(tmp_path_factory.mktemp("inf"))
 
 
 def test_predict_probs_shape_and_normalised(setup: tuple[Path, list[Path]]) -> None:

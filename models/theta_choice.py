@@ -1,0 +1,107 @@
+"""Choosing the confidence threshold ``theta`` from a precision target on labeled frames.
+
+Users know what they want from pseudo-labels ("at least 90 % of the kept points right"),
+not which ``theta`` gives it: with calibrated teachers the same precision can sit at
+theta 0.6 for one run and 0.9 for the next. :func:`choose_theta` pseudo-labels labeled
+validation frames (never the frames it will label), measures precision and coverage for
+every candidate theta in one pass (:class:`models.metrics.PrecisionCoverage`) and returns
+the lowest theta whose precision reaches the target: the most pseudo-labels at that
+precision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from models.errors import DataError
+from models.inference import Method, Predictor, best_teacher, pseudo_label_frames
+from models.metrics import PrecisionCoverage
+from models.sequence import Sequence
+
+# candidate thresholds: 0.01 steps over [0, 1] (101 values; the histogram stays K*K each)
+THETA_GRID: NDArray[np.float32] = np.round(np.linspace(0.0, 1.0, 101), 2).astype(np.float32)
+
+
+def lowest_theta_at_precision(theta: ArrayLike, precision: ArrayLike, target: float) -> float:
+    """The lowest ``theta`` (J,) whose ``precision`` (J,) reaches ``target``; when none does,
+    the theta of the highest precision (NaN precisions, i.e. nothing kept, count as 0)."""
+    th = np.asarray(theta, dtype=np.float64).reshape(-1)
+    prec = np.nan_to_num(np.asarray(precision, dtype=np.float64).reshape(-1), nan=0.0)
+    if th.shape != prec.shape or th.size == 0:
+        raise DataError("theta", f"theta {th.shape} and precision {prec.shape} must match, J > 0")
+    order = np.argsort(th, kind="stable")
+    th, prec = th[order], prec[order]
+    ok = np.flatnonzero(prec >= target)
+    return float(th[ok[0]] if ok.size else th[int(np.argmax(prec))])
+
+
+@dataclass(frozen=True)
+class ThetaChoice:
+    """The chosen ``theta`` and what it gave on the validation frames."""
+
+    theta: float
+    target_precision: float
+    met: bool  # False: no candidate reached the target; theta is the most precise one
+    precision: float  # of the kept validation points at ``theta``
+    coverage: float  # kept / validation points with a ground-truth label
+    frames: int
+    points: int
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready fields (for a pseudo-label manifest)."""
+        return asdict(self)
+
+
+def choose_theta(
+    teachers: list[Predictor],
+    frames: dict[Path, list[int]],
+    target_precision: float,
+    lam: float = 0.1,
+    method: Method = "concordance",
+    thetas: ArrayLike = THETA_GRID,
+) -> ThetaChoice:
+    """Lowest theta whose pseudo-labels on the labeled ``frames`` (sequence folder -> frame
+    indices, e.g. a validation sequence the teachers were not trained on) reach
+    ``target_precision`` (0 < p <= 1), for the same teachers, ``lam`` and ``method`` the
+    labeling will use. Raises :class:`DataError` naming the first frame without labels."""
+    if not 0.0 < target_precision <= 1.0:
+        raise DataError("target_precision", f"must lie in (0, 1], got {target_precision}")
+    if not any(frames.values()):
+        raise DataError("frames", "no validation frames to choose theta on")
+    classmap = teachers[0].classmap
+    acc = PrecisionCoverage(thetas, classmap.num_classes)
+    ct = best_teacher(teachers)
+    seqs = [(Sequence(root), indices) for root, indices in frames.items()]
+    for seq, indices in seqs:  # fail before any inference, naming the file
+        for i in indices:
+            if not seq.has_labels(i):
+                raise DataError(
+                    seq.label_path(i), "validation frame has no labels: theta needs ground truth"
+                )
+    n_frames = n_points = 0
+    for seq, indices in seqs:
+        for i, pl in pseudo_label_frames(teachers, seq, indices, lam, None, method, ct):
+            raw = seq.labels(i)
+            assert raw is not None  # checked above
+            gt = classmap.to_train(raw, seq.label_path(i))
+            acc.add(pl.label, pl.confidence, gt)
+            n_frames += 1
+            n_points += int((gt != 0).sum())
+    res = acc.result()
+    theta = lowest_theta_at_precision(res["theta"], res["precision"], target_precision)
+    j = int(np.flatnonzero(np.isclose(res["theta"], theta))[0])
+    precision = float(np.nan_to_num(res["precision"][j], nan=0.0))
+    return ThetaChoice(
+        theta=round(theta, 4),
+        target_precision=target_precision,
+        met=precision >= target_precision,
+        precision=round(precision, 4),
+        coverage=round(float(res["coverage"][j]), 4),
+        frames=n_frames,
+        points=n_points,
+    )

@@ -1,0 +1,97 @@
+"""Choosing theta from a precision target: the pure rule and the run over labeled frames."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from models.classmap import ClassMap
+from models.errors import DataError
+from models.inference import Predictor, pseudo_label_frames
+from models.sequence import Sequence
+from models.theta_choice import THETA_GRID, choose_theta, lowest_theta_at_precision
+from tests.unit.engine_data import tiny_teachers
+
+CM = ClassMap.builtin()
+
+
+def test_lowest_theta_reaching_the_target_in_any_order() -> None:
+    theta = [0.9, 0.5, 0.7, 0.3]
+    precision = [0.97, 0.85, 0.92, 0.80]
+    assert lowest_theta_at_precision(theta, precision, 0.9) == pytest.approx(0.7)
+    assert lowest_theta_at_precision(theta, precision, 0.5) == pytest.approx(0.3)
+    # not reachable: the most precise theta; NaN (nothing kept) never wins
+    assert lowest_theta_at_precision(theta, precision, 0.99) == pytest.approx(0.9)
+    assert lowest_theta_at_precision([0.1, 0.2], [0.6, np.nan], 0.99) == pytest.approx(0.1)
+    with pytest.raises(DataError, match="theta"):
+        lowest_theta_at_precision([0.1, 0.2], [0.5], 0.9)
+
+
+@given(
+    st.lists(st.floats(0.0, 1.0), min_size=1, max_size=30),
+    st.floats(0.01, 1.0),
+)
+def test_choice_is_the_lowest_theta_that_reaches_the_target(
+    precision: list[float], target: float
+) -> None:
+    theta = np.linspace(0.0, 1.0, len(precision))
+    got = lowest_theta_at_precision(theta, precision, target)
+    prec = np.asarray(precision)
+    if (prec >= target).any():
+        j = int(np.flatnonzero(np.isclose(theta, got))[0])
+        assert prec[j] >= target and not (prec[theta < got] >= target).any()
+    else:
+        assert got == pytest.approx(theta[int(np.argmax(prec))])
+
+
+@pytest.fixture(scope="module")
+def teachers(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Predictor]]:
+    seq, paths = tiny_teachers(tmp_path_factory.mktemp("theta"))
+    return seq, [Predictor.load(p, device="cpu") for p in paths]
+
+
+def _precision(pls: list[tuple[np.ndarray, np.ndarray]], gts: list[np.ndarray], th: float) -> float:
+    label = np.concatenate([p for p, _ in pls])
+    conf = np.concatenate([c for _, c in pls])
+    gt = np.concatenate(gts)
+    kept = (conf >= th) & (label != 0) & (gt != 0)
+    return float((label[kept] == gt[kept]).mean()) if kept.any() else 0.0
+
+
+def test_choose_theta_matches_a_direct_count(teachers: tuple[Path, list[Predictor]]) -> None:
+    seq_root, preds = teachers
+    seq, frames = Sequence(seq_root), [2, 3, 4]
+    pls = [(p.label, p.confidence) for _, p in pseudo_label_frames(preds, seq, frames, 0.1)]
+    gts = [CM.to_train(seq.labels(i)) for i in frames]  # type: ignore[arg-type]
+    # a target between the precision at theta 0 and the best: reachable, not trivially
+    best = max(_precision(pls, gts, float(t)) for t in THETA_GRID)
+    target = round((_precision(pls, gts, 0.0) + best) / 2, 3)
+    choice = choose_theta(preds, {seq_root: frames}, target, lam=0.1)
+    assert choice.met and choice.frames == 3
+    assert choice.precision == pytest.approx(_precision(pls, gts, choice.theta), abs=1e-4)
+    assert choice.precision >= target
+    lower = THETA_GRID[np.less(THETA_GRID, choice.theta - 1e-6)]
+    assert all(_precision(pls, gts, float(t)) < target for t in lower)
+    assert choice.describe()["theta"] == choice.theta
+    unreachable = choose_theta(preds, {seq_root: frames}, 1.0, lam=0.1)
+    assert not unreachable.met or unreachable.precision == 1.0
+
+
+def test_unlabeled_or_empty_validation_frames_are_refused(
+    teachers: tuple[Path, list[Predictor]], tmp_path: Path
+) -> None:
+    seq_root, preds = teachers
+    copy = tmp_path / "sequences" / "00"
+    shutil.copytree(seq_root, copy)
+    (Sequence(copy).label_path(3)).unlink()
+    with pytest.raises(DataError, match=r"000003\.label.*no labels"):
+        choose_theta(preds, {copy: [2, 3]}, 0.9)
+    with pytest.raises(DataError, match="no validation frames"):
+        choose_theta(preds, {copy: []}, 0.9)
+    with pytest.raises(DataError, match="target_precision"):
+        choose_theta(preds, {copy: [2]}, 1.5)
