@@ -179,6 +179,23 @@ def base_config(scale: Scale, num_classes: int) -> TrainConfig:
     )
 
 
+def pool_class_iou(iou: dict[str, dict[str, float]], seeds: tuple[int, ...]) -> None:
+    """Per-class counterpart of :func:`pool_seeds`, in place: every single-scan model's
+    per-seed ``{class: IoU}`` entries become one entry of per-class means."""
+    for b in SINGLE_SCAN:
+        runs = [iou.pop(f"{b}{seed_suffix(s)}") for s in seeds]
+        iou[b] = {k: float(np.mean([r[k] for r in runs])) for k in runs[0]}
+
+
+def class_points(frames: list[tuple[Sequence, int]], classmap: ClassMap) -> dict[str, int]:
+    """Ground-truth points per evaluated class over ``frames``."""
+    n = np.zeros(classmap.num_classes, dtype=np.int64)
+    for seq, i in frames:
+        n += np.bincount(classmap.to_train(seq.labels(i)), minlength=classmap.num_classes)
+    names = classmap.class_names
+    return {names[k]: int(n[k]) for k in classmap.evaluated_ids}
+
+
 def with_steps(c: TrainConfig, refs: list[FrameRef], steps: int) -> TrainConfig:
     """``c`` with the epochs that give ``refs`` ``steps`` optimisation steps."""
     return c.model_copy(update={"epochs": max(1, round(steps / steps_per_epoch(c, refs)))})
@@ -700,20 +717,31 @@ def run(
 
     ens_pred = ens  # E^{3,3,3} evaluated as the mean of its members' probabilities
     miou: dict[str, float] = {}
+    class_iou: dict[str, dict[str, float]] = {}
     t0 = time.perf_counter()
     test_points = test_scans = 0
     for name, pred in models.items():
         res = evaluate(pred, data["test"], cm)
-        miou[name] = res["miou"]
+        miou[name], class_iou[name] = res["miou"], res["iou"]
         test_points, test_scans = res["points"], res["scans"]
     per_seed = pool_seeds(miou, seeds)
+    pool_class_iou(class_iou, seeds)
     ev = SegmentationEvaluator(K, cm.ignore)
     for seq in find_sequences(data["test"]):
         for i in range(len(seq)):
             w = seq.window(i, 3, 3)
             probs = np.mean([t.predict_window(w) for t in ens_pred], axis=0)
             ev.add(probs.argmax(1), cm.to_train(seq.labels(i)))
-    miou["ensemble"] = ev.result(cm)["miou"]
+    ens_res = ev.result(cm)
+    miou["ensemble"], class_iou["ensemble"] = ens_res["miou"], ens_res["iou"]
+    by_root = {str(q.root): q for q in train_seqs}
+    points = {
+        "labeled": class_points([(by_root[str(r.sequence)], r.index) for r in split.labeled], cm),
+        "unlabeled": class_points(
+            [(by_root[str(r.sequence)], r.index) for r in split.unlabeled], cm
+        ),
+        "test": class_points(frames_of(data["test"]), cm),
+    }
     timer.add(
         "evaluate_test",
         time.perf_counter() - t0,
@@ -797,6 +825,10 @@ def run(
         },
         "miou": {k: round(v, 4) for k, v in miou.items()},
         "miou_per_seed": {b: [round(x, 4) for x in v] for b, v in per_seed.items()},
+        # test IoU per class (single-scan models: mean over the seeds) and the ground-truth
+        # points per class in D^l, D^u and test: where the oracle's lead lies
+        "iou_per_class": {m: {k: round(v, 4) for k, v in c.items()} for m, c in class_iou.items()},
+        "class_points": points,
         "pseudo_labels": {
             m: {**_pl_summary(q), "precision_at_concordance_coverage": round(equal_cov[m], 4)}
             for m, q in quality.items()
@@ -861,6 +893,57 @@ def _mixing_text(fraction: float | None) -> str:
     return f"{fraction} from D^l"
 
 
+CLASS_COLUMNS = (
+    ("supervised_20", "S_20"),
+    ("teacher_1", "T1"),
+    ("teacher_2", "T2"),
+    ("teacher_3", "T3"),
+    ("ensemble", "E333"),
+    ("student_concordance", "st. conc"),
+    ("student_ct", "st. CT"),
+    ("student_ensemble", "st. ens"),
+    ("oracle", "oracle"),
+)
+
+
+def _class_table(doc: dict[str, Any]) -> list[str]:
+    """Per-class test IoU with the class's points in D^l / D^u / test, and each class's
+    share of the oracle's and the concordance student's mIoU lead over S_20."""
+    iou, pts = doc.get("iou_per_class"), doc.get("class_points")
+    if not iou or not pts:
+        return []
+    cols = [(m, h) for m, h in CLASS_COLUMNS if m in iou]
+    n = len(pts["test"])
+    seen = [k for k in pts["test"] if pts["labeled"][k] + pts["unlabeled"][k] + pts["test"][k]]
+    never = [k for k in pts["test"] if k not in seen]
+
+    def lead(model: str, k: str) -> str:
+        return f"{(iou[model][k] - iou['supervised_20'][k]) / n:+.4f}"
+
+    lines = [
+        "Test IoU per class (single-scan models: mean over the seeds); points = ground-truth "
+        "points in D^l / D^u / test; the last two columns are each class's share of the "
+        "mIoU lead over S_20 (IoU difference / number of classes).",
+        "",
+        "| class | points D^l / D^u / test | "
+        + " | ".join(h for _, h in cols)
+        + " | oracle lead | st. conc lead |",
+        "|---|---|" + "---|" * len(cols) + "---|---|",
+    ]
+    for k in seen:
+        lines.append(
+            f"| {k} | {pts['labeled'][k]} / {pts['unlabeled'][k]} / {pts['test'][k]} | "
+            + " | ".join(f"{iou[m][k]:.3f}" for m, _ in cols)
+            + f" | {lead('oracle', k)} | {lead('student_concordance', k)} |"
+        )
+    if never:
+        lines += [
+            "",
+            f"Classes the world never produces (IoU 0 for every model): {', '.join(never)}.",
+        ]
+    return [*lines, ""]
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The result table in Markdown."""
     p = doc["protocol"]
@@ -896,6 +979,7 @@ def markdown(doc: dict[str, Any]) -> str:
         f"ahead of the ensemble student in "
         f"{doc.get('seeds_student_concordance_beats_student_ensemble', '?')} seeds",
         "",
+        *_class_table(doc),
         "| pseudo-labels | mIoU | precision | coverage | theta | precision @ conc. coverage |",
         "|---|---|---|---|---|---|",
         *[

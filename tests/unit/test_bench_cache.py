@@ -14,8 +14,10 @@ from bench.segmentation import (
     SINGLE_SCAN,
     Job,
     _cached,
+    _class_table,
     data_key,
     ensure_data,
+    pool_class_iou,
     pool_seeds,
     seed_suffix,
     train_all,
@@ -73,3 +75,28 @@ def test_single_scan_models_are_reported_as_their_mean_over_seeds() -> None:
     assert per_seed["oracle"] == pytest.approx([0.14, 0.24])
     assert miou["oracle"] == pytest.approx(0.19)
     assert miou["teacher_1"] == 0.5  # not a single-scan model: untouched
+
+
+def test_per_class_iou_is_pooled_over_seeds_and_tabulated() -> None:
+    iou = {"teacher_1": {"car": 0.9, "fence": 0.1, "bicycle": 0.0}}
+    for s, x in ((0, 0.2), (1, 0.4)):
+        iou.update(
+            {f"{b}{seed_suffix(s)}": {"car": 0.8, "fence": x, "bicycle": 0.0} for b in SINGLE_SCAN}
+        )
+    iou["oracle"]["fence"] = iou["oracle_seed1"]["fence"] = 0.9
+    pool_class_iou(iou, (0, 1))
+    assert set(iou) == {"teacher_1", *SINGLE_SCAN}
+    assert iou["supervised_20"]["fence"] == pytest.approx(0.3)
+    assert iou["oracle"]["fence"] == pytest.approx(0.9)
+    points = {
+        "labeled": {"car": 10, "fence": 1, "bicycle": 0},
+        "unlabeled": {"car": 40, "fence": 30, "bicycle": 0},
+        "test": {"car": 50, "fence": 20, "bicycle": 0},
+    }
+    table = _class_table({"iou_per_class": iou, "class_points": points})
+    fence = next(line for line in table if line.startswith("| fence |"))
+    # the oracle's lead in fence, as a share of the mIoU over the 3 classes: 0.6 / 3
+    assert "| 1 / 30 / 20 |" in fence and fence.endswith("| +0.2000 | +0.0000 |")
+    assert not any(line.startswith("| bicycle |") for line in table)
+    assert any("never produces" in line and "bicycle" in line for line in table)
+    assert _class_table({}) == []
