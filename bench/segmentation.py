@@ -78,6 +78,11 @@ class Scale:
     # a single-scan model by up to 0.07 (docs/ENGINE.md, item 12), more than the gaps the
     # floors compare. The teachers keep their own seeds (1, 2, 0 and the ensemble's 1, 2).
     single_scan_seeds: tuple[int, ...] = (0,)
+    # Warm start: the three students, S_20 and the oracle all continue from the S_20 of
+    # their seed for ``steps`` more steps (fresh optimizer and schedule), on D^l + D^p,
+    # D^l alone and all ground truth respectively: one initialisation and one budget for
+    # all five, so the comparison measures the labels only.
+    warm_start: bool = False
     # Test-time views of every teacher (concordance, CT and ensemble alike) when it
     # pseudo-labels and when it is evaluated (Predictor views; 1: none).
     teacher_views: int = 1
@@ -296,6 +301,7 @@ class Job:
     cfg: TrainConfig
     refs: list[FrameRef]
     key: str = ""
+    init: Path | None = None  # warm start from this checkpoint's weights
 
 
 def _train_job(job: Job, val: list[FrameRef], work: Path, threads: int) -> str:
@@ -304,7 +310,8 @@ def _train_job(job: Job, val: list[FrameRef], work: Path, threads: int) -> str:
     torch.set_num_threads(threads)
     cm = ClassMap.builtin()
     t0 = time.perf_counter()
-    ckpt = train(job.cfg, job.refs, cm, val=val)
+    init = load_checkpoint(job.init) if job.init is not None else None
+    ckpt = train(job.cfg, job.refs, cm, val=val, init=init)
     ckpt.metrics["bench_train_seconds"] = time.perf_counter() - t0
     ckpt.metrics["bench_frames"] = len(job.refs)
     ckpt.metrics["bench_key"] = job.key
@@ -616,6 +623,7 @@ def run(
             Job(f"{name}{seed_suffix(s)}", single_scan(refs, s), refs, dkey)
             for s in seeds
             for name, refs in (("supervised_20", split.labeled), ("oracle", oracle_refs))
+            if not (scale.warm_start and name == "oracle")  # warm: trained from S_20 below
         ),
     ]
     ckpts = train_all(first, val, work, processes)
@@ -692,6 +700,14 @@ def run(
 
     # S_20 and the oracle of every seed (pool_seeds orders the reported models)
     models.update({k: v for k, v in trained.items() if not k.startswith("teacher")})
+
+    def warm_init(seed: int) -> Path | None:
+        return work / f"supervised_20{seed_suffix(seed)}.pt" if scale.warm_start else None
+
+    def warm_key(seed: int) -> str:
+        name = f"supervised_20{seed_suffix(seed)}"
+        return f",init={trained[name].version[:12]}" if scale.warm_start else ""
+
     student_jobs = []
     for method in ("concordance", "ct", "ensemble"):
         refs = split.labeled + write_pl_folder(
@@ -709,11 +725,23 @@ def run(
             student_key += f",views={scale.teacher_views}"
         for s in seeds:
             scfg = single_scan(refs, s, labeled_fraction_per_batch=scale.student_labeled_fraction)
-            student_jobs.append(Job(f"student_{method}{seed_suffix(s)}", scfg, refs, student_key))
+            name = f"student_{method}{seed_suffix(s)}"
+            student_jobs.append(Job(name, scfg, refs, student_key + warm_key(s), warm_init(s)))
     student_epochs = student_jobs[0].cfg.epochs
+    # warm start: S_20 and the oracle continue from S_20 too (reported under their names)
+    reported_as: dict[str, str] = {}
+    for s in seeds if scale.warm_start else ():
+        for base_name, suffix, refs in (
+            ("supervised_20", "_cont", split.labeled),
+            ("oracle", "_warm", oracle_refs),
+        ):
+            name = f"{base_name}{suffix}{seed_suffix(s)}"
+            reported_as[name] = f"{base_name}{seed_suffix(s)}"
+            job = Job(name, single_scan(refs, s), refs, dkey + warm_key(s), warm_init(s))
+            student_jobs.append(job)
     ckpts = train_all(student_jobs, val, work, processes)
     for j in student_jobs:
-        models[j.name] = trained_predictor(j, ckpts[j.name], work, timer)
+        models[reported_as.get(j.name, j.name)] = trained_predictor(j, ckpts[j.name], work, timer)
 
     ens_pred = ens  # E^{3,3,3} evaluated as the mean of its members' probabilities
     miou: dict[str, float] = {}
@@ -817,6 +845,12 @@ def run(
             "seed": scale.seed,
             "single_scan_seeds": list(seeds),
             "teacher_views": scale.teacher_views,
+            "warm_start": (
+                f"students, S_20 and the oracle continue from S_20 of their seed for "
+                f"{scale.steps} more steps"
+                if scale.warm_start
+                else None
+            ),
             "synth_overrides": scale.synth,
             "absent_classes": split.absent_classes,
             "students": "S_{0:0} (single scan)",

@@ -155,6 +155,22 @@ def evaluate_refs(
     return ev.result(classmap), np.concatenate(zs), np.concatenate(ys)
 
 
+def _warm_start(net: torch.nn.Module, init: Checkpoint) -> None:
+    """Load ``init``'s weights into ``net``; the first differing layer is named otherwise."""
+    own, theirs = net.state_dict(), init.state_dict
+    for k, v in own.items():
+        w = theirs.get(k)
+        if w is None or w.shape != v.shape:
+            got = "missing" if w is None else f"{tuple(w.shape)}"
+            raise ValueError(
+                f"init checkpoint does not fit this network: {k} is {got}, "
+                f"expected {tuple(v.shape)}"
+            )
+    if extra := sorted(set(theirs) - set(own)):
+        raise ValueError(f"init checkpoint does not fit this network: unexpected {extra[0]}")
+    net.load_state_dict(theirs)
+
+
 def train(
     config: TrainConfig,
     data: list[FrameRef],
@@ -165,13 +181,17 @@ def train(
     progress: Progress | None = None,
     resume: Checkpoint | None = None,
     checkpoint_path: str | Path | None = None,
+    init: Checkpoint | None = None,
 ) -> Checkpoint:
     """Train a network of ``config.network`` on ``data`` and return its checkpoint.
 
     ``data``: reference frames with labels (human, c = 1, or pseudo with a confidence
     file); ``val``: optional labeled frames for ``metrics["val_miou"]``; ``split``: stored
     verbatim; ``resume``: a checkpoint of the same config to continue from its epoch;
-    ``checkpoint_path``: when given, the checkpoint is saved there after every epoch.
+    ``checkpoint_path``: when given, the checkpoint is saved there after every epoch;
+    ``init``: warm start, the weights of another checkpoint (any window: the parameters do
+    not depend on it; same layer sizes and classes) with a fresh optimizer and schedule —
+    e.g. a student starting from the supervised model or from the previous round's student.
     """
     if not data:
         raise ValueError("no training frames")
@@ -192,6 +212,9 @@ def train(
     )
     metrics: dict[str, Any] = {"loss": [], "epoch_seconds": []}
     start_epoch = 0
+    if init is not None and resume is None:  # a resumed run already holds the warm weights
+        _warm_start(net, init)
+        metrics["init"] = {"window": init.network.window_name, "epochs": init.epoch}
     if resume is not None:
         if resume.network != config.network:
             raise ValueError("resume checkpoint was trained with a different network config")

@@ -167,6 +167,7 @@ def _train_one(
     val: list[FrameRef] | None,
     split: dict[str, Any],
     progress: Progress,
+    init: Path | None = None,
 ) -> dict[str, Any]:
     from models.checkpoint import load_checkpoint, save_checkpoint
     from models.training import train
@@ -188,6 +189,7 @@ def _train_one(
         progress=progress,
         resume=resume,
         checkpoint_path=out,
+        init=load_checkpoint(init) if init is not None and resume is None else None,
     )
     save_checkpoint(out, ckpt)
     return ckpt.metrics
@@ -424,6 +426,14 @@ def train_student_cmd(
     device: DeviceOpt = None,
     config: ConfigOpt = None,
     val: ValOpt = None,
+    init: Annotated[
+        Path | None,
+        typer.Option(
+            "--init",
+            help="Warm start from this checkpoint's weights (e.g. the supervised model or the "
+            "previous round's student.pt); same layer sizes, any window.",
+        ),
+    ] = None,
 ) -> None:
     """Train an online student on the labeled frames (c = 1) plus the pseudo-labels (c)."""
     from models.dataset import FrameRef
@@ -433,6 +443,8 @@ def train_student_cmd(
     past, future = parse_window(window)
     if future != 0:
         raise fail(f"--window {window!r}: a student sees no future frames (use -M:0)")
+    if init is not None and not init.is_file():
+        raise fail(f"--init {init}: no such checkpoint")
     _setup_torch()
     mpath = pseudo_labels / "manifest.json"
     try:
@@ -464,11 +476,11 @@ def train_student_cmd(
         "labeled": manifest.get("labeled", {}),
         "pseudo_labels": str(pseudo_labels),
         "pseudo_label_method": manifest.get("method"),
+        **({"init": str(init)} if init is not None else {}),
     }
     path = out / STUDENT_FILE
-    metrics = _train_one(
-        cfg, refs, cm, path, _val_refs(val, cm), split, _Bar(f"student {cfg.network.window_name}")
-    )
+    bar = _Bar(f"student {cfg.network.window_name}")
+    metrics = _train_one(cfg, refs, cm, path, _val_refs(val, cm), split, bar, init)
     extra = f", val mIoU {metrics['val_miou']:.3f}" if metrics.get("val_miou") is not None else ""
     typer.echo(f"wrote {path} ({len(refs)} frames{extra})")
 

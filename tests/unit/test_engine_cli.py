@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from app.cli import cli
 from app.cli.engine import parse_ranges, parse_window
+from models.checkpoint import load_checkpoint
 from models.classmap import ClassMap
 from models.formats.semantickitti import read_label
 from tests.unit.engine_data import make_dataset
@@ -123,6 +124,29 @@ def test_full_chain(workdir: Path) -> None:
     assert code == 0, err
     assert "10 frames" in out and (st / "student.pt").is_file()
 
+    # the next round's student warm-starts from this one
+    st2 = workdir / "st2"
+    code, out, err = _run(
+        "train-student",
+        str(d),
+        "--pseudo-labels",
+        str(pl),
+        "--init",
+        str(st / "student.pt"),
+        "--epochs",
+        "1",
+        "--out",
+        str(st2),
+        "--config",
+        str(workdir / "tiny.yaml"),
+        "--device",
+        "cpu",
+    )
+    assert code == 0, err
+    warm = load_checkpoint(st2 / "student.pt")
+    assert warm.metrics["init"] == {"window": "-1:0", "epochs": 1}
+    assert warm.split["init"] == str(st / "student.pt")
+
     code, out, err = _run(
         "predict", "--model", str(st / "student.pt"), str(d), "--out", str(pred), "--device", "cpu"
     )
@@ -155,6 +179,16 @@ def test_errors_are_one_line(workdir: Path) -> None:
         ("train-teachers", str(d), "--ranges", "1,x", "--out", str(workdir / "y")),
         ("train-teachers", str(workdir / "empty"), "--out", str(workdir / "y")),
         ("train-student", str(d), "--pseudo-labels", str(workdir), "--out", str(workdir / "z")),
+        (
+            "train-student",
+            str(d),
+            "--pseudo-labels",
+            str(workdir),
+            "--init",
+            "nope.pt",
+            "--out",
+            str(workdir / "z"),
+        ),
         (
             "train-student",
             str(d),

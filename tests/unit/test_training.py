@@ -175,3 +175,21 @@ def test_labeled_fraction_per_batch_trains_deterministically(seq: Path, tmp_path
     assert _same_weights(a.state_dict, b.state_dict)
     c = train(_cfg(epochs=1, batch_size=2), refs, CM)
     assert not _same_weights(a.state_dict, c.state_dict)
+
+
+def test_warm_start_takes_the_weights_of_any_window_and_refuses_other_layers(seq: Path) -> None:
+    refs = [FrameRef(seq, i) for i in range(3)]
+    teacher = train(_cfg(), refs, CM)  # T_{-1:1}
+    # a single-scan student from the teacher's weights; a vanishing lr keeps them
+    student_cfg = _cfg(network=tiny_network(), lr=1e-12, schedule="constant", epochs=1)
+    warm = train(student_cfg, refs, CM, init=teacher)
+    cold = train(student_cfg, refs, CM)
+    for k, v in teacher.state_dict.items():
+        torch.testing.assert_close(warm.state_dict[k], v, rtol=0, atol=1e-6)
+    assert not _same_weights(warm.state_dict, cold.state_dict)
+    assert warm.metrics["init"] == {"window": "-1:1", "epochs": 2}
+    wider = tiny_network().model_copy(
+        update={"backbone": tiny_network().backbone.model_copy(update={"head_channels": 24})}
+    )
+    with pytest.raises(ValueError, match="init checkpoint does not fit this network"):
+        train(_cfg(network=wider), refs, CM, init=teacher)
