@@ -201,6 +201,47 @@ def class_points(frames: list[tuple[Sequence, int]], classmap: ClassMap) -> dict
     return {names[k]: int(n[k]) for k in classmap.evaluated_ids}
 
 
+def represented_classes(points: dict[str, dict[str, int]], ratio: float = 0.5) -> list[str]:
+    """Classes that D^l holds in proportion: present in D^u and test, and with a share of
+    D^l's points at least ``ratio`` times their share of D^u's. The rest (a cyclist the
+    first 20 % of a drive barely passes) no teacher trained on D^l can label, as with a
+    class absent from D^l (METHOD.md's known limit)."""
+    lab, unl, test = points["labeled"], points["unlabeled"], points["test"]
+    n_l, n_u = max(sum(lab.values()), 1), max(sum(unl.values()), 1)
+    return [k for k in test if unl[k] and test[k] and lab[k] / n_l >= ratio * unl[k] / n_u]
+
+
+def class_gap_closure(iou: dict[str, dict[str, float]], classes: list[str]) -> dict[str, float]:
+    """Gap closure of every student over ``classes`` only: the summed per-class IoU lead
+    over S_20 divided by the oracle's (NaN when the oracle has none)."""
+
+    def lead(model: str) -> float:
+        return sum(iou[model][k] - iou["supervised_20"][k] for k in classes)
+
+    room = lead("oracle")
+    students = ("student_concordance", "student_ct", "student_ensemble")
+    return {m: lead(m) / room if room else float("nan") for m in students}
+
+
+def represented_summary(doc: dict[str, Any]) -> dict[str, Any]:
+    """The diagnostic ``gap_closure_represented_classes`` of a result document."""
+    classes = represented_classes(doc["class_points"])
+    return {
+        "rule": "classes present in D^u and test whose share of the D^l points is at least "
+        "half their share of the D^u points",
+        "classes": classes,
+        "left_out": [
+            k
+            for k in doc["class_points"]["test"]
+            if k not in classes
+            and any(doc["class_points"][part][k] for part in ("labeled", "unlabeled", "test"))
+        ],
+        "gap_closure": {
+            m: round(v, 4) for m, v in class_gap_closure(doc["iou_per_class"], classes).items()
+        },
+    }
+
+
 def with_steps(c: TrainConfig, refs: list[FrameRef], steps: int) -> TrainConfig:
     """``c`` with the epochs that give ``refs`` ``steps`` optimisation steps."""
     return c.model_copy(update={"epochs": max(1, round(steps / steps_per_epoch(c, refs)))})
@@ -886,6 +927,8 @@ def run(
         },
         "total_seconds": round(time.perf_counter() - t_start, 1),
     }
+    # diagnostic beside the floor (which stays the all-class gap closure above)
+    doc["gap_closure_represented_classes"] = represented_summary(doc)
     results.mkdir(parents=True, exist_ok=True)
     atomic_write_text(results / f"{scale.name}.json", json.dumps(doc, indent=2) + "\n")
     plot(
@@ -925,6 +968,20 @@ def _mixing_text(fraction: float | None) -> str:
     if fraction is None:
         return "drawn uniformly from D^l and D^p (as the oracle draws its frames)"
     return f"{fraction} from D^l"
+
+
+def _represented_text(doc: dict[str, Any]) -> list[str]:
+    rep = doc.get("gap_closure_represented_classes")
+    if not rep:
+        return []
+    g = rep["gap_closure"]
+    return [
+        f"Diagnostic, not the floor: over the {len(rep['classes'])} classes D^l holds in "
+        f"proportion ({rep['rule']}; left out: {', '.join(rep['left_out']) or 'none'}) the gap "
+        f"closure is {g['student_concordance']:.3f} for the concordance student, "
+        f"{g['student_ct']:.3f} CT, {g['student_ensemble']:.3f} ensemble.",
+        "",
+    ]
 
 
 CLASS_COLUMNS = (
@@ -1013,6 +1070,7 @@ def markdown(doc: dict[str, Any]) -> str:
         f"ahead of the ensemble student in "
         f"{doc.get('seeds_student_concordance_beats_student_ensemble', '?')} seeds",
         "",
+        *_represented_text(doc),
         *_class_table(doc),
         "| pseudo-labels | mIoU | precision | coverage | theta | precision @ conc. coverage |",
         "|---|---|---|---|---|---|",

@@ -15,10 +15,12 @@ from bench.segmentation import (
     Job,
     _cached,
     _class_table,
+    class_gap_closure,
     data_key,
     ensure_data,
     pool_class_iou,
     pool_seeds,
+    represented_classes,
     seed_suffix,
     train_all,
 )
@@ -100,3 +102,23 @@ def test_per_class_iou_is_pooled_over_seeds_and_tabulated() -> None:
     assert not any(line.startswith("| bicycle |") for line in table)
     assert any("never produces" in line and "bicycle" in line for line in table)
     assert _class_table({}) == []
+
+
+def test_gap_closure_over_the_classes_that_the_labeled_frames_hold_in_proportion() -> None:
+    points = {  # D^u has 4x the points of D^l overall; a cyclist 20x, a never-seen class 0
+        "labeled": {"car": 100, "road": 100, "bicyclist": 5, "bicycle": 0, "fence": 0},
+        "unlabeled": {"car": 400, "road": 400, "bicyclist": 100, "bicycle": 0, "fence": 20},
+        "test": {"car": 500, "road": 500, "bicyclist": 100, "bicycle": 0, "fence": 50},
+    }
+    assert represented_classes(points) == ["car", "road"]
+    iou = {
+        "supervised_20": {"car": 0.5, "road": 0.8, "bicyclist": 0.0},
+        "oracle": {"car": 0.7, "road": 0.9, "bicyclist": 0.6},
+        "student_concordance": {"car": 0.65, "road": 0.85, "bicyclist": 0.0},
+        "student_ct": {"car": 0.5, "road": 0.8, "bicyclist": 0.0},
+        "student_ensemble": {"car": 0.4, "road": 0.8, "bicyclist": 0.0},
+    }
+    g = class_gap_closure(iou, ["car", "road"])
+    assert g["student_concordance"] == pytest.approx(0.2 / 0.3)
+    assert g["student_ct"] == 0.0 and g["student_ensemble"] == pytest.approx(-1 / 3)
+    assert class_gap_closure(iou, ["bicyclist"])["student_concordance"] == 0.0
