@@ -36,7 +36,7 @@ from app.db.tables import (
 from app.retrain_policy import PromotionDecision, decide_promotion
 from app.review_priority import PriorityWeights, class_frequencies, frame_priority, frame_stats
 from app.storage import BlobStore
-from models.checkpoint import Checkpoint
+from models.checkpoint import Checkpoint, load_checkpoint
 from models.classmap import ClassMap
 from models.concordance import apply_threshold, concordance
 from models.dataset import FrameRef
@@ -142,6 +142,7 @@ def _train_one(
     data: list[FrameRef],
     val: list[FrameRef],
     classmap: ClassMap,
+    init: Checkpoint | None = None,
 ) -> Checkpoint:
     batch = int(ctx.job.params.get("batch_size") or ctx.settings.train_batch_size)
     cfg = TrainConfig(
@@ -156,7 +157,7 @@ def _train_one(
     def progress(epoch: int, step: int, total: int, loss: float) -> None:
         ctx.progress(stage, step, total, epoch=epoch, loss=loss)
 
-    return train(cfg, data, classmap, val=val or None, progress=progress)
+    return train(cfg, data, classmap, val=val or None, progress=progress, init=init)
 
 
 def _register(
@@ -259,9 +260,33 @@ def _train_teachers(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> li
     return ids
 
 
+def _warm_start(ctx: JobContext, store: BlobStore) -> tuple[int, Checkpoint] | None:
+    """The promoted student (id, checkpoint) when the job asks for a warm start (param
+    ``warm_start``); None otherwise or when no student is promoted yet."""
+    if not ctx.job.params.get("warm_start"):
+        return None
+    with ctx.session() as db:
+        row = db.execute(
+            select(ModelVersion.id, ModelVersion.checkpoint_blob)
+            .where(
+                ModelVersion.project_id == ctx.job.project_id,
+                ModelVersion.role == "student",
+                ModelVersion.promoted.is_(True),
+                ModelVersion.checkpoint_blob.is_not(None),
+            )
+            .order_by(ModelVersion.id.desc())
+            .limit(1)
+        ).first()
+    if row is None:
+        return None
+    return int(row[0]), load_checkpoint(store.path(str(row[1])))
+
+
 def _train_student(
     ctx: JobContext, conf: ProjectConf, view: ProjectView, label_set_id: int | None
-) -> int:
+) -> tuple[int, int | None]:
+    """Train and register the student; returns its model version id and the id of the
+    student it warm-started from (None: from scratch)."""
     store = _store(ctx)
     data, val = _human_refs(view), _val_refs(view, store)
     pseudo: list[FrameRef] = []
@@ -285,9 +310,17 @@ def _train_student(
     net = NetworkConfig(
         num_classes=conf.classmap.num_classes, past=conf.student_past, future=conf.student_future
     )
-    ckpt = _train_one(ctx, "student", net, data + pseudo, val, conf.classmap)
-    extra = {"train_frames": len(data), "pseudo_frames": len(pseudo), "label_set_id": label_set_id}
-    return _register(ctx, store, "student", ckpt, extra)
+    warm = _warm_start(ctx, store)
+    init = warm[1] if warm is not None else None
+    ckpt = _train_one(ctx, "student", net, data + pseudo, val, conf.classmap, init)
+    warm_id = warm[0] if warm is not None else None
+    extra = {
+        "train_frames": len(data),
+        "pseudo_frames": len(pseudo),
+        "label_set_id": label_set_id,
+        "warm_start_from": warm_id,
+    }
+    return _register(ctx, store, "student", ckpt, extra), warm_id
 
 
 def _labeled_class_freq(
@@ -488,8 +521,9 @@ def _latest_label_set(ctx: JobContext) -> int | None:
 @_with_view
 def train_student(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dict[str, Any]:
     """Train the student on ``D^l`` and the latest pseudo-label set (``D^p``)."""
-    mv = _train_student(ctx, conf, view, _latest_label_set(ctx))
-    return {"student": mv, "promotion": {"student": _promote(ctx, "student", [mv])}}
+    mv, warm = _train_student(ctx, conf, view, _latest_label_set(ctx))
+    promotion = {"student": _promote(ctx, "student", [mv])}
+    return {"student": mv, "warm_start_from": warm, "promotion": promotion}
 
 
 @job_task(celery_app, "concord.evaluate")
@@ -522,12 +556,13 @@ def retrain(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dict[str, 
     teachers = _train_teachers(ctx, conf, view)
     t_dec = _promote(ctx, "teacher", teachers)
     labels = _pseudo_label(ctx, conf, view, _promoted_teachers(ctx))
-    student = _train_student(ctx, conf, view, int(labels["label_set_id"]))
+    student, warm = _train_student(ctx, conf, view, int(labels["label_set_id"]))
     s_dec = _promote(ctx, "student", [student])
     return {
         "trigger": ctx.job.params.get("trigger", "manual"),
         "teachers": teachers,
         "student": student,
+        "warm_start_from": warm,
         "pseudo_labels": labels,
         "labeled_frames": len(_human_refs(view)),
         "promotion": {"teacher": t_dec, "student": s_dec},

@@ -31,7 +31,17 @@ class JobParams(BaseModel):
     sequence_id: Id | None = Field(None, description="pseudo_label/export: one sequence only")
     model_version_id: Id | None = Field(None, description="evaluate: this model version")
     epochs: int | None = Field(None, ge=1, le=10_000, description="training epochs")
+    steps: int | None = Field(
+        None, ge=1, le=10_000_000, description="training step budget (when epochs is unset)"
+    )
+    batch_size: int | None = Field(None, ge=1, le=256, description="training batch size")
+    lr: float | None = Field(None, gt=0.0, le=1.0, description="Adam learning rate")
     seed: int | None = Field(None, ge=0, le=2**31 - 1)
+    warm_start: bool = Field(
+        False,
+        description="train_student / retrain: start the student from the promoted student's "
+        "weights instead of from scratch",
+    )
     min_confidence: float | None = Field(None, ge=0.0, le=1.0, description="export filter")
     include_reviewed: bool = Field(False, description="pseudo_label: also frames already reviewed")
 

@@ -366,7 +366,14 @@ async def correct(
     # the decision does blocking database work: keep it off the event loop (SQLite writers
     # wait on a busy lock, which would stall every other request)
     return await run_in_threadpool(
-        _decide, request, session, store, principal, item_id, "correct", data,
+        _decide,
+        request,
+        session,
+        store,
+        principal,
+        item_id,
+        "correct",
+        data,
         file.filename or "label",
     )
 

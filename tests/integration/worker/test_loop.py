@@ -120,6 +120,19 @@ def run_loop(st: Any, data: Path) -> None:
         assert "reason" in dec
     assert res["promotion"]["teacher"]["incumbent_miou"] is not None
     assert len(api.jobs(pid, type="retrain")) == 1  # no second run from the beat tick
+    assert res["warm_start_from"] is None  # the policy's retraining starts from scratch
+
+    # --- a student warm-started from the promoted one, with its own step budget over HTTP
+    (promoted,) = api.get(f"/api/v1/projects/{pid}/models", role="student", promoted="true")
+    warm = api.wait_job(
+        api.start_job(pid, "train_student", warm_start=True, steps=4, lr=1e-4)["id"],
+        timeout_s=300,
+    )
+    assert warm["status"] == "succeeded", warm["error"]
+    assert warm["params"]["warm_start"] is True and warm["params"]["steps"] == 4
+    assert warm["result"]["warm_start_from"] == promoted["id"]
+    model = api.get(f"/api/v1/models/{warm['result']['student']}")
+    assert model["metrics"]["warm_start_from"] == promoted["id"]
 
     # --- download: the streamed zip has the CLI's layout and says how to read the votes
     with zipfile.ZipFile(io.BytesIO(api.get(f"/api/v1/sequences/{s0}/pseudo-labels.zip"))) as zf:
