@@ -22,7 +22,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -192,11 +192,11 @@ def pool_class_iou(iou: dict[str, dict[str, float]], seeds: tuple[int, ...]) -> 
         iou[b] = {k: float(np.mean([r[k] for r in runs])) for k in runs[0]}
 
 
-def class_points(frames: list[tuple[Sequence, int]], classmap: ClassMap) -> dict[str, int]:
-    """Ground-truth points per evaluated class over ``frames``."""
+def class_points(labels: Iterable[np.ndarray], classmap: ClassMap) -> dict[str, int]:
+    """Ground-truth points per evaluated class over ``labels``, training-id arrays."""
     n = np.zeros(classmap.num_classes, dtype=np.int64)
-    for seq, i in frames:
-        n += np.bincount(classmap.to_train(seq.labels(i)), minlength=classmap.num_classes)
+    for y in labels:
+        n += np.bincount(y, minlength=classmap.num_classes)
     names = classmap.class_names
     return {names[k]: int(n[k]) for k in classmap.evaluated_ids}
 
@@ -803,13 +803,10 @@ def run(
             ev.add(probs.argmax(1), cm.to_train(seq.labels(i)))
     ens_res = ev.result(cm)
     miou["ensemble"], class_iou["ensemble"] = ens_res["miou"], ens_res["iou"]
-    by_root = {str(q.root): q for q in train_seqs}
     points = {
-        "labeled": class_points([(by_root[str(r.sequence)], r.index) for r in split.labeled], cm),
-        "unlabeled": class_points(
-            [(by_root[str(r.sequence)], r.index) for r in split.unlabeled], cm
-        ),
-        "test": class_points(frames_of(data["test"]), cm),
+        "labeled": class_points(ground_truth(split.labeled, cm).values(), cm),
+        "unlabeled": class_points(gts.values(), cm),  # D^u's labels, loaded above
+        "test": class_points((cm.to_train(q.labels(i)) for q, i in frames_of(data["test"])), cm),
     }
     timer.add(
         "evaluate_test",
