@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from models.dataset import FrameRef, load_targets
 from models.errors import DataError
 from models.inference import Method, Predictor, best_teacher, pseudo_label_frames
 from models.metrics import PrecisionCoverage
@@ -59,36 +60,37 @@ class ThetaChoice:
 
 def choose_theta(
     teachers: list[Predictor],
-    frames: dict[Path, list[int]],
+    frames: list[FrameRef],
     target_precision: float,
     lam: float = 0.1,
     method: Method = "concordance",
     thetas: ArrayLike = THETA_GRID,
 ) -> ThetaChoice:
-    """Lowest theta whose pseudo-labels on the labeled ``frames`` (sequence folder -> frame
-    indices, e.g. a validation sequence the teachers were not trained on) reach
-    ``target_precision`` (0 < p <= 1), for the same teachers, ``lam`` and ``method`` the
-    labeling will use. Raises :class:`DataError` naming the first frame without labels."""
+    """Lowest theta whose pseudo-labels on the labeled ``frames`` (e.g. a validation
+    sequence the teachers were not trained on; a ``FrameRef.labels`` override is read
+    instead of the sequence's label file) reach ``target_precision`` (0 < p <= 1), for the
+    same teachers, ``lam`` and ``method`` the labeling will use. Raises :class:`DataError`
+    naming the first frame without labels, before any inference."""
     if not 0.0 < target_precision <= 1.0:
         raise DataError("target_precision", f"must lie in (0, 1], got {target_precision}")
-    if not any(frames.values()):
+    if not frames:
         raise DataError("frames", "no validation frames to choose theta on")
+    for ref in frames:
+        if not ref.label_path().is_file():
+            raise DataError(
+                ref.label_path(), "validation frame has no labels: theta needs ground truth"
+            )
     classmap = teachers[0].classmap
     acc = PrecisionCoverage(thetas, classmap.num_classes)
     ct = best_teacher(teachers)
-    seqs = [(Sequence(root), indices) for root, indices in frames.items()]
-    for seq, indices in seqs:  # fail before any inference, naming the file
-        for i in indices:
-            if not seq.has_labels(i):
-                raise DataError(
-                    seq.label_path(i), "validation frame has no labels: theta needs ground truth"
-                )
+    by_seq: dict[Path, list[FrameRef]] = {}
+    for ref in frames:
+        by_seq.setdefault(Path(ref.sequence), []).append(ref)
     n_frames = n_points = 0
-    for seq, indices in seqs:
-        for i, pl in pseudo_label_frames(teachers, seq, indices, lam, None, method, ct):
-            raw = seq.labels(i)
-            assert raw is not None  # checked above
-            gt = classmap.to_train(raw, seq.label_path(i))
+    for root, refs in by_seq.items():
+        seq, at = Sequence(root), {r.index: r for r in refs}
+        for i, pl in pseudo_label_frames(teachers, seq, list(at), lam, None, method, ct):
+            gt, _ = load_targets(at[i], len(pl.label), classmap)
             acc.add(pl.label, pl.confidence, gt)
             n_frames += 1
             n_points += int((gt != 0).sum())

@@ -393,6 +393,7 @@ def _choose_theta(
 ) -> ThetaChoice:
     """theta for ``target`` precision on the labeled frames of ``val`` that the teachers were
     not trained on (frames of the run's labeled split would flatter the teachers)."""
+    from models.dataset import FrameRef
     from models.sequence import find_sequences
     from models.theta_choice import choose_theta
 
@@ -400,15 +401,13 @@ def _choose_theta(
         str(Path(k).resolve()): set(v)
         for k, v in (run.get("split", {}).get("labeled") or {}).items()
     }
-    frames = {
-        seq.root: [
-            i
-            for i in range(len(seq))
-            if seq.has_labels(i) and i not in trained.get(str(seq.root.resolve()), set())
-        ]
+    frames = [
+        FrameRef(seq.root, i)
         for seq in find_sequences(val)
-    }
-    if not any(frames.values()):
+        for i in range(len(seq))
+        if seq.has_labels(i) and i not in trained.get(str(seq.root.resolve()), set())
+    ]
+    if not frames:
         raise ValueError(f"{val}: --val has no labeled frames outside the teachers' training split")
     return choose_theta(preds, frames, target, lam=lam, method=method)  # type: ignore[arg-type]
 

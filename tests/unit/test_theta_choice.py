@@ -11,6 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from models.classmap import ClassMap
+from models.dataset import FrameRef
 from models.errors import DataError
 from models.inference import Predictor, pseudo_label_frames
 from models.sequence import Sequence
@@ -71,14 +72,14 @@ def test_choose_theta_matches_a_direct_count(teachers: tuple[Path, list[Predicto
     # a target between the precision at theta 0 and the best: reachable, not trivially
     best = max(_precision(pls, gts, float(t)) for t in THETA_GRID)
     target = round((_precision(pls, gts, 0.0) + best) / 2, 3)
-    choice = choose_theta(preds, {seq_root: frames}, target, lam=0.1)
+    choice = choose_theta(preds, [FrameRef(seq_root, i) for i in frames], target, lam=0.1)
     assert choice.met and choice.frames == 3
     assert choice.precision == pytest.approx(_precision(pls, gts, choice.theta), abs=1e-4)
     assert choice.precision >= target
     lower = THETA_GRID[np.less(THETA_GRID, choice.theta - 1e-6)]
     assert all(_precision(pls, gts, float(t)) < target for t in lower)
     assert choice.describe()["theta"] == choice.theta
-    unreachable = choose_theta(preds, {seq_root: frames}, 1.0, lam=0.1)
+    unreachable = choose_theta(preds, [FrameRef(seq_root, i) for i in frames], 1.0, lam=0.1)
     assert not unreachable.met or unreachable.precision == 1.0
 
 
@@ -88,10 +89,15 @@ def test_unlabeled_or_empty_validation_frames_are_refused(
     seq_root, preds = teachers
     copy = tmp_path / "sequences" / "00"
     shutil.copytree(seq_root, copy)
-    (Sequence(copy).label_path(3)).unlink()
+    moved = tmp_path / "elsewhere.label"
+    shutil.move(Sequence(copy).label_path(3), moved)
     with pytest.raises(DataError, match=r"000003\.label.*no labels"):
-        choose_theta(preds, {copy: [2, 3]}, 0.9)
+        choose_theta(preds, [FrameRef(copy, 2), FrameRef(copy, 3)], 0.9)
+    # a label override (labels kept outside the sequence, as the service's blobs are) is read
+    by_override = choose_theta(preds, [FrameRef(copy, 3, labels=moved)], 0.5)
+    in_place = choose_theta(preds, [FrameRef(seq_root, 3)], 0.5)
+    assert by_override == in_place
     with pytest.raises(DataError, match="no validation frames"):
-        choose_theta(preds, {copy: []}, 0.9)
+        choose_theta(preds, [], 0.9)
     with pytest.raises(DataError, match="target_precision"):
-        choose_theta(preds, {copy: [2]}, 1.5)
+        choose_theta(preds, [FrameRef(copy, 2)], 1.5)
