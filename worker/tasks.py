@@ -43,6 +43,7 @@ from models.dataset import FrameRef
 from models.inference import Predictor
 from models.networks.config import NetworkConfig
 from models.sequence import Sequence
+from models.theta_choice import choose_theta
 from models.training import TrainConfig, train
 from worker.base import JobContext, JobFailedError, job_task
 from worker.celery_app import celery_app
@@ -336,7 +337,13 @@ def _labeled_class_freq(
     return class_frequencies(counts)
 
 
-def _label_set_for_job(ctx: JobContext, teachers: list[ModelVersion], conf: ProjectConf) -> int:
+def _label_set_for_job(
+    ctx: JobContext,
+    teachers: list[ModelVersion],
+    conf: ProjectConf,
+    theta: float,
+    theta_choice: dict[str, Any] | None,
+) -> int:
     with ctx.session() as db:
         ls = db.scalar(select(LabelSet).where(LabelSet.job_id == ctx.job.id))
         if ls is None:
@@ -347,7 +354,8 @@ def _label_set_for_job(ctx: JobContext, teachers: list[ModelVersion], conf: Proj
                 model_version_id=teachers[0].id,
                 params={
                     "lambda": conf.lam,
-                    "theta": conf.theta,
+                    "theta": theta,
+                    **({"theta_choice": theta_choice} if theta_choice else {}),
                     "method": "concordance",
                     "teachers": [t.id for t in teachers],
                     "n_teachers": len(teachers),
@@ -356,6 +364,22 @@ def _label_set_for_job(ctx: JobContext, teachers: list[ModelVersion], conf: Proj
             db.add(ls)
             db.flush()
         return int(ls.id)
+
+
+def _job_theta(
+    ctx: JobContext, conf: ProjectConf, view: ProjectView, nets: list[Predictor]
+) -> tuple[float, dict[str, Any] | None]:
+    """The project's theta, or with job param ``target_precision`` the lowest theta whose
+    pseudo-labels on the frozen validation split reach that precision (and its record)."""
+    target = ctx.job.params.get("target_precision")
+    if target is None:
+        return conf.theta, None
+    val = _val_refs(view, _store(ctx))
+    if not val:
+        raise JobFailedError("target_precision needs labeled validation frames (none are set)")
+    choice = choose_theta(nets, val, float(target), lam=conf.lam)
+    ctx.log.info("theta %s chosen for precision %s on %d frames", choice.theta, target, len(val))
+    return choice.theta, choice.describe()
 
 
 def _pseudo_label(
@@ -367,7 +391,8 @@ def _pseudo_label(
     store = _store(ctx)
     nets = [predictor(store, str(t.checkpoint_blob), ctx.settings.device) for t in teachers]
     past, future = max(n.past for n in nets), max(n.future for n in nets)
-    label_set_id = _label_set_for_job(ctx, teachers, conf)
+    theta, theta_choice = _job_theta(ctx, conf, view, nets)
+    label_set_id = _label_set_for_job(ctx, teachers, conf, theta, theta_choice)
     freq = _labeled_class_freq(ctx, conf, view)
     rare = float(conf.review.get("rare_class_freq", ctx.settings.review_rare_class_freq))
     weights = PriorityWeights(
@@ -393,9 +418,9 @@ def _pseudo_label(
         window = sequence.window(sequence.frame_names.index(f.name), past, future)
         probs = np.stack([n.predict_window(window) for n in nets])  # (T, P, K)
         pl = concordance(probs, lam=conf.lam, theta=None)
-        thr = apply_threshold(pl, conf.theta, num_classes=probs.shape[2])
+        thr = apply_threshold(pl, theta, num_classes=probs.shape[2])
         raw = np.where(thr.label == 0, 0, conf.classmap.to_raw(thr.label)).astype(np.uint32)
-        stats = frame_stats(pl.label, pl.confidence, pl.votes, len(nets), conf.theta, freq, rare)
+        stats = frame_stats(pl.label, pl.confidence, pl.votes, len(nets), theta, freq, rare)
         with ctx.session() as db:
             # votes: (P,) uint8 agreement counts, the same file `concord pseudo-label` writes.
             lsf = write_label_set_frame(
@@ -406,7 +431,7 @@ def _pseudo_label(
                 raw,
                 pl.confidence,
                 pl.votes,
-                conf.theta,
+                theta,
                 n_teachers=len(nets),
             )
             # One open review item per frame: drop unclaimed items of older label sets.
@@ -436,6 +461,8 @@ def _pseudo_label(
         "frames": len(todo),
         "teachers": [t.id for t in teachers],
         "coverage_new_frames": kept / points if points else None,
+        "theta": theta,
+        "theta_choice": theta_choice,
     }
 
 

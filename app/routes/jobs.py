@@ -43,6 +43,13 @@ class JobParams(BaseModel):
         "weights instead of from scratch",
     )
     min_confidence: float | None = Field(None, ge=0.0, le=1.0, description="export filter")
+    target_precision: float | None = Field(
+        None,
+        gt=0.0,
+        le=1.0,
+        description="pseudo_label / retrain: theta = the lowest whose pseudo-labels on the "
+        "validation split reach this precision, instead of the project's theta",
+    )
     include_reviewed: bool = Field(False, description="pseudo_label: also frames already reviewed")
 
 

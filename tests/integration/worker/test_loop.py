@@ -158,6 +158,14 @@ def run_loop(st: Any, data: Path) -> None:
         assert len(votes_files) == 4
         assert all(np.load(io.BytesIO(zf.read(n))).dtype == np.uint8 for n in votes_files)
 
+    # --- theta from a precision target on the validation split instead of the project's 0.6
+    tp = api.wait_job(api.start_job(pid, "pseudo_label", target_precision=0.5)["id"], timeout_s=300)
+    assert tp["status"] == "succeeded", tp["error"]
+    choice = tp["result"]["theta_choice"]
+    assert choice["target_precision"] == 0.5 and choice["frames"] == 4  # sequence 01, 0-3
+    assert tp["result"]["theta"] == choice["theta"] and 0.0 <= choice["theta"] <= 1.0
+    assert choice["met"] == (choice["precision"] >= 0.5)
+
     # --- job list filters and cancel semantics
     assert {j["type"] for j in api.jobs(pid, status="succeeded")} >= {"train_teachers", "retrain"}
     r = api.http.post(f"/api/v1/jobs/{ex['id']}/cancel")
