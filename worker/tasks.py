@@ -40,7 +40,7 @@ from models.checkpoint import Checkpoint, load_checkpoint
 from models.classmap import ClassMap
 from models.concordance import apply_threshold, concordance
 from models.dataset import FrameRef
-from models.inference import Predictor
+from models.inference import Predictor, teacher_probs
 from models.networks.config import NetworkConfig
 from models.sequence import Sequence
 from models.theta_choice import choose_theta
@@ -367,14 +367,14 @@ def _label_set_for_job(
 
 
 def _job_theta(
-    ctx: JobContext, conf: ProjectConf, view: ProjectView, nets: list[Predictor]
+    ctx: JobContext, conf: ProjectConf, view: ProjectView, store: BlobStore, nets: list[Predictor]
 ) -> tuple[float, dict[str, Any] | None]:
     """The project's theta, or with job param ``target_precision`` the lowest theta whose
     pseudo-labels on the frozen validation split reach that precision (and its record)."""
     target = ctx.job.params.get("target_precision")
     if target is None:
         return conf.theta, None
-    val = _val_refs(view, _store(ctx))
+    val = _val_refs(view, store)
     if not val:
         raise JobFailedError("target_precision needs labeled validation frames (none are set)")
     choice = choose_theta(nets, val, float(target), lam=conf.lam)
@@ -391,7 +391,7 @@ def _pseudo_label(
     store = _store(ctx)
     nets = [predictor(store, str(t.checkpoint_blob), ctx.settings.device) for t in teachers]
     past, future = max(n.past for n in nets), max(n.future for n in nets)
-    theta, theta_choice = _job_theta(ctx, conf, view, nets)
+    theta, theta_choice = _job_theta(ctx, conf, view, store, nets)
     label_set_id = _label_set_for_job(ctx, teachers, conf, theta, theta_choice)
     freq = _labeled_class_freq(ctx, conf, view)
     rare = float(conf.review.get("rare_class_freq", ctx.settings.review_rare_class_freq))
@@ -416,7 +416,8 @@ def _pseudo_label(
             continue
         sequence = Sequence(seq.root)
         window = sequence.window(sequence.frame_names.index(f.name), past, future)
-        probs = np.stack([n.predict_window(window) for n in nets])  # (T, P, K)
+        # one voxel subsampling and neighbour search shared by the teachers (the CPU cost)
+        probs = np.stack(teacher_probs(nets, window))  # (T, P, K)
         pl = concordance(probs, lam=conf.lam, theta=None)
         thr = apply_threshold(pl, theta, num_classes=probs.shape[2])
         raw = np.where(thr.label == 0, 0, conf.classmap.to_raw(thr.label)).astype(np.uint32)
