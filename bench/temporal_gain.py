@@ -1,5 +1,6 @@
-"""``python -m bench.temporal_gain NAME [--synth JSON] [--steps N]``: how much temporal
-context pays in a synthetic world, before spending a full ``make bench`` on it.
+"""``python -m bench.temporal_gain NAME [--synth JSON] [--steps N] [--set FIELD=VALUE]``:
+how much temporal context pays in a synthetic world, before spending a full ``make bench``
+on it (``--set`` changes a field of ``bench.segmentation.Scale``, e.g. ``frames=15``).
 
 Trains the two models whose difference the whole method lives on, the single-scan
 ``S_20`` and the teacher ``T_{-1:1}``, on the benchmark's labeled frames (same seeds, step
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bench.run import overrides
 from bench.segmentation import (
     FULL,
     RESULTS,
@@ -49,7 +51,12 @@ def _miou(pred: Predictor, frames: list[tuple[Sequence, int]], cm: ClassMap) -> 
 
 
 def measure(
-    synth: dict[str, Any], steps: int, work: Path, extra: tuple[str, ...] = (), **scale: Any
+    synth: dict[str, Any],
+    steps: int,
+    work: Path,
+    extra: tuple[str, ...] = (),
+    processes: int = 2,
+    **scale: Any,
 ) -> dict[str, Any]:
     """S_20 and T_{-1:1} mIoU on the unlabeled training frames, test and validation; with
     ``extra`` also ``teacher_3`` (T_{-3:3}) and / or ``oracle`` (S_{0:0} on every frame)."""
@@ -71,7 +78,7 @@ def measure(
     if "oracle" in extra:
         every = [FrameRef(s.root, i) for s in train for i in range(len(s))]
         jobs.append(Job("oracle", with_steps(base, every, steps), every))
-    ckpts = train_all(jobs, val, work, processes=2)
+    ckpts = train_all(jobs, val, work, processes=processes)
     by_root = {str(s.root): s for s in train}
     unl = [(by_root[str(r.sequence)], r.index) for r in split.unlabeled]
     test = frames_of(data["test"])
@@ -90,6 +97,16 @@ def measure(
     return row
 
 
+_ROW_KEYS = {"synth", "steps", "test_sequences", "points_per_scan", "note"}
+
+
+def _scale_note(row: dict[str, Any]) -> str:
+    """`` train_sequences=6 frames=15`` for the Scale fields a run changed (none: "")."""
+    keys = [k for k, v in row.items() if k not in _ROW_KEYS and not isinstance(v, dict)]
+    keys = [k for k in keys if not k.startswith("gain_")]
+    return "".join(f" `{k}={row[k]}`" for k in keys)
+
+
 def markdown(runs: dict[str, dict[str, Any]]) -> str:
     lines = [
         "# temporal gain: T_{-1:1} minus S_20 (mIoU), one seed each",
@@ -105,7 +122,8 @@ def markdown(runs: dict[str, dict[str, Any]]) -> str:
         )
         oracle = str(r["oracle"]["test"]) if "oracle" in r else "-"
         lines.append(
-            f"| {name} `{json.dumps(r['synth'])}` | {r['steps']} | {r['points_per_scan']} "
+            f"| {name} `{json.dumps(r['synth'])}`{_scale_note(r)} "
+            f"| {r['steps']} | {r['points_per_scan']} "
             f"| {s['unlabeled']} / {s['test']} | {t['unlabeled']} / {t['test']} "
             f"| {r['gain_unlabeled']:+.4f} | {r['gain_test']:+.4f} | {t3} | {oracle} |"
         )
@@ -125,14 +143,24 @@ def main() -> None:
         default="",
         help="comma list of further models to train: teacher_3, oracle",
     )
+    ap.add_argument(
+        "--set", action="append", default=[], help="FIELD=VALUE of bench Scale (e.g. frames=15)"
+    )
+    ap.add_argument("--processes", type=int, default=2, help="trainings run in parallel")
     ap.add_argument("--work", type=Path, default=Path("bench/cache/temporal-gain"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     extra = {k: v for k in ("beams", "columns") if (v := getattr(args, k)) != getattr(FULL, k)}
+    try:
+        extra |= overrides(args.set)
+    except ValueError as exc:
+        ap.error(str(exc))
     more = tuple(m for m in args.extra.split(",") if m)
     if unknown := set(more) - {"teacher_3", "oracle"}:
         ap.error(f"--extra: unknown model(s) {sorted(unknown)}; known: teacher_3, oracle")
-    row = measure(json.loads(args.synth), args.steps, args.work / args.name, more, **extra)
+    row = measure(
+        json.loads(args.synth), args.steps, args.work / args.name, more, args.processes, **extra
+    )
     runs = json.loads(OUT.read_text()) if OUT.is_file() else {}
     runs[args.name] = row
     RESULTS.mkdir(parents=True, exist_ok=True)
