@@ -36,6 +36,33 @@ class Ready(BaseModel):
 
 
 # ---------------------------------------------------------------------------- projects
+class TrainingParams(BaseModel):
+    """Training knobs of a job; a project's ``retrain_params`` holds defaults of the same
+    fields for every retraining, policy-triggered or not (a job's own params win)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    epochs: int | None = Field(None, ge=1, le=10_000, description="training epochs")
+    steps: int | None = Field(
+        None, ge=1, le=10_000_000, description="training step budget (when epochs is unset)"
+    )
+    batch_size: int | None = Field(None, ge=1, le=256, description="training batch size")
+    lr: float | None = Field(None, gt=0.0, le=1.0, description="Adam learning rate")
+    seed: int | None = Field(None, ge=0, le=2**31 - 1)
+    warm_start: bool | None = Field(
+        None,
+        description="train_student / retrain: start the student from the promoted student's "
+        "weights instead of from scratch (default: from scratch)",
+    )
+    target_precision: float | None = Field(
+        None,
+        gt=0.0,
+        le=1.0,
+        description="pseudo_label / retrain: theta = the lowest whose pseudo-labels on the "
+        "validation split reach this precision, instead of the project's theta",
+    )
+
+
 class ProjectSettings(BaseModel):
     """Concordance and retraining settings of a project (all optional on update)."""
 
@@ -58,6 +85,11 @@ class ProjectSettings(BaseModel):
     retrain_cron: (
         Annotated[str, StringConstraints(max_length=100, pattern=r"^[0-9*/,\- ]+$")] | None
     ) = Field(None, description="Five-field cron expression, e.g. '0 3 * * *'")
+    retrain_params: TrainingParams | None = Field(
+        None,
+        description="Defaults for every retraining job (policy-triggered or created by hand; "
+        "a job's own params win); null clears them",
+    )
     review_settings: (
         dict[Annotated[str, StringConstraints(max_length=100)], float | int | SafeText | bool]
         | None
@@ -99,6 +131,7 @@ class ProjectOut(BaseModel):
     theta: float
     retrain_after_n_accepted: int | None
     retrain_cron: str | None
+    retrain_params: dict[str, Any]
     review_settings: dict[str, Any]
     num_classes: int
     created_at: dt.datetime

@@ -26,6 +26,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -103,6 +104,10 @@ class Project(Base):
     theta: Mapped[float] = mapped_column(Float, default=0.5)
     retrain_after_n_accepted: Mapped[int | None] = mapped_column(Integer, nullable=True)
     retrain_cron: Mapped[str | None] = mapped_column(String(100), nullable=True)
+    # Defaults merged into every retraining job's params (app.schemas.TrainingParams).
+    retrain_params: Mapped[dict[str, Any]] = mapped_column(
+        JSON, default=dict, server_default=text("'{}'")
+    )
     review_settings: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)

@@ -12,7 +12,7 @@ from sqlalchemy import select, update
 from app.db.tables import FrameRow, Job, ModelVersion, SequenceRow, utcnow
 from app.deps import MAX_ID, Admin, Annotator, ProjectId, SessionDep, visible_project
 from app.problems import conflict, invalid, not_found
-from app.schemas import Page
+from app.schemas import Page, TrainingParams
 
 router = APIRouter(tags=["jobs"])
 
@@ -24,33 +24,12 @@ JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="Job id")]
 Id = Annotated[int, Field(ge=1, le=MAX_ID)]
 
 
-class JobParams(BaseModel):
+class JobParams(TrainingParams):
     """Optional knobs; each job type reads the ones it understands."""
 
-    model_config = ConfigDict(extra="forbid")
     sequence_id: Id | None = Field(None, description="pseudo_label/export: one sequence only")
     model_version_id: Id | None = Field(None, description="evaluate: this model version")
-    epochs: int | None = Field(None, ge=1, le=10_000, description="training epochs")
-    steps: int | None = Field(
-        None, ge=1, le=10_000_000, description="training step budget (when epochs is unset)"
-    )
-    batch_size: int | None = Field(None, ge=1, le=256, description="training batch size")
-    lr: float | None = Field(None, gt=0.0, le=1.0, description="Adam learning rate")
-    seed: int | None = Field(None, ge=0, le=2**31 - 1)
-    warm_start: bool = Field(
-        False,
-        description="train_student / retrain: start the student from the promoted student's "
-        "weights instead of from scratch",
-    )
     min_confidence: float | None = Field(None, ge=0.0, le=1.0, description="export filter")
-    target_precision: float | None = Field(
-        None,
-        gt=0.0,
-        le=1.0,
-        description="pseudo_label / retrain: theta = the lowest whose pseudo-labels on the "
-        "validation split reach this precision, instead of the project's theta",
-    )
-    include_reviewed: bool = Field(False, description="pseudo_label: also frames already reviewed")
 
 
 class JobCreate(BaseModel):
@@ -140,17 +119,21 @@ def create_job(
 ) -> JobOut:
     """Create a job row, commit it, then enqueue its id (the broker only carries the id).
 
+    A retrain job takes the project's ``retrain_params`` for every knob it does not set.
+
     A repeated ``idempotency_key`` returns the existing job (200) instead of a new one.
     """
     from worker.celery_app import create_job_row, try_enqueue
 
-    visible_project(session, principal, project_id)
+    project = visible_project(session, principal, project_id)
     _check_refs(session, project_id, body.params)
     if body.type in ("train_teachers", "train_student", "retrain") and not _labeled_frames(
         session, project_id
     ):
         raise conflict(f"project {project_id} has no labeled frames to train on")
     params = body.params.model_dump(exclude_none=True)
+    if body.type == "retrain":  # the project's defaults, under the request's own params
+        params = {**(project.retrain_params or {}), **params}
     job, created = create_job_row(session, project_id, body.type, params, body.idempotency_key)
     session.commit()
     if created:

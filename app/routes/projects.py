@@ -32,6 +32,7 @@ def project_out(p: Project) -> ProjectOut:
         theta=p.theta,
         retrain_after_n_accepted=p.retrain_after_n_accepted,
         retrain_cron=p.retrain_cron,
+        retrain_params=dict(p.retrain_params or {}),
         review_settings=dict(p.review_settings),
         num_classes=num_classes,
         created_at=p.created_at,
@@ -44,15 +45,20 @@ def project_class_map(p: Project) -> ClassMap:
     return ClassMap.from_yaml_text(p.class_map_yaml, name=p.class_map_name)
 
 
-CLEARABLE = frozenset({"retrain_after_n_accepted", "retrain_cron"})
+CLEARABLE = frozenset({"retrain_after_n_accepted", "retrain_cron", "retrain_params"})
 
 
 def _apply_settings(p: Project, body: ProjectSettings) -> None:
-    """Set the fields the request named; ``null`` clears only the optional retrain policy."""
+    """Set the fields the request named; ``null`` clears only the optional retrain policy.
+
+    ``retrain_params`` is replaced as a whole (only the knobs it names are stored)."""
     for key, value in body.model_dump(exclude_unset=True).items():
         if value is None and key not in CLEARABLE:
             name = "lambda" if key == "lambda_" else key
             raise Problem(422, "validation", f"{name}: may not be null", field=name)
+        if key == "retrain_params":
+            given = body.retrain_params
+            value = {} if given is None else given.model_dump(exclude_none=True)
         setattr(p, key, value)
 
 
@@ -97,6 +103,7 @@ def create_project(body: ProjectCreate, session: SessionDep, principal: Admin) -
         class_map_name=cmap_name,
         class_map_yaml=yaml_text,
         task_type=body.task_type,
+        retrain_params={},
         review_settings={},
     )
     _apply_settings(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 from pathlib import Path
 
@@ -85,6 +86,20 @@ def test_roles_and_project_scoping(api: Api) -> None:
             c.patch(f"/api/v1/projects/{a}", json={"theta": None}), 422, mentions="theta"
         )
         assert_problem(c.patch(f"/api/v1/projects/{a}", json={"retrain_cron": "* *"}), 422)
+        # Defaults of every retraining job: only the named knobs are stored; null clears.
+        knobs = {"warm_start": True, "target_precision": 0.95, "steps": None}
+        r = c.patch(f"/api/v1/projects/{a}", json={"retrain_params": knobs})
+        assert r.status_code == 200, r.text
+        assert r.json()["retrain_params"] == {"warm_start": True, "target_precision": 0.95}
+        assert c.get(f"/api/v1/projects/{a}").json()["retrain_params"]["warm_start"] is True
+        for bad in ({"bogus": 1}, {"target_precision": 1.5}, {"steps": 0}):
+            field = next(iter(bad))
+            body = assert_problem(
+                c.patch(f"/api/v1/projects/{a}", json={"retrain_params": bad}), 422, mentions=field
+            )
+            assert "retrain_params" in json.dumps(body)
+        r = c.patch(f"/api/v1/projects/{a}", json={"retrain_params": None})
+        assert r.status_code == 200 and r.json()["retrain_params"] == {}
         assert_problem(c.patch(f"/api/v1/projects/{b}", json={"theta": 0.7}), 404)
         assert_problem(c.post("/api/v1/projects", json={"name": "y"}), 403, mentions="global")
         # A project admin creates keys only inside its project.

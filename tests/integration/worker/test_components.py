@@ -159,6 +159,15 @@ def test_retrain_policy_cron_trigger(settings: Settings) -> None:
     assert maybe_schedule_retrain(pid, settings, now=later, app=make_celery(settings))
 
 
+def test_policy_retrain_takes_the_project_retrain_params(settings: Settings) -> None:
+    defaults = {"warm_start": True, "target_precision": 0.95, "steps": 40}
+    pid = _project(settings, retrain_cron="* * * * *", retrain_params=defaults)
+    later = utcnow() + dt.timedelta(minutes=2)
+    job_id = maybe_schedule_retrain(pid, settings, now=later, app=make_celery(settings))
+    assert job_id is not None
+    assert _get(settings, job_id).params == {**defaults, "trigger": "cron"}
+
+
 def test_transient_errors_retry_with_backoff_then_fail(
     settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> None:

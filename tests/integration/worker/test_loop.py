@@ -37,7 +37,9 @@ def setup_project(api: Api, data: Path, name: str, **settings: Any) -> tuple[int
 
 def run_loop(st: Any, data: Path) -> None:
     api = st.api()
-    pid, s0, _s1 = setup_project(api, data, "loop", retrain_after_n_accepted=2)
+    pid, s0, _s1 = setup_project(
+        api, data, "loop", retrain_after_n_accepted=2, retrain_params={"seed": 3}
+    )
 
     # --- train teachers: both ranges registered and (first time) promoted
     job = api.start_job(pid, "train_teachers")
@@ -110,7 +112,8 @@ def run_loop(st: Any, data: Path) -> None:
 
     # --- the policy (2 accepted/corrected) started exactly one retraining
     retrains = api.jobs(pid, type="retrain")
-    assert len(retrains) == 1 and retrains[0]["params"]["trigger"] == "count"
+    assert len(retrains) == 1  # with the project's retrain_params
+    assert retrains[0]["params"] == {"seed": 3, "trigger": "count"}
     rt = api.wait_job(retrains[0]["id"], timeout_s=600)
     res = rt["result"]
     assert res["labeled_frames"] == 4  # 2 initial + accepted + corrected
@@ -170,6 +173,14 @@ def run_loop(st: Any, data: Path) -> None:
     assert {j["type"] for j in api.jobs(pid, status="succeeded")} >= {"train_teachers", "retrain"}
     r = api.http.post(f"/api/v1/jobs/{ex['id']}/cancel")
     assert r.status_code == 409
+
+    # --- a retraining made by hand takes the project's retrain_params under its own
+    own = api.start_job(pid, "retrain", seed=5, steps=1)
+    default = api.start_job(pid, "retrain", steps=1)
+    assert own["params"] == {"seed": 5, "steps": 1}
+    assert default["params"] == {"seed": 3, "steps": 1}
+    for job in (own, default):
+        api.http.post(f"/api/v1/jobs/{job['id']}/cancel")
     assert httpx.get(f"{st.base_url}/api/v1/jobs/{ex['id']}").status_code == 401
 
 
