@@ -207,6 +207,9 @@ class LabelSetOut(BaseModel):
     model_version_id: int | None
     job_id: int | None
     frame_count: int
+    complete: bool = Field(
+        description="Its job succeeded (or it has none): every frame it covers is in it"
+    )
     created_at: dt.datetime
 
 

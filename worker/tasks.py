@@ -23,7 +23,11 @@ import numpy as np
 import numpy.typing as npt
 from sqlalchemy import delete, select, update
 
-from app.db.labelsets import label_set_manifest, write_label_set_frame
+from app.db.labelsets import (
+    label_set_manifest,
+    latest_complete_pseudo_set,
+    write_label_set_frame,
+)
 from app.db.tables import (
     FrameRow,
     LabelSet,
@@ -536,13 +540,10 @@ def pseudo_label(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dict[
 
 
 def _latest_label_set(ctx: JobContext) -> int | None:
+    """The newest pseudo label set whose job succeeded: a cancelled, failed or still running
+    pseudo_label job's set holds only some frames and must not train a student or export."""
     with ctx.session() as db:
-        ls = db.scalar(
-            select(LabelSet.id)
-            .where(LabelSet.project_id == ctx.job.project_id, LabelSet.kind == "pseudo")
-            .order_by(LabelSet.id.desc())
-        )
-        return None if ls is None else int(ls)
+        return latest_complete_pseudo_set(db, ctx.job.project_id)
 
 
 @job_task(celery_app, "concord.train_student")

@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import select
+from sqlalchemy import ColumnElement, exists, or_, select
 from sqlalchemy.orm import Session
 
-from app.db.tables import FrameRow, LabelSet, LabelSetFrame
+from app.db.tables import FrameRow, Job, LabelSet, LabelSetFrame
 from app.storage import BlobStore
 
 
@@ -170,6 +170,24 @@ def read_confidence(store: BlobStore, row: LabelSetFrame) -> npt.NDArray[np.floa
     if row.confidence_blob is None:
         return None
     return store.get_array(row.confidence_blob).astype(np.float32)
+
+
+def is_complete() -> ColumnElement[bool]:
+    """SQL condition: the label set is whole, i.e. written by a job that succeeded (or by
+    no job). A queued, running, cancelled or failed job's set may hold only some frames."""
+    done = exists().where(Job.id == LabelSet.job_id, Job.status == "succeeded")
+    return or_(LabelSet.job_id.is_(None), done)
+
+
+def latest_complete_pseudo_set(session: Session, project_id: int) -> int | None:
+    """Id of the project's newest complete pseudo label set (``None``: there is none)."""
+    ls = session.scalar(
+        select(LabelSet.id)
+        .where(LabelSet.project_id == project_id, LabelSet.kind == "pseudo", is_complete())
+        .order_by(LabelSet.id.desc())
+        .limit(1)
+    )
+    return None if ls is None else int(ls)
 
 
 IN_CHUNK = 5000  # ids per IN (...) list: well under every backend's parameter limit

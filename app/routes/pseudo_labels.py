@@ -29,7 +29,7 @@ from fastapi.responses import StreamingResponse
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.db.labelsets import label_set_manifest, latest_pseudo
+from app.db.labelsets import is_complete, label_set_manifest, latest_pseudo
 from app.db.tables import FrameRow, LabelSet, LabelSetFrame, SequenceRow
 from app.deps import (
     MAX_ID,
@@ -66,7 +66,7 @@ def list_label_sets(
 ) -> list[LabelSetOut]:
     visible_project(session, principal, project_id)
     rows = session.execute(
-        select(LabelSet, func.count(LabelSetFrame.id))
+        select(LabelSet, func.count(LabelSetFrame.id), is_complete())
         .outerjoin(LabelSetFrame, LabelSetFrame.label_set_id == LabelSet.id)
         .where(LabelSet.project_id == project_id)
         .group_by(LabelSet.id)
@@ -80,9 +80,10 @@ def list_label_sets(
             model_version_id=ls.model_version_id,
             job_id=ls.job_id,
             frame_count=int(n),
+            complete=bool(whole),
             created_at=ls.created_at,
         )
-        for ls, n in rows
+        for ls, n, whole in rows
     ]
 
 

@@ -254,9 +254,9 @@ def test_single_frame_downloads(api: Api, world: dict[str, Any]) -> None:
             mentions="min_confidence",
         )
         sets = c.get(f"/api/v1/projects/{world['pid']}/label-sets").json()
-        assert [(s["id"], s["frame_count"]) for s in sets] == [
-            (world["set_exact"], 5),
-            (world["set_noisy"], 5),
+        assert [(s["id"], s["frame_count"], s["complete"]) for s in sets] == [
+            (world["set_exact"], 5, True),  # written by no job: whole
+            (world["set_noisy"], 5, True),
         ]
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
+from app.db.labelsets import create_label_set, latest_complete_pseudo_set
 from app.db.migrate import upgrade
 from app.db.session import dispose_all, session_scope
 from app.db.tables import Job, Project, ReviewItem, utcnow
@@ -216,3 +217,24 @@ def test_transient_errors_retry_with_backoff_then_fail(
         assert job.status == "failed" and job.attempts == 1 and "10 labels" in (job.error or "")
     finally:
         get_settings.cache_clear()
+
+
+def test_latest_label_set_skips_sets_of_unfinished_jobs(settings: Settings) -> None:
+    """A student or an export must never use the partial set of a job that did not succeed."""
+    pid = _project(settings)
+    with session_scope(settings.database_url) as db:
+        assert latest_complete_pseudo_set(db, pid) is None
+    sets, jobs = {}, {}
+    for status in ("succeeded", "cancelled", "failed", "running", "queued"):
+        jobs[status] = _job(settings, pid, status=status)
+        with session_scope(settings.database_url) as db:
+            sets[status] = int(create_label_set(db, pid, "pseudo", job_id=jobs[status]).id)
+    with session_scope(settings.database_url) as db:
+        create_label_set(db, pid, "human")  # newest, but not a pseudo set
+        assert latest_complete_pseudo_set(db, pid) == sets["succeeded"]
+        assert latest_complete_pseudo_set(db, pid + 1) is None
+        running = db.get(Job, jobs["running"])
+        assert running is not None
+        running.status = "succeeded"  # it finished: its set is whole now
+    with session_scope(settings.database_url) as db:
+        assert latest_complete_pseudo_set(db, pid) == sets["running"]
