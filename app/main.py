@@ -10,6 +10,7 @@ from typing import Any
 from fastapi import FastAPI
 
 from app import problems
+from app.body_limit import JsonBodyLimit
 from app.metrics import Metrics, MetricsMiddleware
 from app.routes import routers
 from app.settings import Settings, get_settings
@@ -54,6 +55,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     problems.install(app)
     for router, prefix in routers(API_PREFIX):
         app.include_router(router, prefix=prefix)
+    app.add_middleware(JsonBodyLimit, limit=settings.max_json_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics, api_prefix=API_PREFIX)
     app.openapi = lambda: _openapi_with_problems(app)  # type: ignore[method-assign]
     logging.getLogger("concord").setLevel(settings.log_level)

@@ -35,6 +35,8 @@ class Settings(BaseSettings):
     port: int = 8000
     api_key_header: str = "X-API-Key"
     max_upload_bytes: int = 2 * 1024**3
+    # JSON request bodies (project settings, splits, job params); uploads have the above.
+    max_json_bytes: int = Field(8 * 1024**2, ge=1024)
     max_expanded_bytes: int = 8 * 1024**3
     max_expansion_ratio: float = 50.0
     max_archive_members: int = 200_000

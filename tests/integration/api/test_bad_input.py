@@ -27,6 +27,7 @@ from tests.integration.api.archives import (
 from tests.integration.api.conftest import Api, assert_problem
 
 GZ = {"Content-Type": "application/gzip"}
+JSON = "application/json"
 Case = tuple[bytes, dict[str, str], int, str]
 Builder = Callable[[Path, Path], Case]
 
@@ -231,6 +232,24 @@ def test_validation_reports_every_problem(
     problem = assert_problem(r, 422)
     members = {e["member"] for e in problem["errors"]}
     assert {"00/velodyne/000002.bin", "00/labels/000000.label"} <= members
+
+
+@pytest.mark.parametrize("declared", [True, False], ids=["content-length", "chunked"])
+def test_json_body_over_the_cap_is_413_and_creates_nothing(api: Api, declared: bool) -> None:
+    body = json.dumps({"name": "big", "review_settings": {"note": "x" * 70_000}}).encode()
+    before = api.snapshot()
+    with api.client() as c:
+        # A generator body goes out chunked, without Content-Length: the stream is counted.
+        content = body if declared else iter([body[:40_000], body[40_000:]])
+        r = c.post("/api/v1/projects", content=content, headers={"Content-Type": JSON})
+        problem = assert_problem(r, 413, mentions="body")
+        assert str(64 * 1024) in problem["detail"]
+        assert api.snapshot() == before
+        # Under the cap the same route still works, with and without a content type.
+        small = json.dumps({"name": f"small-{declared}"}).encode()
+        assert c.post("/api/v1/projects", content=small, headers={"Content-Type": JSON}).is_success
+        r = c.post("/api/v1/projects", content=iter([small]), headers={"Content-Type": JSON})
+        assert r.status_code == 409  # same name again: the body arrived whole
 
 
 def _frame_case(
