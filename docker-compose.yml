@@ -114,7 +114,9 @@ services:
     deploy:
       replicas: 1
     healthcheck:
-      test: ["CMD-SHELL", "test -f /data/celerybeat-schedule"]
+      # The schedule is a shelve: one file or .dat/.dir/.bak depending on the dbm module;
+      # beat rewrites it every few minutes, so a stale one means beat stopped.
+      test: ["CMD-SHELL", "find /data -maxdepth 1 -name 'celerybeat-schedule*' -mmin -10 | grep -q ."]
       interval: 30s
       timeout: 5s
       retries: 5
