@@ -29,5 +29,7 @@ def test_measure_reports_both_models_and_their_difference(tmp_path: Path) -> Non
     for extra in ("teacher_3", "oracle"):
         assert 0.0 <= row[extra]["test"] <= 1.0
     table = markdown({"tiny": row})
-    assert '| tiny `{"dropout": 0.3}` | 2 |' in table
+    # the world, then every Scale field the run changed (test_sequences is recorded always)
+    note = "`frames=5` `beams=4` `columns=32` `eval_frames=3` `val_frames=2`"
+    assert f'| tiny `{{"dropout": 0.3}}` {note} | 2 |' in table
     assert table.splitlines()[-1].endswith(f"| {row['oracle']['test']} |")
