@@ -32,7 +32,7 @@ test-fast: install services
 lint: install
 	$(BIN)/ruff check .
 	$(BIN)/mypy models
-	$(BIN)/mypy app worker
+	$(BIN)/mypy app worker bench
 
 bench-quick: install
 	$(BIN)/python -m bench.run --quick

@@ -25,7 +25,7 @@ import tarfile
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import httpx
 import numpy as np
@@ -49,7 +49,7 @@ def peak_rss_mb(pid: int) -> float:
     raise RuntimeError("no VmHWM")
 
 
-def tar_of(seq: Path, arcname: str, mode: str) -> bytes:
+def tar_of(seq: Path, arcname: str, mode: Literal["w", "w:gz"]) -> bytes:
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode=mode) as tf:
         for sub in ("velodyne", "labels"):

@@ -67,6 +67,7 @@ def main() -> None:
     times: dict[bool, list[float]] = {False: [], True: []}
     losses: dict[bool, list[float]] = {False: [], True: []}
     for b in batches:  # interleaved so machine load hits both alike
+        assert b.labels is not None  # labeled frames only
         for mode in (False, True):
             t0 = time.perf_counter()
             with _ctx(mode):

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from models.atomic import atomic_write_text
@@ -320,7 +321,7 @@ def evaluate_frames(
     """Official-style mIoU of one network over ``(sequence, frame index)`` pairs."""
     ev = SegmentationEvaluator(classmap.num_classes, classmap.ignore)
     for seq, i in frames:
-        ev.add(pred.predict_probs(seq, i).argmax(1), classmap.to_train(seq.labels(i)))
+        ev.add(pred.predict_probs(seq, i).argmax(1), classmap.to_train(gt_labels(seq, i)))
     return ev.result(classmap)
 
 
@@ -497,10 +498,19 @@ def pl_quality(
     }
 
 
+def gt_labels(seq: Sequence, i: int) -> npt.NDArray[np.uint32]:
+    """Raw labels of frame ``i``; every benchmark frame has them (synthetic ground truth)."""
+    lab = seq.labels(i)
+    if lab is None:
+        raise RuntimeError(f"{seq.label_path(i)}: benchmark frame without labels")
+    return lab
+
+
 def ground_truth(refs: list[FrameRef], classmap: ClassMap) -> dict[tuple[str, int], np.ndarray]:
     """Training ids of every frame of ``refs`` keyed by (sequence name, index)."""
+    seqs = {r.sequence: Sequence(r.sequence) for r in refs}
     return {
-        (Path(r.sequence).name, r.index): classmap.to_train(Sequence(r.sequence).labels(r.index))
+        (Path(r.sequence).name, r.index): classmap.to_train(gt_labels(seqs[r.sequence], r.index))
         for r in refs
     }
 
@@ -529,7 +539,7 @@ def choose_theta_per_class(
     prec = np.where(kept > 0, correct / np.maximum(kept, 1), 0.0)
     ok = prec >= target_precision
     first_ok = np.where(ok.any(axis=0), ok.argmax(axis=0), prec.argmax(axis=0))
-    theta = THETAS[first_ok].astype(np.float32)
+    theta: np.ndarray = THETAS[first_ok].astype(np.float32)
     theta[kept[0] < min_points] = fallback
     theta[IGNORE_ID] = fallback
     return theta
@@ -800,13 +810,15 @@ def run(
         for i in range(len(seq)):
             w = seq.window(i, 3, 3)
             probs = np.mean([t.predict_window(w) for t in ens_pred], axis=0)
-            ev.add(probs.argmax(1), cm.to_train(seq.labels(i)))
+            ev.add(probs.argmax(1), cm.to_train(gt_labels(seq, i)))
     ens_res = ev.result(cm)
     miou["ensemble"], class_iou["ensemble"] = ens_res["miou"], ens_res["iou"]
     points = {
         "labeled": class_points(ground_truth(split.labeled, cm).values(), cm),
         "unlabeled": class_points(gts.values(), cm),  # D^u's labels, loaded above
-        "test": class_points((cm.to_train(q.labels(i)) for q, i in frames_of(data["test"])), cm),
+        "test": class_points(
+            (cm.to_train(gt_labels(q, i)) for q, i in frames_of(data["test"])), cm
+        ),
     }
     timer.add(
         "evaluate_test",

@@ -84,7 +84,7 @@ def measure(
     test = frames_of(data["test"])
     row: dict[str, Any] = {"synth": synth, "steps": steps, **scale}
     row["test_sequences"] = sc.test_sequences
-    row["points_per_scan"] = round(float(np.mean([len(s.labels(i)) for s, i in test])))
+    row["points_per_scan"] = round(float(np.mean([s.point_count(i) for s, i in test])))
     for j in jobs:
         pred = Predictor(ckpts[j.name], device="cpu")
         row[j.name] = {
