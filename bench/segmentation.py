@@ -115,6 +115,8 @@ class Scale:
     per_class_theta: bool = False
     theta_min_points: int = 200
     synth: dict[str, Any] = field(default_factory=dict)
+    # EncoderConfig overrides for every model (e.g. {"radius_growth": 2.0}); {}: defaults.
+    encoder: dict[str, Any] = field(default_factory=dict)
 
 
 # The world loses 30 % of returns at random (SynthConfig.dropout, default 0.05): at the
@@ -162,13 +164,15 @@ def seed_suffix(seed: int) -> str:
 SINGLE_SCAN = ("supervised_20", "student_concordance", "student_ct", "student_ensemble", "oracle")
 
 
-def network(num_classes: int, past: int, future: int) -> NetworkConfig:
-    """The benchmark's network (the package defaults)."""
+def network(
+    num_classes: int, past: int, future: int, encoder: dict[str, Any] | None = None
+) -> NetworkConfig:
+    """The benchmark's network (the package defaults; ``encoder``: EncoderConfig fields)."""
     return NetworkConfig(
         num_classes=num_classes,
         past=past,
         future=future,
-        encoder=EncoderConfig(),
+        encoder=EncoderConfig(**(encoder or {})),
         backbone=BackboneConfig(),
     )
 
@@ -176,7 +180,7 @@ def network(num_classes: int, past: int, future: int) -> NetworkConfig:
 def base_config(scale: Scale, num_classes: int) -> TrainConfig:
     """The benchmark's training config of a single-scan model, seed 0 (epochs unset)."""
     return TrainConfig(
-        network=network(num_classes, 0, 0),
+        network=network(num_classes, 0, 0, scale.encoder),
         batch_size=scale.batch_size,
         seed=0,
         device="cpu",
@@ -652,7 +656,7 @@ def run(
     base = base_config(scale, K)
 
     def teacher(n: int, seed: int = 0) -> TrainConfig:
-        c = base.model_copy(update={"network": network(K, n, n), "seed": seed})
+        c = base.model_copy(update={"network": network(K, n, n, scale.encoder), "seed": seed})
         return with_steps(c, split.labeled, scale.teacher_steps or scale.steps)
 
     def single_scan(refs: list[FrameRef], seed: int, **update: Any) -> TrainConfig:
@@ -846,7 +850,7 @@ def run(
         **{k: v for k, v in speed.items() if k != "seconds"},
     )
 
-    net = build_network(network(K, 3, 3))
+    net = build_network(network(K, 3, 3, scale.encoder))
     floors = {
         "concordance_beats_ct_at_equal_coverage": equal_cov["concordance"] > equal_cov["ct"],
         "student_concordance_beats_student_ensemble": miou["student_concordance"]
@@ -926,7 +930,7 @@ def run(
         "floors": floors,
         "network": {
             "parameters_T3": count_parameters(net),
-            "config": network(K, 3, 3).model_dump(),
+            "config": network(K, 3, 3, scale.encoder).model_dump(),
         },
         "machine": {
             "cpus": os.cpu_count(),

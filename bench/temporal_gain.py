@@ -67,13 +67,15 @@ def measure(
     split = make_split(train, sc.labeled_fraction, classmap=cm)
     val = validation_frames(data["val"], sc.val_frames)
     base = base_config(sc, cm.num_classes)
-    teacher = base.model_copy(update={"network": network(cm.num_classes, 1, 1), "seed": 1})
+    teacher = base.model_copy(
+        update={"network": network(cm.num_classes, 1, 1, sc.encoder), "seed": 1}
+    )
     jobs = [
         Job("teacher_1", with_steps(teacher, split.labeled, steps), split.labeled),
         Job("supervised_20", with_steps(base, split.labeled, steps), split.labeled),
     ]
     if "teacher_3" in extra:
-        t3 = base.model_copy(update={"network": network(cm.num_classes, 3, 3)})
+        t3 = base.model_copy(update={"network": network(cm.num_classes, 3, 3, sc.encoder)})
         jobs.append(Job("teacher_3", with_steps(t3, split.labeled, steps), split.labeled))
     if "oracle" in extra:
         every = [FrameRef(s.root, i) for s in train for i in range(len(s))]
