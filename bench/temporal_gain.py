@@ -104,7 +104,11 @@ _ROW_KEYS = {"synth", "steps", "test_sequences", "points_per_scan", "note"}
 
 def _scale_note(row: dict[str, Any]) -> str:
     """`` train_sequences=6 frames=15`` for the Scale fields a run changed (none: "")."""
-    keys = [k for k, v in row.items() if k not in _ROW_KEYS and not isinstance(v, dict)]
+
+    def is_model(v: Any) -> bool:  # a trained model's {"unlabeled", "test", "val"} scores
+        return isinstance(v, dict) and "test" in v
+
+    keys = [k for k, v in row.items() if k not in _ROW_KEYS and not is_model(v)]
     keys = [k for k in keys if not k.startswith("gain_")]
     return "".join(f" `{k}={row[k]}`" for k in keys)
 
