@@ -21,7 +21,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db.session import session_scope
-from app.db.tables import Job, utcnow
+from app.db.tables import Job, Project, utcnow
 from app.settings import Settings, get_settings
 from worker.schedule import beat_schedule
 
@@ -146,7 +146,9 @@ def create_job_row(
 ) -> tuple[Job, bool]:
     """Add a queued job to ``db`` (not committed); ``(job, created)``.
 
-    With an ``idempotency_key`` already used in the project, returns that job instead.
+    A ``retrain`` job takes the project's ``retrain_params`` for every knob ``params`` does
+    not set, whoever creates it (the API or the policy). With an ``idempotency_key`` already
+    used in the project, returns that job instead.
     """
     if job_type not in JOB_TASKS:
         raise ValueError(f"unknown job type {job_type!r}; choose from {sorted(JOB_TASKS)}")
@@ -156,10 +158,14 @@ def create_job_row(
         )
         if existing is not None:
             return existing, False
+    params = dict(params or {})
+    if job_type == "retrain":
+        project = db.get(Project, project_id)
+        params = {**((project.retrain_params or {}) if project is not None else {}), **params}
     job = Job(
         project_id=project_id,
         type=job_type,
-        params=params or {},
+        params=params,
         status="queued",
         progress={"stage": "queued", "done": 0, "total": 0, "eta_s": None},
         idempotency_key=idempotency_key,

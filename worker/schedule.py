@@ -115,9 +115,7 @@ def maybe_schedule_retrain(
         )
         if active:
             return None
-        project = db.get(Project, project_id)
-        defaults = dict(project.retrain_params or {}) if project is not None else {}
-        job, _ = create_job_row(db, project_id, "retrain", {**defaults, "trigger": trigger})
+        job, _ = create_job_row(db, project_id, "retrain", {"trigger": trigger})
         job_id = int(job.id)
     log.info("project %s: retraining job %s created (trigger %s)", project_id, job_id, trigger)
     try_enqueue(job_id, "retrain", app, s)

@@ -125,15 +125,13 @@ def create_job(
     """
     from worker.celery_app import create_job_row, try_enqueue
 
-    project = visible_project(session, principal, project_id)
+    visible_project(session, principal, project_id)
     _check_refs(session, project_id, body.params)
     if body.type in ("train_teachers", "train_student", "retrain") and not _labeled_frames(
         session, project_id
     ):
         raise conflict(f"project {project_id} has no labeled frames to train on")
     params = body.params.model_dump(exclude_none=True)
-    if body.type == "retrain":  # the project's defaults, under the request's own params
-        params = {**(project.retrain_params or {}), **params}
     job, created = create_job_row(session, project_id, body.type, params, body.idempotency_key)
     session.commit()
     if created:
