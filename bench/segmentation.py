@@ -177,6 +177,12 @@ def network(
     )
 
 
+def with_window(cfg: TrainConfig, past: int, future: int) -> TrainConfig:
+    """``cfg`` with its network's window set (the same encoder and backbone)."""
+    net = NetworkConfig.model_validate({**cfg.network.model_dump(), "past": past, "future": future})
+    return cfg.model_copy(update={"network": net})
+
+
 def base_config(scale: Scale, num_classes: int) -> TrainConfig:
     """The benchmark's training config of a single-scan model, seed 0 (epochs unset)."""
     return TrainConfig(
@@ -656,7 +662,7 @@ def run(
     base = base_config(scale, K)
 
     def teacher(n: int, seed: int = 0) -> TrainConfig:
-        c = base.model_copy(update={"network": network(K, n, n, scale.encoder), "seed": seed})
+        c = with_window(base, n, n).model_copy(update={"seed": seed})
         return with_steps(c, split.labeled, scale.teacher_steps or scale.steps)
 
     def single_scan(refs: list[FrameRef], seed: int, **update: Any) -> TrainConfig:
@@ -850,7 +856,8 @@ def run(
         **{k: v for k, v in speed.items() if k != "seconds"},
     )
 
-    net = build_network(network(K, 3, 3, scale.encoder))
+    t3_net = with_window(base, 3, 3).network
+    net = build_network(t3_net)
     floors = {
         "concordance_beats_ct_at_equal_coverage": equal_cov["concordance"] > equal_cov["ct"],
         "student_concordance_beats_student_ensemble": miou["student_concordance"]
@@ -930,7 +937,7 @@ def run(
         "floors": floors,
         "network": {
             "parameters_T3": count_parameters(net),
-            "config": network(K, 3, 3, scale.encoder).model_dump(),
+            "config": t3_net.model_dump(),
         },
         "machine": {
             "cpus": os.cpu_count(),

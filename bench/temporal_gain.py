@@ -31,10 +31,10 @@ from bench.segmentation import (
     ensure_data,
     evaluate_frames,
     frames_of,
-    network,
     train_all,
     validation_frames,
     with_steps,
+    with_window,
 )
 from models.atomic import atomic_write_text
 from models.classmap import ClassMap
@@ -67,15 +67,13 @@ def measure(
     split = make_split(train, sc.labeled_fraction, classmap=cm)
     val = validation_frames(data["val"], sc.val_frames)
     base = base_config(sc, cm.num_classes)
-    teacher = base.model_copy(
-        update={"network": network(cm.num_classes, 1, 1, sc.encoder), "seed": 1}
-    )
+    teacher = with_window(base, 1, 1).model_copy(update={"seed": 1})
     jobs = [
         Job("teacher_1", with_steps(teacher, split.labeled, steps), split.labeled),
         Job("supervised_20", with_steps(base, split.labeled, steps), split.labeled),
     ]
     if "teacher_3" in extra:
-        t3 = base.model_copy(update={"network": network(cm.num_classes, 3, 3, sc.encoder)})
+        t3 = with_window(base, 3, 3)
         jobs.append(Job("teacher_3", with_steps(t3, split.labeled, steps), split.labeled))
     if "oracle" in extra:
         every = [FrameRef(s.root, i) for s in train for i in range(len(s))]
@@ -108,9 +106,8 @@ def _scale_note(row: dict[str, Any]) -> str:
     def is_model(v: Any) -> bool:  # a trained model's {"unlabeled", "test", "val"} scores
         return isinstance(v, dict) and "test" in v
 
-    keys = [k for k, v in row.items() if k not in _ROW_KEYS and not is_model(v)]
-    keys = [k for k in keys if not k.startswith("gain_")]
-    return "".join(f" `{k}={row[k]}`" for k in keys)
+    changed = (k for k, v in row.items() if k not in _ROW_KEYS and not k.startswith("gain_"))
+    return "".join(f" `{k}={row[k]}`" for k in changed if not is_model(row[k]))
 
 
 def markdown(runs: dict[str, dict[str, Any]]) -> str:
