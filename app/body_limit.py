@@ -10,12 +10,11 @@ multipart uploads pass through untouched.
 
 from __future__ import annotations
 
-import json
-from typing import Any
-
+from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.problems import PROBLEM_JSON, TYPE_BASE
+from app.problems import problem_response
+from app.upload import too_large
 
 
 def _is_json(headers: dict[bytes, bytes]) -> bool:
@@ -40,7 +39,7 @@ class JsonBodyLimit:
             return
         declared = headers.get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > self.limit:
-            await self._too_large(scope, send, f"{int(declared)} bytes")
+            await self._too_large(scope, receive, send, f"{int(declared)} bytes")
             return
         # Buffer the body (FastAPI would anyway) while counting, then replay it.
         chunks: list[bytes] = []
@@ -52,7 +51,7 @@ class JsonBodyLimit:
             chunk = message.get("body", b"")
             size += len(chunk)
             if size > self.limit:
-                await self._too_large(scope, send, f"over {self.limit} bytes")
+                await self._too_large(scope, receive, send, f"over {self.limit} bytes")
                 return
             chunks.append(chunk)
             if not message.get("more_body", False):
@@ -69,27 +68,10 @@ class JsonBodyLimit:
 
         await self.app(scope, replay, send)
 
-    async def _too_large(self, scope: Scope, send: Send, size: str) -> None:
-        problem: dict[str, Any] = {
-            "type": TYPE_BASE + "too-large",
-            "title": "Content Too Large",
-            "status": 413,
-            "detail": f"JSON body of {size} exceeds the limit of {self.limit} bytes "
-            "(CONCORD_MAX_JSON_BYTES)",
-            "instance": scope["path"],
-            "code": "too-large",
-            "field": "body",
-        }
-        payload = json.dumps(problem).encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 413,
-                "headers": [
-                    (b"content-type", PROBLEM_JSON.encode()),
-                    (b"content-length", str(len(payload)).encode()),
-                    (b"connection", b"close"),
-                ],
-            }
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send, size: str) -> None:
+        problem = too_large(
+            f"JSON body of {size} exceeds the limit of {self.limit} bytes (CONCORD_MAX_JSON_BYTES)",
+            headers={"Connection": "close"},  # the rest of the body is not read
+            field="body",
         )
-        await send({"type": "http.response.body", "body": payload})
+        await problem_response(Request(scope), problem)(scope, receive, send)
