@@ -117,6 +117,10 @@ class Scale:
     synth: dict[str, Any] = field(default_factory=dict)
     # EncoderConfig overrides for every model (e.g. {"radius_growth": 2.0}); {}: defaults.
     encoder: dict[str, Any] = field(default_factory=dict)
+    # BackboneConfig overrides for the single-scan models only (S_20, the three students,
+    # the oracle; e.g. {"channels": (48, 64, 96)}); the teachers keep the default backbone.
+    # {}: every model the same network.
+    single_scan_backbone: dict[str, Any] = field(default_factory=dict)
 
 
 # The world loses 30 % of returns at random (SynthConfig.dropout, default 0.05): at the
@@ -181,6 +185,18 @@ def with_window(cfg: TrainConfig, past: int, future: int) -> TrainConfig:
     """``cfg`` with its network's window set (the same encoder and backbone)."""
     net = NetworkConfig.model_validate({**cfg.network.model_dump(), "past": past, "future": future})
     return cfg.model_copy(update={"network": net})
+
+
+def single_scan_config(base: TrainConfig, scale: Scale) -> TrainConfig:
+    """``base`` (the teachers' config at window 0:0) with the single-scan models' backbone
+    overrides (``scale.single_scan_backbone``) applied; ``base`` itself when there are none."""
+    if not scale.single_scan_backbone:
+        return base
+    backbone = BackboneConfig(
+        **{**base.network.backbone.model_dump(), **scale.single_scan_backbone}
+    )
+    net = base.network.model_copy(update={"backbone": backbone})
+    return base.model_copy(update={"network": net})
 
 
 def base_config(scale: Scale, num_classes: int) -> TrainConfig:
@@ -665,9 +681,11 @@ def run(
         c = with_window(base, n, n).model_copy(update={"seed": seed})
         return with_steps(c, split.labeled, scale.teacher_steps or scale.steps)
 
+    single_base = single_scan_config(base, scale)
+
     def single_scan(refs: list[FrameRef], seed: int, **update: Any) -> TrainConfig:
         update = {"seed": seed, **update}
-        return with_steps(base.model_copy(update=update), refs, scale.steps)
+        return with_steps(single_base.model_copy(update=update), refs, scale.steps)
 
     seeds = scale.single_scan_seeds
     oracle_refs = [FrameRef(s.root, i) for s in train_seqs for i in range(len(s))]

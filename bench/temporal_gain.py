@@ -31,6 +31,7 @@ from bench.segmentation import (
     ensure_data,
     evaluate_frames,
     frames_of,
+    single_scan_config,
     train_all,
     validation_frames,
     with_steps,
@@ -68,16 +69,17 @@ def measure(
     val = validation_frames(data["val"], sc.val_frames)
     base = base_config(sc, cm.num_classes)
     teacher = with_window(base, 1, 1).model_copy(update={"seed": 1})
+    single = single_scan_config(base, sc)
     jobs = [
         Job("teacher_1", with_steps(teacher, split.labeled, steps), split.labeled),
-        Job("supervised_20", with_steps(base, split.labeled, steps), split.labeled),
+        Job("supervised_20", with_steps(single, split.labeled, steps), split.labeled),
     ]
     if "teacher_3" in extra:
         t3 = with_window(base, 3, 3)
         jobs.append(Job("teacher_3", with_steps(t3, split.labeled, steps), split.labeled))
     if "oracle" in extra:
         every = [FrameRef(s.root, i) for s in train for i in range(len(s))]
-        jobs.append(Job("oracle", with_steps(base, every, steps), every))
+        jobs.append(Job("oracle", with_steps(single, every, steps), every))
     ckpts = train_all(jobs, val, work, processes=processes)
     by_root = {str(s.root): s for s in train}
     unl = [(by_root[str(r.sequence)], r.index) for r in split.unlabeled]

@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 
 from bench.run import overrides
-from bench.segmentation import FULL, base_config, network
+from bench.segmentation import FULL, base_config, network, single_scan_config, with_window
 
 
 def test_overrides_read_python_literals_of_scale_fields() -> None:
@@ -32,3 +32,18 @@ def test_encoder_override_reaches_every_model_config() -> None:
     assert network(20, 3, 3).encoder == base_config(FULL, 20).network.encoder  # defaults
     with pytest.raises(ValueError, match="radius_grwth"):  # a typo is an error, not a no-op
         network(20, 1, 1, {"radius_grwth": 2.0})
+
+
+def test_single_scan_backbone_override_leaves_the_teachers_alone() -> None:
+    scale = dataclasses.replace(
+        FULL, **overrides(["single_scan_backbone={'channels': (48, 64, 96), 'head_channels': 64}"])
+    )
+    base = base_config(scale, 20)
+    single = single_scan_config(base, scale)
+    assert single.network.backbone.channels == (48, 64, 96)
+    assert single.network.backbone.head_channels == 64
+    assert single.network.backbone.cell_size == base.network.backbone.cell_size  # the rest kept
+    assert with_window(base, 3, 3).network.backbone == base_config(FULL, 20).network.backbone
+    assert single_scan_config(base, FULL) == base  # no overrides: the same config
+    with pytest.raises(ValueError, match="chanels"):  # a typo is an error, not a no-op
+        single_scan_config(base, dataclasses.replace(FULL, single_scan_backbone={"chanels": 8}))
