@@ -16,7 +16,7 @@ import torch
 from models.atomic import atomic_write_bytes
 from models.classmap import ClassMap
 from models.errors import DataError
-from models.networks.config import NetworkConfig
+from models.networks.config import NetworkConfig, saved_network_doc
 
 FORMAT = "concord-checkpoint/1"
 
@@ -82,11 +82,14 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise DataError(p, f"not a {FORMAT} file")
     try:
+        train_config = json.loads(doc["train_config"])
+        if isinstance(train_config, dict) and isinstance(train_config.get("network"), dict):
+            train_config["network"] = saved_network_doc(train_config["network"])
         return Checkpoint(
-            network=NetworkConfig.model_validate_json(doc["network"]),
+            network=NetworkConfig.model_validate(saved_network_doc(json.loads(doc["network"]))),
             classmap_yaml=str(doc["classmap_yaml"]),
             state_dict=doc["state_dict"],
-            train_config=json.loads(doc["train_config"]),
+            train_config=train_config,
             metrics=json.loads(doc["metrics"]),
             split=json.loads(doc["split"]),
             epoch=int(doc["epoch"]),

@@ -95,7 +95,8 @@ def prepare_window(window: Window, cfg: NetworkConfig, workers: int = 1) -> Prep
     """Voxel reference points + capped per-frame radius search for one window (no labels).
 
     Points of ``window`` outside the network's ``[-past, future]`` range are dropped, so a
-    wide window can be shared by several teachers.
+    wide window can be shared by several teachers. The radius of each frame follows its
+    time gap (``window.seconds``) when the window has times.
     """
     keep = (window.t >= -cfg.past) & (window.t <= cfg.future)
     pts = window.points[keep]
@@ -105,9 +106,9 @@ def prepare_window(window: Window, cfg: NetworkConfig, workers: int = 1) -> Prep
     ref_xyz, point_to_ref = voxel_subsample(points0[:, :3], cfg.encoder.voxel_size)
     enc = cfg.encoder
     offsets = cfg.offsets
-    nbr = gather_neighbors(
-        ref_xyz, pts, t, offsets, [enc.radius(o) for o in offsets], enc.k, workers
-    )
+    seconds = window.seconds or {}
+    radii = [enc.radius(o, seconds.get(o)) for o in offsets]
+    nbr = gather_neighbors(ref_xyz, pts, t, offsets, radii, enc.k, workers)
     nbr = nbr.reshape(len(ref_xyz), -1)
     # Pad empty neighbour slots with a point of the reference point's own voxel (always
     # within reach): a duplicate never changes a max-pool, so the encoder needs no mask.

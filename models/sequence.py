@@ -18,7 +18,7 @@ import numpy.typing as npt
 
 from models.atomic import atomic_directory
 from models.checks import check_sequence_arrays
-from models.errors import LabelCountError, LayoutError, PoseCountError
+from models.errors import LabelCountError, LayoutError, PoseCountError, TimesCountError
 from models.formats.semantickitti import (
     POINT_BYTES,
     camera_to_lidar_poses,
@@ -60,7 +60,8 @@ class Window:
     ``frame``: (M,) int32 absolute frame index; ``labels``: (M,) uint32 raw ids (0 for points
     of unlabeled frames), or ``None`` when no frame of the window has labels; ``labeled``:
     (M,) bool, True where the point's frame has a label file. The reference scan's points
-    come first, then the past frames, then the future ones.
+    come first, then the past frames, then the future ones. ``seconds``: frame offset ->
+    that frame's time minus the reference's (s) from ``times.txt``, or ``None``.
     """
 
     reference: int
@@ -69,6 +70,8 @@ class Window:
     frame: npt.NDArray[np.int32]
     labels: npt.NDArray[np.uint32] | None
     labeled: npt.NDArray[np.bool_]
+    # without times the encoder measures the radius gap in frames
+    seconds: dict[int, float] | None = None
 
     @property
     def reference_mask(self) -> npt.NDArray[np.bool_]:
@@ -144,7 +147,12 @@ class Sequence:
     def times(self) -> F64 | None:
         """(F,) float64 seconds from ``times.txt``, or ``None`` without it."""
         p = self.root / "times.txt"
-        return read_times(p) if p.is_file() else None
+        if not p.is_file():
+            return None
+        times = read_times(p)
+        if len(times) != len(self):
+            raise TimesCountError(p, f"{len(times)} times for {len(self)} scans")
+        return times
 
     def window_frames(self, i: int, past: int, future: int) -> list[int]:
         """Frame indices of the window around ``i``, reference first, clipped at the ends."""
@@ -190,6 +198,7 @@ class Sequence:
                 labels[lo:hi] = lab
                 labeled_frames[k] = True
         frame_ids = np.asarray(frames, dtype=np.int32)
+        times = self.times if len(frames) > 1 else None  # a single scan needs no times
         return Window(
             reference=i,
             points=points,
@@ -197,6 +206,7 @@ class Sequence:
             frame=np.repeat(frame_ids, sizes),
             labels=labels if labeled_frames.any() else None,
             labeled=np.repeat(labeled_frames, sizes),
+            seconds=None if times is None else {f - i: float(times[f] - times[i]) for f in frames},
         )
 
 

@@ -7,7 +7,7 @@ teacher ``T_{-n:n}`` (past = future = n), a past-only teacher ``T_{-n:0}`` or a 
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -26,14 +26,29 @@ class EncoderConfig(BaseModel):
         ge=0,
         description="r(|t|) = radius0 * (1 + radius_growth * |t|): motion grows with the gap.",
     )
+    scan_period: float | None = Field(
+        0.1,
+        gt=0,
+        description="Seconds per scan that radius_growth is calibrated for (0.1: 10 Hz). "
+        "The gap |t| is then measured in these units from the sequence's times.txt, so a "
+        "dataset recorded at another rate, or with dropped scans, keeps the radius matched "
+        "to how far things move; without times.txt, or None, |t| counts frames.",
+    )
     k: int = Field(8, ge=1, le=64, description="Neighbours kept per frame (nearest first).")
     channels: tuple[int, ...] = Field(
         (32, 48), min_length=1, description="Widths of the shared MLP phi."
     )
 
-    def radius(self, dt: int) -> float:
-        """Radius (m) for a frame at offset ``dt`` (frames) from the reference."""
-        return self.radius0 * (1.0 + self.radius_growth * abs(dt))
+    def radius(self, dt: int, seconds: float | None = None) -> float:
+        """Radius (m) for a frame at offset ``dt`` (frames) from the reference.
+
+        ``seconds``: that frame's time minus the reference's (s), when the sequence has
+        times; with ``scan_period`` set the gap is ``|seconds| / scan_period`` scans."""
+        if seconds is None or self.scan_period is None:
+            gap = float(abs(dt))
+        else:  # rounded, so that 0.3 s at 0.1 s per scan is exactly the 3 frames it was
+            gap = round(abs(seconds) / self.scan_period, 6)
+        return self.radius0 * (1.0 + self.radius_growth * gap)
 
 
 class BackboneConfig(BaseModel):
@@ -93,3 +108,14 @@ class NetworkConfig(BaseModel):
     def window_name(self) -> str:
         """E.g. ``-3:3`` for a teacher, ``-1:0`` for a student."""
         return f"-{self.past}:{self.future}"
+
+
+def saved_network_doc(doc: dict[str, Any]) -> dict[str, Any]:
+    """A network config as saved in a checkpoint, brought to the current fields.
+
+    ``doc``: the saved ``NetworkConfig`` as a dict. Networks saved before
+    ``EncoderConfig.scan_period`` existed measured the radius gap in frames; they get
+    ``scan_period=None`` so that they see the neighbourhoods they were trained on."""
+    encoder = dict(doc.get("encoder") or {})
+    encoder.setdefault("scan_period", None)
+    return {**doc, "encoder": encoder}
