@@ -102,6 +102,21 @@ services:
       timeout: 15s
       retries: 5
 
+  worker-control:
+    <<: *image
+    # beat's reconcile and retrain-policy ticks, never stuck behind a long job
+    command: ["concord", "worker", "--queues", "control", "--name", "control", "--concurrency", "1"]
+    environment: *env
+    volumes: [blobs:/data]
+    depends_on:
+      <<: *depends
+      api: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A worker.celery_app:celery_app inspect ping -d control@$$HOSTNAME -t 5"]
+      interval: 30s
+      timeout: 15s
+      retries: 5
+
   beat:
     <<: *image
     # Exactly one beat: never scale this service.

@@ -53,6 +53,9 @@ class Settings(BaseSettings):
     # Worker part 2 (issue 5): queues, heartbeats, retries, scheduling
     queue_training: str = "training"
     queue_inference: str = "inference"
+    # Beat's reconcile and retrain-policy ticks: a queue of their own, so a busy training
+    # or inference worker never delays finding lost jobs or starting a due retrain
+    queue_control: str = "control"
     heartbeat_interval_s: float = 10.0
     task_max_retries: int = 3
     task_retry_backoff_s: float = 5.0

@@ -75,9 +75,10 @@ def celery_config(settings: Settings) -> dict[str, Any]:
     else:
         transport = {"visibility_timeout": visibility_timeout_s(settings)}
     training, inference = settings.queue_training, settings.queue_inference
+    control = settings.queue_control
     routes = {task: {"queue": queue_name(kind, settings)} for task, kind in JOB_TASKS.values()}
-    routes["concord.reconcile"] = {"queue": inference}
-    routes["concord.retrain_tick"] = {"queue": inference}
+    routes["concord.reconcile"] = {"queue": control}
+    routes["concord.retrain_tick"] = {"queue": control}
     return {
         "broker_url": settings.broker_url,
         "broker_transport_options": transport,
@@ -91,7 +92,7 @@ def celery_config(settings: Settings) -> dict[str, Any]:
         "worker_concurrency": settings.worker_concurrency,
         "task_soft_time_limit": settings.task_soft_time_limit_s,
         "task_time_limit": settings.task_hard_time_limit_s,
-        "task_queues": (Queue(training), Queue(inference)),
+        "task_queues": (Queue(training), Queue(inference), Queue(control)),
         "task_default_queue": inference,
         "task_routes": routes,
         "task_serializer": "json",

@@ -26,8 +26,8 @@ ACTIVE = ("queued", "running")
 
 
 def beat_schedule(settings: Settings) -> dict[str, dict[str, Any]]:
-    """Periodic tasks: the reconciler and the per-project retrain policy check."""
-    queue = settings.queue_inference
+    """Periodic tasks: the reconciler and the per-project retrain policy check (control queue)."""
+    queue = settings.queue_control
     return {
         "reconcile-lost-jobs": {
             "task": "concord.reconcile",

@@ -116,7 +116,7 @@ def register(cli: typer.Typer) -> None:
         loglevel: str = typer.Option("info", help="Celery log level"),
         no_beat: bool = typer.Option(False, "--no-beat", help="Do not start the scheduler"),
     ) -> None:
-        """Run the API, a training worker, an inference worker and beat until Ctrl-C."""
+        """Run the API, a training, an inference and a control worker and beat until Ctrl-C."""
         from app.db.migrate import upgrade
         from app.settings import get_settings
 
@@ -133,6 +133,8 @@ def register(cli: typer.Typer) -> None:
                 "worker-inference",
                 worker_argv([s.queue_inference], "inference", s.worker_concurrency, loglevel),
             ),
+            # beat's ticks are short database work: one process is enough
+            Child("worker-control", worker_argv([s.queue_control], "control", 1, loglevel)),
         ]
         if not no_beat:
             children.append(Child("beat", beat_argv(loglevel)))
@@ -141,7 +143,8 @@ def register(cli: typer.Typer) -> None:
     @cli.command()
     def worker(
         queues: str = typer.Option(
-            "", help="Comma-separated queues (default: training and inference from settings)"
+            "",
+            help="Comma-separated queues (default: training, inference and control from settings)",
         ),
         name: str = typer.Option("worker", help="Worker node name"),
         concurrency: int = typer.Option(None, help="Processes (CONCORD_WORKER_CONCURRENCY)"),
@@ -151,7 +154,11 @@ def register(cli: typer.Typer) -> None:
         from app.settings import get_settings
 
         s = get_settings()
-        qs = [q for q in queues.split(",") if q] or [s.queue_training, s.queue_inference]
+        qs = [q for q in queues.split(",") if q] or [
+            s.queue_training,
+            s.queue_inference,
+            s.queue_control,
+        ]
         argv = worker_argv(qs, name, concurrency or s.worker_concurrency, loglevel)
         os.execv(argv[0], argv)
 

@@ -110,7 +110,9 @@ class Stack:
             )  # fmt: skip
 
     def start_worker(self) -> subprocess.Popen[bytes]:
-        queues = f"{self.env['CONCORD_QUEUE_TRAINING']},{self.env['CONCORD_QUEUE_INFERENCE']}"
+        queues = ",".join(
+            self.env[f"CONCORD_QUEUE_{q}"] for q in ("TRAINING", "INFERENCE", "CONTROL")
+        )
         w = self._spawn(
             ["worker", "--queues", queues, "--name", f"w{uuid.uuid4().hex[:6]}",
              "--concurrency", "1", "--loglevel", "info"],
@@ -159,6 +161,7 @@ def stack(
         "CONCORD_BROKER_URL": broker_url,
         "CONCORD_QUEUE_TRAINING": f"training-{uid}",
         "CONCORD_QUEUE_INFERENCE": f"inference-{uid}",
+        "CONCORD_QUEUE_CONTROL": f"control-{uid}",
         **(extra or {}),
     }
     data = tmp / "data"

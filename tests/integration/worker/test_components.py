@@ -19,7 +19,7 @@ from models.classmap import ClassMap
 from worker.base import JobContext, JobStoppedError, _claim
 from worker.celery_app import celery_config, make_celery, visibility_timeout_s
 from worker.reconciler import reconcile
-from worker.schedule import maybe_schedule_retrain, retrain_due
+from worker.schedule import beat_schedule, maybe_schedule_retrain, retrain_due
 
 
 @pytest.fixture
@@ -69,6 +69,13 @@ def test_celery_config_reliability_settings(settings: Settings) -> None:
     assert conf["worker_prefetch_multiplier"] == 1
     assert conf["task_routes"]["concord.train_teachers"]["queue"] == settings.queue_training
     assert conf["task_routes"]["concord.pseudo_label"]["queue"] == settings.queue_inference
+    # beat's ticks never wait behind a job: their own queue, in the schedule and the routes
+    for task in ("concord.reconcile", "concord.retrain_tick"):
+        assert conf["task_routes"][task]["queue"] == settings.queue_control
+    assert {e["options"]["queue"] for e in beat_schedule(settings).values()} == {
+        settings.queue_control
+    }
+    assert settings.queue_control not in (settings.queue_training, settings.queue_inference)
     assert (settings.data_dir / "broker" / "data").is_dir()
     redis = settings.model_copy(update={"broker_url": "redis://127.0.0.1:6379/15"})
     vt = celery_config(redis)["broker_transport_options"]["visibility_timeout"]

@@ -2,10 +2,11 @@
 healthcheck, run directly against real PostgreSQL and a private redis-server.
 
 No Docker engine runs here, so the test reads the compose file and starts exactly what it
-would start (api, both workers, beat) with only the addresses rewritten: the database,
-the broker, the data volume and the port. It then runs each service's healthcheck as
-compose would, and sends one job to each queue to show the workers consume what the API
-routes to them. A typo in the file (a setting name, a queue, a CLI option) fails here.
+would start (api, the three workers, beat) with only the addresses rewritten (the database,
+the broker, the data volume and the port) and beat's reconcile interval shortened. It then
+runs each service's healthcheck as compose would, sends one job to each queue to show the
+workers consume what the API routes to them, and waits for a beat tick on the control
+worker. A typo in the file (a setting name, a queue, a CLI option) fails here.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from tests.support.servers import (
 pytestmark = pytest.mark.slow
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
-CONCORD_SERVICES = ("api", "worker-inference", "worker-training", "beat")
+CONCORD_SERVICES = ("api", "worker-inference", "worker-training", "worker-control", "beat")
 
 
 def test_compose_environment_names_real_settings() -> None:
@@ -65,6 +66,7 @@ def _local_env(data: Path, database_url: str, broker_url: str, port: int) -> dic
             "CONCORD_HOST": "127.0.0.1",
             "CONCORD_PORT": str(port),
             "CONCORD_TORCH_THREADS": "1",
+            "CONCORD_RECONCILE_INTERVAL_S": "2",  # a beat tick within the test
             "HOSTNAME": socket.gethostname(),  # what the workers' node names expand %h to
             "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}",
         }
@@ -146,6 +148,18 @@ def test_compose_services_start_pass_their_healthchecks_and_run_jobs(
             assert exported["status"] == "failed" and "no pseudo-label set" in exported["error"]
             assert "concord.evaluate" in (data / "worker-training.log").read_text()
             assert "concord.export" in (data / "worker-inference.log").read_text()
+            # beat's ticks reach the control worker, and only it (the banner lists every task)
+            _logged(data / "worker-control.log", "Task concord.reconcile[")
+            for name in ("worker-training", "worker-inference"):
+                assert "Task concord.reconcile[" not in (data / f"{name}.log").read_text()
+
+
+def _logged(log: Path, text: str, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while text not in log.read_text(errors="replace"):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{text!r} not in {log.name} after {timeout_s} s")
+        time.sleep(0.5)
 
 
 def _finished(api: Api, job_id: int, timeout_s: float = 120.0) -> dict[str, Any]:

@@ -41,12 +41,12 @@ def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
         wait_http(f"http://127.0.0.1:{port}/healthz", up, timeout_s=90)
         deadline = time.monotonic() + 60
         pids: dict[str, int] = {}
-        while len(pids) < 4 and time.monotonic() < deadline:
+        while len(pids) < 5 and time.monotonic() < deadline:
             pids = {
                 m[0]: int(m[1]) for m in re.findall(r"started (\S+) \(pid (\d+)\)", err.read_text())
             }
             time.sleep(0.2)
-        assert set(pids) == {"api", "worker-training", "worker-inference", "beat"}
+        assert set(pids) == {"api", "worker-training", "worker-inference", "worker-control", "beat"}
         assert (tmp_path / "concord.db").is_file() and (tmp_path / "broker" / "data").is_dir()
         assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=10).status_code == 200
         time.sleep(3)  # let the workers finish booting before we interrupt them
