@@ -4,10 +4,12 @@
 blobs. :func:`materialize` builds ``<work>/sequences/<SS>/velodyne/<name>.bin`` as hard
 links to the scan blobs (symlinks across filesystems, copies as a last resort), writes
 ``poses.txt`` (the LiDAR-frame poses of the database, with no ``calib.txt``, so ``Tr`` is
-the identity) and links ``labels/<name>.label`` **only for frames in ``D^l``**: windows may
-read labels of neighbouring frames, and the ground truth of unlabeled or validation frames
-must never leak into training. Every other label (validation ground truth, pseudo-labels,
-confidences) is handed to ``models/`` as a per-frame override path into the blob store.
+the identity), ``times.txt`` when every frame has a time (the encoder's neighbour radius
+follows the time between scans) and links ``labels/<name>.label`` **only for frames in
+``D^l``**: windows may read labels of neighbouring frames, and the ground truth of
+unlabeled or validation frames must never leak into training. Every other label
+(validation ground truth, pseudo-labels, confidences) is handed to ``models/`` as a
+per-frame override path into the blob store.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from sqlalchemy.orm import Session
 
 from app.db.tables import FrameRow, SequenceRow
 from app.storage import BlobStore
-from models.formats.semantickitti import write_poses
+from models.formats.semantickitti import write_poses, write_times
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,12 @@ def materialize(
             write_poses(root / "poses.txt", poses)
             with contextlib.suppress(FileNotFoundError):
                 (root / "calib.txt").unlink()
+            times = [fr.time_s for fr in rows]
+            if all(t is not None for t in times):  # the encoder's radius follows them
+                write_times(root / "times.txt", np.asarray(times, dtype=np.float64))
+            else:  # a frame without a time: the whole sequence counts frames
+                with contextlib.suppress(FileNotFoundError):
+                    (root / "times.txt").unlink()
         view.sequences[seq.id] = sv
     return view
 

@@ -7,17 +7,21 @@ import datetime as dt
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from sqlalchemy import select
 
 from app.db.labelsets import create_label_set, latest_complete_pseudo_set
 from app.db.migrate import upgrade
 from app.db.session import dispose_all, session_scope
-from app.db.tables import Job, Project, ReviewItem, utcnow
+from app.db.tables import FrameRow, Job, Project, ReviewItem, SequenceRow, utcnow
 from app.settings import Settings
+from app.storage import open_store
 from models.classmap import ClassMap
+from models.sequence import Sequence
 from worker.base import JobContext, JobStoppedError, _claim
 from worker.celery_app import celery_config, make_celery, visibility_timeout_s
+from worker.materialize import materialize
 from worker.reconciler import reconcile
 from worker.schedule import beat_schedule, maybe_schedule_retrain, retrain_due
 
@@ -245,3 +249,34 @@ def test_latest_label_set_skips_sets_of_unfinished_jobs(settings: Settings) -> N
         running.status = "succeeded"  # it finished: its set is whole now
     with session_scope(settings.database_url) as db:
         assert latest_complete_pseudo_set(db, pid) == sets["running"]
+
+
+def test_materialized_view_has_the_frame_times_only_when_every_frame_has_one(
+    settings: Settings,
+) -> None:
+    """The encoder's radius follows times.txt, so the view the tasks train on must carry it."""
+    pid = _project(settings)
+    store = open_store(settings.storage_dir)
+    scan = store.put_bytes(np.zeros((4, 4), dtype=np.float32).tobytes())
+    with session_scope(settings.database_url) as db:
+        seq = SequenceRow(project_id=pid, name="drive", frame_count=3)
+        for i, t in enumerate((10.0, 10.4, 10.8)):  # a 2.5 Hz sensor
+            pose = np.eye(4).tolist()
+            seq.frames.append(
+                FrameRow(
+                    index=i, name=f"{i:06d}", point_count=4, scan_blob=scan, pose=pose, time_s=t
+                )
+            )
+        db.add(seq)
+    work = settings.data_dir / "view"
+    with session_scope(settings.database_url) as db:
+        root = next(iter(materialize(db, store, pid, work).sequences.values())).root
+    window = Sequence(root).window(1, 1, 1)
+    assert window.seconds == pytest.approx({-1: -0.4, 0: 0.0, 1: 0.4})
+    with session_scope(settings.database_url) as db:
+        frame = db.scalars(select(FrameRow).where(FrameRow.index == 2)).one()
+        frame.time_s = None  # e.g. a single frame uploaded without a time
+    with session_scope(settings.database_url) as db:
+        materialize(db, store, pid, work)
+    assert not (root / "times.txt").exists()
+    assert Sequence(root).window(1, 1, 1).seconds is None
