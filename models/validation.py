@@ -201,8 +201,37 @@ def _check_metadata(report: SequenceReport, rigid_tol: float) -> None:
                 problems.append(TimesCountError(times_path, f"{len(times)} times for {n} scans"))
             else:
                 report.times = times
+                report.notes.extend(f"{times_path}: {note}" for note in _timing_notes(times))
     else:
-        report.notes.append(f"{times_path}: missing")
+        report.notes.append(f"{times_path}: missing; the encoder's radius counts frames")
+
+
+# A gap this many times the median scan period reads as dropped scans.
+GAP_FACTOR = 1.5
+
+
+def _timing_notes(times: F64) -> list[str]:
+    """What the encoder should know about ``times`` (F,) s: its neighbour radius follows the
+    time between scans, so times going backwards or long gaps change it."""
+    dt = np.diff(times)
+    if len(dt) == 0:
+        return []
+    notes = []
+    back = np.flatnonzero(dt <= 0)
+    if len(back):
+        notes.append(
+            f"{len(back)} times not after the previous one, first at frame {back[0] + 1}; "
+            "the encoder uses the absolute time gap"
+        )
+    period = float(np.median(dt))
+    gaps = np.flatnonzero(dt > GAP_FACTOR * period) if period > 0 else np.array([], int)
+    if len(gaps):
+        notes.append(
+            f"{len(gaps)} gaps longer than {GAP_FACTOR}x the median scan period "
+            f"({period:.3g} s; dropped scans?), first before frame {gaps[0] + 1}; the "
+            "encoder widens its radius across them"
+        )
+    return notes
 
 
 def examine_sequence(

@@ -23,7 +23,13 @@ from models.errors import (
     UnreadableFileError,
 )
 from models.formats.pointfile import write_pcd, write_ply
-from models.formats.semantickitti import read_poses, write_bin, write_label, write_poses
+from models.formats.semantickitti import (
+    read_poses,
+    write_bin,
+    write_label,
+    write_poses,
+    write_times,
+)
 from models.validation import (
     examine_sequence,
     validate_dataset,
@@ -253,3 +259,18 @@ def test_real_layout_metadata_and_no_labels_is_valid(tmp_path: Path) -> None:
     assert report.problems == []
     assert report.labeled_frames == 0
     assert report.poses_lidar is not None and report.poses_lidar.shape == (2, 4, 4)
+
+
+def test_dropped_scans_and_backward_times_are_noted(tmp_path: Path) -> None:
+    """The encoder's radius follows times.txt: a user should hear when it is irregular."""
+    root = make_sequence(tmp_path / "s", frames=6, points=32).root
+    write_times(root / "times.txt", [0.0, 0.1, 0.2, 0.5, 0.6, 0.55])
+    report = examine_sequence(root)
+    assert report.problems == []
+    timing = [n for n in report.notes if "times.txt" in n]
+    assert len(timing) == 2
+    assert "1 times not after the previous one, first at frame 5" in timing[0]
+    assert "1 gaps longer than 1.5x the median scan period (0.1 s" in timing[1]
+    assert "first before frame 3" in timing[1]
+    write_times(root / "times.txt", np.arange(6) * 0.1)
+    assert examine_sequence(root).notes == []
