@@ -956,6 +956,15 @@ def run(
         "network": {
             "parameters_T3": count_parameters(net),
             "config": t3_net.model_dump(),
+            # the single-scan models' network when Scale.single_scan_backbone changes it
+            **(
+                {
+                    "parameters_single_scan": count_parameters(build_network(single_base.network)),
+                    "single_scan_config": single_base.network.model_dump(),
+                }
+                if scale.single_scan_backbone
+                else {}
+            ),
         },
         "machine": {
             "cpus": os.cpu_count(),
@@ -1073,6 +1082,18 @@ def _class_table(doc: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _single_scan_network_text(network: dict[str, Any]) -> str:
+    """``; backbone ... (N parameters; teachers M)`` when the single-scan models differ."""
+    if "single_scan_config" not in network:
+        return ""
+    b = network["single_scan_config"]["backbone"]
+    return (
+        f"; their backbone point {b['point_channels']} / U-Net {tuple(b['channels'])} / head "
+        f"{b['head_channels']} ({network['parameters_single_scan']:,} parameters; teachers "
+        f"{network['parameters_T3']:,})"
+    )
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The result table in Markdown."""
     p = doc["protocol"]
@@ -1094,7 +1115,9 @@ def markdown(doc: dict[str, Any]) -> str:
         f"{sum(v['seconds'] for v in doc['throughput'].values()):.1f} s (a re-run reuses "
         "finished trainings with their original timings).",
         "",
-        f"Single-scan models: {p.get('single_scan_miou', 'one seed')}.",
+        f"Single-scan models: {p.get('single_scan_miou', 'one seed')}"
+        + _single_scan_network_text(doc.get("network", {}))
+        + ".",
         "",
         "| model | test mIoU | per seed |",
         "|---|---|---|",
