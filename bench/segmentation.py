@@ -200,7 +200,9 @@ def single_scan_config(base: TrainConfig, scale: Scale) -> TrainConfig:
 
 
 def base_config(scale: Scale, num_classes: int) -> TrainConfig:
-    """The benchmark's training config of a single-scan model, seed 0 (epochs unset)."""
+    """The benchmark's training config at window 0:0, seed 0 (epochs unset): the teachers'
+    network (they set their window); the single-scan models' unless
+    ``scale.single_scan_backbone`` changes it (:func:`single_scan_config`)."""
     return TrainConfig(
         network=network(num_classes, 0, 0, scale.encoder),
         batch_size=scale.batch_size,
