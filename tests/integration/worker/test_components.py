@@ -260,11 +260,16 @@ def test_materialized_view_has_the_frame_times_only_when_every_frame_has_one(
     scan = store.put_bytes(np.zeros((4, 4), dtype=np.float32).tobytes())
     with session_scope(settings.database_url) as db:
         seq = SequenceRow(project_id=pid, name="drive", frame_count=3)
-        for i, t in enumerate((10.0, 10.4, 10.8)):  # a 2.5 Hz sensor
+        for i, t in enumerate(1.7e9 + np.array([0.0, 0.4, 0.8])):  # 2.5 Hz, epoch seconds
             pose = np.eye(4).tolist()
             seq.frames.append(
                 FrameRow(
-                    index=i, name=f"{i:06d}", point_count=4, scan_blob=scan, pose=pose, time_s=t
+                    index=i,
+                    name=f"{i:06d}",
+                    point_count=4,
+                    scan_blob=scan,
+                    pose=pose,
+                    time_s=float(t),
                 )
             )
         db.add(seq)
