@@ -37,7 +37,12 @@ from models.classmap import ClassMap
 from models.concordance import IGNORE_ID, PseudoLabels, Theta, apply_threshold, below_threshold
 from models.dataset import FrameRef
 from models.inference import Predictor, PseudoLabelPaths, combine, write_pseudo_labels
-from models.metrics import PrecisionCoverage, SegmentationEvaluator, precision_coverage
+from models.metrics import (
+    PrecisionCoverage,
+    SegmentationEvaluator,
+    confusion_matrix,
+    precision_coverage,
+)
 from models.networks.config import BackboneConfig, EncoderConfig, NetworkConfig
 from models.networks.registry import build_network, count_parameters
 from models.sequence import Sequence, find_sequences
@@ -49,6 +54,7 @@ from models.training import TrainConfig, steps_per_epoch, train
 
 RESULTS = Path(__file__).resolve().parent / "results"
 THETAS = np.round(np.linspace(0.30, 0.99, 24), 4).astype(np.float32)
+PL_METHODS = ("concordance", "ct", "ensemble")  # the pseudo-labels the students learn from
 
 
 @dataclass(frozen=True)
@@ -460,9 +466,7 @@ def collect_pseudo(
     timer: Timer | None,
 ) -> dict[str, dict[tuple[str, int], PseudoLabels]]:
     """Unthresholded pseudo-labels of every unlabeled frame for each method."""
-    out: dict[str, dict[tuple[str, int], PseudoLabels]] = {
-        m: {} for m in ("concordance", "ct", "ensemble")
-    }
+    out: dict[str, dict[tuple[str, int], PseudoLabels]] = {m: {} for m in PL_METHODS}
     seqs: dict[Path, Sequence] = {}
     t_conc = 0.0
     t_other = 0.0
@@ -505,8 +509,8 @@ def pl_quality(
     theta: float | np.ndarray,
     classmap: ClassMap,
 ) -> dict[str, Any]:
-    """Quality at ``theta`` (a float or a (K,) per-class array) and the curve over the
-    global THETAS; ``per_class`` holds predicted / correct point counts per class."""
+    """Quality at ``theta`` (a float or a (K,) per-class array), the curve over the
+    global THETAS and ``per_class`` (:func:`pl_class_stats` of the kept labels)."""
     keys = sorted(pls)
     pred = np.concatenate([pls[k].label for k in keys])
     conf = np.concatenate([pls[k].confidence for k in keys])
@@ -523,6 +527,35 @@ def pl_quality(
         "precision": float(at["precision"][0]),
         "coverage": float(at["coverage"][0]),
         "curve": {k: [float(x) for x in v] for k, v in curve.items()},
+        "per_class": pl_class_stats(kept, gt, classmap),
+    }
+
+
+def pl_class_stats(
+    kept: np.ndarray, gt: np.ndarray, classmap: ClassMap
+) -> dict[str, dict[str, float | int | None]]:
+    """Per evaluated class with ground-truth points: ``points`` (ground truth), ``kept``
+    (share of them not ignored), ``recall`` (share pseudo-labeled as their class) and
+    ``precision`` (share of the points pseudo-labeled as the class that are it).
+
+    ``kept``, ``gt``: ``(P,)`` training ids, ``kept`` after thresholding (ignore = 0).
+    Where a class's lead is lost: dropped by theta (low ``kept``) or mislabeled."""
+    K = classmap.num_classes
+    conf = confusion_matrix(kept, gt, K)  # rows = pseudo-label, columns = ground truth
+    gt_n = conf.sum(axis=0)
+    # points whose truth is ignored never count, as in the evaluator
+    pred_n = conf[:, classmap.evaluated_ids].sum(axis=1)
+    tp = np.diag(conf)
+    names = classmap.class_names
+    return {
+        names[k]: {
+            "points": int(gt_n[k]),
+            "kept": round(float(1.0 - conf[0, k] / gt_n[k]), 4),
+            "recall": round(float(tp[k] / gt_n[k]), 4),
+            "precision": round(float(tp[k] / pred_n[k]), 4) if pred_n[k] else None,
+        }
+        for k in classmap.evaluated_ids
+        if gt_n[k]
     }
 
 
@@ -790,7 +823,7 @@ def run(
         return f",init={trained[name].version[:12]}" if scale.warm_start else ""
 
     student_jobs = []
-    for method in ("concordance", "ct", "ensemble"):
+    for method in PL_METHODS:
         refs = split.labeled + write_pl_folder(
             work / f"PL-{method}", pls[method], thetas[method], cm, roots
         )
@@ -949,6 +982,8 @@ def run(
             for m, q in quality.items()
         },
         "pseudo_labels_global_theta": {m: _pl_summary(q) for m, q in quality_global.items()},
+        # per ground-truth class on D^u: kept by theta, pseudo-labeled right, precision
+        "pseudo_labels_per_class": {m: quality[m]["per_class"] for m in PL_METHODS},
         "pseudo_label_curves": {m: q["curve"] for m, q in quality.items()},
         "gap_closure": round(gap, 4),
         "gap_closure_per_seed": [round(g, 4) for g in gap_per_seed],
@@ -1096,6 +1131,37 @@ def _single_scan_network_text(network: dict[str, Any]) -> str:
     )
 
 
+def _pl_class_table(doc: dict[str, Any]) -> list[str]:
+    """Per ground-truth class of D^u: what each method's pseudo-labels keep and get right."""
+    per = doc.get("pseudo_labels_per_class")
+    if not per:
+        return []
+    methods = [m for m in PL_METHODS if m in per]
+
+    def cell(st: dict[str, Any] | None) -> str:
+        if st is None:
+            return ""
+        prec = "-" if st["precision"] is None else f"{st['precision']:.3f}"
+        return f"{st['kept']:.3f} / {st['recall']:.3f} / {prec}"
+
+    classes = list(per[methods[0]])
+    return [
+        "Pseudo-labels per ground-truth class of D^u (at each method's theta): kept "
+        "(share not ignored) / recall (share labeled as their class) / precision (share of "
+        "the points labeled as the class that are it).",
+        "",
+        "| class | points D^u | " + " | ".join(methods) + " |",
+        "|---|---|" + "---|" * len(methods),
+        *[
+            f"| {k} | {per[methods[0]][k]['points']} | "
+            + " | ".join(cell(per[m].get(k)) for m in methods)
+            + " |"
+            for k in classes
+        ],
+        "",
+    ]
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The result table in Markdown."""
     p = doc["protocol"]
@@ -1144,6 +1210,7 @@ def markdown(doc: dict[str, Any]) -> str:
             for m, q in doc["pseudo_labels"].items()
         ],
         "",
+        *_pl_class_table(doc),
         "At each method's single global theta (same pseudo-labels):",
         "",
         "| pseudo-labels | mIoU | precision | coverage | theta |",

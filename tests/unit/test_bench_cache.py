@@ -7,6 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.segmentation import (
@@ -15,15 +16,18 @@ from bench.segmentation import (
     Job,
     _cached,
     _class_table,
+    _pl_class_table,
     class_gap_closure,
     data_key,
     ensure_data,
+    pl_class_stats,
     pool_class_iou,
     pool_seeds,
     represented_classes,
     seed_suffix,
     train_all,
 )
+from models.classmap import ClassMap
 from models.dataset import FrameRef
 from models.training import TrainConfig
 from tests.unit.engine_data import make_sequence, tiny_network
@@ -122,3 +126,23 @@ def test_gap_closure_over_the_classes_that_the_labeled_frames_hold_in_proportion
     assert g["student_concordance"] == pytest.approx(0.2 / 0.3)
     assert g["student_ct"] == 0.0 and g["student_ensemble"] == pytest.approx(-1 / 3)
     assert class_gap_closure(iou, ["bicyclist"])["student_concordance"] == 0.0
+
+
+def test_pseudo_labels_per_class_split_what_theta_dropped_from_what_was_mislabeled() -> None:
+    cm = ClassMap.builtin()
+    car, road, person = (cm.class_names.index(n) for n in ("car", "road", "person"))
+    # ground truth: 4 car, 2 person, 1 point whose truth is ignored
+    gt = np.array([car, car, car, car, person, person, 0])
+    # one car dropped by theta (0), one labeled road; one person labeled car; the
+    # ignored-truth point labeled person does not count against person's precision
+    kept = np.array([car, car, 0, road, car, person, person])
+    st = pl_class_stats(kept, gt, cm)
+    assert set(st) == {"car", "person"}  # only classes with ground-truth points
+    assert st["car"] == {"points": 4, "kept": 0.75, "recall": 0.5, "precision": 0.6667}
+    assert st["person"] == {"points": 2, "kept": 1.0, "recall": 0.5, "precision": 1.0}
+    never = pl_class_stats(np.zeros(2, np.int64), np.array([car, car]), cm)
+    assert never["car"] == {"points": 2, "kept": 0.0, "recall": 0.0, "precision": None}
+    table = _pl_class_table({"pseudo_labels_per_class": {m: st for m in ("concordance", "ct")}})
+    row = next(line for line in table if line.startswith("| car |"))
+    assert row == "| car | 4 | 0.750 / 0.500 / 0.667 | 0.750 / 0.500 / 0.667 |"
+    assert _pl_class_table({}) == []
