@@ -139,8 +139,7 @@ def materialize(
                 (root / "calib.txt").unlink()
             times = [fr.time_s for fr in rows]
             if all(t is not None for t in times):  # the encoder's radius follows them
-                # relative to the first scan: the file keeps 7 significant digits, which
-                # would round epoch timestamps to whole kiloseconds
+                # relative to the first scan, as SemanticKITTI's times.txt is
                 t = np.asarray(times, dtype=np.float64)
                 write_times(root / "times.txt", t - t[0])
             else:  # a frame without a time: the whole sequence counts frames

@@ -217,9 +217,12 @@ def read_times(path: str | Path) -> F64:
 
 
 def write_times(path: str | Path, times: npt.ArrayLike) -> None:
-    """Write ``(F,)`` times in seconds, one per line (SemanticKITTI uses ``%e``)."""
+    """Write ``(F,)`` times in seconds, one per line, in SemanticKITTI's ``%e`` style.
+
+    16 significant digits (about float64's precision) rather than ``%e``'s 7: epoch
+    timestamps (~1.7e9 s) keep microseconds instead of rounding to whole kiloseconds."""
     arr = np.asarray(times, dtype=np.float64).reshape(-1)
-    atomic_write_text(path, "".join(f"{t:.6e}\n" for t in arr))
+    atomic_write_text(path, "".join(f"{t:.15e}\n" for t in arr))
 
 
 def camera_to_lidar_poses(poses_cam: F64, tr: F64) -> F64:

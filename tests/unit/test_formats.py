@@ -129,6 +129,10 @@ def test_times_round_trip_and_layout(tmp_path: Path) -> None:
     lines = (tmp_path / "times.txt").read_text().splitlines()
     assert len(lines) == 12 and all(E_FLOAT.match(x) for x in lines)
     np.testing.assert_allclose(read_times(tmp_path / "times.txt"), times, rtol=1e-6)
+    # epoch timestamps keep their 0.1 s steps to the microsecond (7 digits: all one value)
+    epoch = 1.7e9 + np.arange(4) * 0.1
+    write_times(tmp_path / "epoch.txt", epoch)
+    np.testing.assert_allclose(np.diff(read_times(tmp_path / "epoch.txt")), 0.1, atol=1e-6)
     (tmp_path / "bad.txt").write_text("0.0\n0.1 0.2\n")
     with pytest.raises(DataError, match=r"bad\.txt: line 2"):
         read_times(tmp_path / "bad.txt")
