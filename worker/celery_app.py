@@ -11,6 +11,7 @@ database, so a lost or duplicated message is harmless (see ``docs/SERVICE.md``).
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -105,13 +106,19 @@ def celery_config(settings: Settings) -> dict[str, Any]:
     }
 
 
+# Task modules a worker imports: every task, or (the control worker, worker.control_app)
+# only beat's ticks, which need no torch (about 60 instead of 290 MiB per process).
+TASK_MODULES = ("worker.tasks", "worker.reconciler", "worker.schedule")
+CONTROL_TASK_MODULES = ("worker.reconciler", "worker.schedule")
+
+
 def make_celery(settings: Settings | None = None) -> Celery:
     """A Celery app for ``settings`` (default: the process settings)."""
     s = settings or get_settings()
     app = Celery("concord")
     app.conf.update(celery_config(s))
     # Import tasks lazily on worker start so the API can enqueue without loading torch.
-    app.conf.imports = ("worker.tasks", "worker.reconciler", "worker.schedule")
+    app.conf.imports = TASK_MODULES
     app.conf.beat_schedule = beat_schedule(s)
     return app
 
@@ -121,10 +128,11 @@ celery_app = make_celery()
 
 @worker_process_init.connect
 def _init_worker_process(**_: Any) -> None:
-    """Per worker process: torch thread count (DB engines are already per-process)."""
-    import torch
-
-    torch.set_num_threads(max(1, get_settings().torch_threads))
+    """Per worker process: torch thread count (DB engines are already per-process); a
+    worker whose task modules never loaded torch (the control worker) stays without it."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(max(1, get_settings().torch_threads))
 
 
 def enqueue_job(

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import typer
 
 CELERY_APP = "worker.celery_app:celery_app"
+CONTROL_CELERY_APP = "worker.control_app:celery_app"  # beat's tasks only: no torch
 STOP_GRACE_S = 20.0
 
 
@@ -29,10 +30,14 @@ class Child:
     proc: subprocess.Popen[bytes] | None = None
 
 
-def worker_argv(queues: list[str], name: str, concurrency: int, loglevel: str) -> list[str]:
-    """Command line of one Celery worker consuming ``queues``."""
+def worker_argv(
+    queues: list[str], name: str, concurrency: int, loglevel: str, control_only: bool = False
+) -> list[str]:
+    """Command line of one Celery worker consuming ``queues``; ``control_only`` (the
+    queues are just the control queue) loads only beat's tasks."""
+    app = CONTROL_CELERY_APP if control_only else CELERY_APP
     return [
-        sys.executable, "-m", "celery", "-A", CELERY_APP, "worker",
+        sys.executable, "-m", "celery", "-A", app, "worker",
         "-Q", ",".join(queues), "-n", f"{name}@%h",
         "--concurrency", str(concurrency), "--loglevel", loglevel,
         "--without-gossip", "--without-mingle",
@@ -134,7 +139,10 @@ def register(cli: typer.Typer) -> None:
                 worker_argv([s.queue_inference], "inference", s.worker_concurrency, loglevel),
             ),
             # beat's ticks are short database work: one process is enough
-            Child("worker-control", worker_argv([s.queue_control], "control", 1, loglevel)),
+            Child(
+                "worker-control",
+                worker_argv([s.queue_control], "control", 1, loglevel, control_only=True),
+            ),
         ]
         if not no_beat:
             children.append(Child("beat", beat_argv(loglevel)))
@@ -159,7 +167,9 @@ def register(cli: typer.Typer) -> None:
             s.queue_inference,
             s.queue_control,
         ]
-        argv = worker_argv(qs, name, concurrency or s.worker_concurrency, loglevel)
+        argv = worker_argv(
+            qs, name, concurrency or s.worker_concurrency, loglevel, qs == [s.queue_control]
+        )
         os.execv(argv[0], argv)
 
     @cli.command()

@@ -152,6 +152,9 @@ def test_compose_services_start_pass_their_healthchecks_and_run_jobs(
             _logged(data / "worker-control.log", "Task concord.reconcile[")
             for name in ("worker-training", "worker-inference"):
                 assert "Task concord.reconcile[" not in (data / f"{name}.log").read_text()
+            # the control worker loads beat's tasks only (worker.control_app: no torch)
+            control = (data / "worker-control.log").read_text()
+            assert "concord.retrain_tick" in control and "concord.evaluate" not in control
 
 
 def _logged(log: Path, text: str, timeout_s: float = 60.0) -> None:

@@ -51,6 +51,10 @@ def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
         assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=10).status_code == 200
         time.sleep(3)  # let the workers finish booting before we interrupt them
         assert all(_alive(p) for p in pids.values())
+        # the control worker runs the app that loads beat's tasks only (no torch)
+        argv = {n: Path(f"/proc/{p}/cmdline").read_bytes().split(b"\0") for n, p in pids.items()}
+        assert b"worker.control_app:celery_app" in argv["worker-control"]
+        assert b"worker.celery_app:celery_app" in argv["worker-training"]
         os.killpg(up.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
         assert up.wait(60) == 0
         deadline = time.monotonic() + 10
