@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -37,10 +38,10 @@ def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
         up = subprocess.Popen(
             [CONCORD, "up"], env=env, cwd=REPO, stdout=fh, stderr=fh, start_new_session=True
         )
+    pids: dict[str, int] = {}
     try:
         wait_http(f"http://127.0.0.1:{port}/healthz", up, timeout_s=90)
         deadline = time.monotonic() + 60
-        pids: dict[str, int] = {}
         while len(pids) < 5 and time.monotonic() < deadline:
             pids = {
                 m[0]: int(m[1]) for m in re.findall(r"started (\S+) \(pid (\d+)\)", err.read_text())
@@ -65,3 +66,7 @@ def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGKILL)
             up.wait()
+        # a failed assertion must not leave up's children running: each has its own group
+        for pid in pids.values():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(pid, signal.SIGKILL)
