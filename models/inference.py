@@ -264,8 +264,10 @@ def pseudo_label_dataset(
 
     Writes every frame's files, then ``out_root/manifest.json`` last (so a manifest means a
     complete folder). Returns the manifest: teachers (path, sha256, window), method,
-    lambda, theta, frame/point counts and coverage (fraction of points not ignored), plus
-    ``extra`` entries (e.g. the labeled split, so a student can be trained from the folder).
+    lambda, theta, frame/point counts, coverage (fraction of points not ignored) and
+    ``class_points`` (pseudo-labeled points per class: a class with none cannot be learned
+    from this folder), plus ``extra`` entries (e.g. the labeled split, so a student can be
+    trained from the folder).
     """
     if method not in METHODS:
         raise ValueError(f"unknown pseudo-label method {method!r}; choose from {METHODS}")
@@ -278,6 +280,7 @@ def pseudo_label_dataset(
     ct = best_teacher(teachers)
     total = sum(len(v) for v in frames.values())
     done = points = kept = 0
+    per_class = np.zeros(classmap.num_classes, dtype=np.int64)
     per_seq: dict[str, list[int]] = {}
     for root, indices in frames.items():
         seq = Sequence(root)
@@ -286,6 +289,7 @@ def pseudo_label_dataset(
             per_seq.setdefault(seq.name, []).append(i)
             points += len(pl.label)
             kept += int((pl.label != 0).sum())
+            per_class += np.bincount(pl.label, minlength=classmap.num_classes)
             done += 1
             if progress is not None:
                 progress(done, total)
@@ -299,6 +303,9 @@ def pseudo_label_dataset(
         "classmap_yaml": classmap.to_yaml(),
         "counts": {"frames": done, "points": points, "labeled_points": kept},
         "coverage": kept / points if points else 0.0,
+        "class_points": {
+            classmap.class_names[k]: int(per_class[k]) for k in classmap.evaluated_ids
+        },
         "frames": per_seq,
         "sources": {Path(r).name: str(r) for r in frames},
         **(extra or {}),

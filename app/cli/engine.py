@@ -381,6 +381,9 @@ def pseudo_label_cmd(
         f"wrote {manifest['counts']['frames']} frames to {out} "
         f"(coverage {manifest['coverage']:.3f})"
     )
+    none = [k for k, n in manifest["class_points"].items() if n == 0]
+    if none:  # a student trained from this folder learns these from D^l alone, if at all
+        typer.echo(f"warning: no pseudo-labeled points of: {', '.join(none)}", err=True)
 
 
 def _choose_theta(

@@ -84,6 +84,8 @@ def test_full_chain(workdir: Path) -> None:
     man = json.loads((pl / "manifest.json").read_text())
     assert man["counts"]["frames"] == 6  # 5 frames x 2 sequences, first 2 of each labeled
     assert sorted(man["frames"]["00"]) == [2, 3, 4]
+    none = [k for k, n in man["class_points"].items() if n == 0]
+    assert none and f"warning: no pseudo-labeled points of: {', '.join(none)}" in err
     lab = read_label(pl / "sequences" / "00" / "predictions" / "000002.label")
     assert lab.shape == (400,) and lab.dtype == np.uint32
 

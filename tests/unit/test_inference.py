@@ -108,6 +108,7 @@ def test_pseudo_label_dataset_files_and_manifest(
     assert calls[-1] == (3, 3)
     base = out / "sequences" / "00"
     kept = 0
+    per_class = np.zeros(CM.num_classes, dtype=np.int64)
     for name in ("000002", "000003", "000004"):
         lab = read_label(base / "predictions" / f"{name}.label")
         conf = np.load(base / "confidence" / f"{name}.npy")
@@ -119,11 +120,14 @@ def test_pseudo_label_dataset_files_and_manifest(
         assert ((conf < 0.3) == (train_ids == 0)).all()
         assert set(np.unique(lab).tolist()) <= set(CM.learning_map) and votes.max() <= 2
         kept += int((lab != 0).sum())
+        per_class += np.bincount(train_ids, minlength=CM.num_classes)
     disk = json.loads((out / "manifest.json").read_text())
     assert disk == json.loads(json.dumps(man))
     assert disk["method"] == method and disk["lambda"] == 0.1 and disk["theta"] == 0.3
     assert disk["counts"] == {"frames": 3, "points": 1500, "labeled_points": kept}
     assert disk["coverage"] == pytest.approx(kept / 1500)
+    assert disk["class_points"] == {CM.class_names[k]: per_class[k] for k in CM.evaluated_ids}
+    assert sum(disk["class_points"].values()) == kept
     assert [t["sha256"] for t in disk["teachers"]] == [t.version for t in teachers]
     assert disk["frames"] == {"00": [2, 3, 4]}
 
