@@ -3,12 +3,14 @@
 ``up`` migrates the database, then runs each part as a child process in its own process
 group; Ctrl-C (or SIGTERM) stops them all: SIGTERM first (Celery finishes nothing new,
 uvicorn drains), SIGKILL after a grace period. If any child dies, the rest are stopped
-and ``up`` exits non-zero, so a supervisor sees the failure.
+and ``up`` exits non-zero, so a supervisor sees the failure. If ``up`` itself is killed
+outright (SIGKILL), the children get SIGTERM from the kernel (Linux), so none outlives it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import signal
 import subprocess
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 
 import typer
 
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when its parent dies
 CELERY_APP = "worker.celery_app:celery_app"
 CONTROL_CELERY_APP = "worker.control_app:celery_app"  # beat's tasks only: no torch
 STOP_GRACE_S = 20.0
@@ -81,6 +84,14 @@ def _stop(children: list[Child]) -> None:
             c.proc.wait()
 
 
+def _die_with_parent() -> None:  # pragma: no cover (runs in the forked child)
+    """Linux: the child gets SIGTERM when ``up`` dies, even by SIGKILL (the OOM killer),
+    which no signal handler of ``up`` sees; elsewhere a no-op."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 def run_children(children: list[Child]) -> int:
     """Start ``children``, wait until one exits or we are signalled, stop the rest."""
     stopping = {"sig": 0}
@@ -91,7 +102,7 @@ def run_children(children: list[Child]) -> int:
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         for c in children:
-            c.proc = subprocess.Popen(c.argv, start_new_session=True)
+            c.proc = subprocess.Popen(c.argv, start_new_session=True, preexec_fn=_die_with_parent)
             typer.echo(f"concord up: started {c.name} (pid {c.proc.pid})", err=True)
         code = 0
         while not stopping["sig"]:

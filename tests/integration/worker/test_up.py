@@ -1,4 +1,5 @@
-"""``concord up`` starts API, both workers and beat on embedded defaults; Ctrl-C stops all."""
+"""``concord up`` starts the API, three workers and beat on embedded defaults; Ctrl-C stops
+all, and none outlives a killed ``up``."""
 
 from __future__ import annotations
 
@@ -28,26 +29,52 @@ def _alive(pid: int) -> bool:
     return stat.exists() and stat.read_text().split(")")[-1].split()[0] != "Z"
 
 
-def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
-    port = free_port()
+def _start_up(tmp_path: Path, port: int) -> subprocess.Popen[bytes]:
     env = service_env(tmp_path, sqlite_url(tmp_path), {"CONCORD_PORT": str(port)})
     env.pop("CONCORD_DATABASE_URL")  # the embedded default: <data_dir>/concord.db
     env.pop("CONCORD_STORAGE_DIR")
-    err = tmp_path / "up.err"
-    with open(err, "wb") as fh:
-        up = subprocess.Popen(
+    with open(tmp_path / "up.err", "wb") as fh:
+        return subprocess.Popen(
             [CONCORD, "up"], env=env, cwd=REPO, stdout=fh, stderr=fh, start_new_session=True
         )
+
+
+def _children(tmp_path: Path, up: subprocess.Popen[bytes], port: int) -> dict[str, int]:
+    """Name -> pid of every part ``up`` reports started, once the API answers."""
+    wait_http(f"http://127.0.0.1:{port}/healthz", up, timeout_s=90)
+    pattern = r"started (\S+) \(pid (\d+)\)"
+    deadline = time.monotonic() + 60
+    pids: dict[str, int] = {}
+    while len(pids) < 5 and time.monotonic() < deadline:
+        pids = {m[0]: int(m[1]) for m in re.findall(pattern, (tmp_path / "up.err").read_text())}
+        time.sleep(0.2)
+    assert set(pids) == {"api", "worker-training", "worker-inference", "worker-control", "beat"}
+    return pids
+
+
+def _kill_all(up: subprocess.Popen[bytes], pids: dict[str, int]) -> None:
+    """Cleanup after a failed assertion: each child runs in its own process group."""
+    if up.poll() is None:
+        os.killpg(up.pid, signal.SIGKILL)
+        up.wait()
+    for pid in pids.values():
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(pid, signal.SIGKILL)
+
+
+def _wait_gone(pids: dict[str, int], timeout_s: float) -> list[str]:
+    deadline = time.monotonic() + timeout_s
+    while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return [n for n, p in pids.items() if _alive(p)]
+
+
+def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
+    port = free_port()
+    up = _start_up(tmp_path, port)
     pids: dict[str, int] = {}
     try:
-        wait_http(f"http://127.0.0.1:{port}/healthz", up, timeout_s=90)
-        deadline = time.monotonic() + 60
-        while len(pids) < 5 and time.monotonic() < deadline:
-            pids = {
-                m[0]: int(m[1]) for m in re.findall(r"started (\S+) \(pid (\d+)\)", err.read_text())
-            }
-            time.sleep(0.2)
-        assert set(pids) == {"api", "worker-training", "worker-inference", "worker-control", "beat"}
+        pids = _children(tmp_path, up, port)
         assert (tmp_path / "concord.db").is_file() and (tmp_path / "broker" / "data").is_dir()
         assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=10).status_code == 200
         time.sleep(3)  # let the workers finish booting before we interrupt them
@@ -58,15 +85,21 @@ def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
         assert b"worker.celery_app:celery_app" in argv["worker-training"]
         os.killpg(up.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
         assert up.wait(60) == 0
-        deadline = time.monotonic() + 10
-        while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert not [n for n, p in pids.items() if _alive(p)]
+        assert not _wait_gone(pids, 10)
     finally:
-        if up.poll() is None:
-            os.killpg(up.pid, signal.SIGKILL)
-            up.wait()
-        # a failed assertion must not leave up's children running: each has its own group
-        for pid in pids.values():
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(pid, signal.SIGKILL)
+        _kill_all(up, pids)
+
+
+def test_children_do_not_outlive_a_killed_up(tmp_path: Path) -> None:
+    # SIGKILL (the OOM killer, a supervisor's last resort) gives up no chance to stop them
+    port = free_port()
+    up = _start_up(tmp_path, port)
+    pids: dict[str, int] = {}
+    try:
+        pids = _children(tmp_path, up, port)
+        time.sleep(3)  # booted, as above
+        up.kill()
+        up.wait()
+        assert not _wait_gone(pids, 30)  # SIGTERM from the kernel: Celery's warm shutdown
+    finally:
+        _kill_all(up, pids)
