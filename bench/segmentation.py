@@ -359,6 +359,29 @@ def evaluate_frames(
     return ev.result(classmap)
 
 
+def unlabeled_miou(
+    models: dict[str, Predictor],
+    refs: list[FrameRef],
+    seeds: tuple[int, ...],
+    classmap: ClassMap,
+) -> dict[str, Any]:
+    """mIoU on D^u of the three teachers and of S_20 (``per_seed`` and their mean): the
+    teachers' lead there is what their pseudo-labels can teach beyond what S_20 knows."""
+    seqs = {r.sequence: Sequence(r.sequence) for r in refs}
+    frames = [(seqs[r.sequence], r.index) for r in refs]
+    out: dict[str, Any] = {
+        n: round(evaluate_frames(models[n], frames, classmap)["miou"], 4)
+        for n in ("teacher_1", "teacher_2", "teacher_3")
+    }
+    s20 = [
+        evaluate_frames(models[f"supervised_20{seed_suffix(s)}"], frames, classmap)["miou"]
+        for s in seeds
+    ]
+    out["supervised_20"] = round(float(np.mean(s20)), 4)
+    out["supervised_20_per_seed"] = [round(x, 4) for x in s20]
+    return out
+
+
 def frames_of(data: Path) -> list[tuple[Sequence, int]]:
     """Every ``(sequence, frame index)`` of the dataset folder ``data``."""
     return [(seq, i) for seq in find_sequences(data) for i in range(len(seq))]
@@ -868,6 +891,9 @@ def run(
         test_points, test_scans = res["points"], res["scans"]
     per_seed = pool_seeds(miou, seeds)
     pool_class_iou(class_iou, seeds)
+    t1 = time.perf_counter()
+    unlabeled = unlabeled_miou(models, split.unlabeled, seeds, cm)
+    timer.add("evaluate_unlabeled", time.perf_counter() - t1, scans=len(split.unlabeled))
     ev = SegmentationEvaluator(K, cm.ignore)
     for seq in find_sequences(data["test"]):
         for i in range(len(seq)):
@@ -973,6 +999,7 @@ def run(
         },
         "miou": {k: round(v, 4) for k, v in miou.items()},
         "miou_per_seed": {b: [round(x, 4) for x in v] for b, v in per_seed.items()},
+        "miou_unlabeled": unlabeled,
         # test IoU per class (single-scan models: mean over the seeds) and the ground-truth
         # points per class in D^l, D^u and test: where the oracle's lead lies
         "iou_per_class": {m: {k: round(v, 4) for k, v in c.items()} for m, c in class_iou.items()},
@@ -1052,6 +1079,18 @@ def _mixing_text(fraction: float | None) -> str:
     if fraction is None:
         return "drawn uniformly from D^l and D^p (as the oracle draws its frames)"
     return f"{fraction} from D^l"
+
+
+def _unlabeled_text(doc: dict[str, Any]) -> list[str]:
+    u = doc.get("miou_unlabeled")
+    if not u:
+        return []
+    return [
+        f"On the unlabeled training frames D^u (what the pseudo-labels can teach): teachers "
+        f"{u['teacher_1']:.4f} / {u['teacher_2']:.4f} / {u['teacher_3']:.4f}, S_20 "
+        f"{u['supervised_20']:.4f} ({_seeds_text(u['supervised_20_per_seed'])}).",
+        "",
+    ]
 
 
 def _represented_text(doc: dict[str, Any]) -> list[str]:
@@ -1199,6 +1238,7 @@ def markdown(doc: dict[str, Any]) -> str:
         f"ahead of the ensemble student in "
         f"{doc.get('seeds_student_concordance_beats_student_ensemble', '?')} seeds",
         "",
+        *_unlabeled_text(doc),
         *_represented_text(doc),
         *_class_table(doc),
         "| pseudo-labels | mIoU | precision | coverage | theta | precision @ conc. coverage |",

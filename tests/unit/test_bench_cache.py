@@ -17,6 +17,7 @@ from bench.segmentation import (
     _cached,
     _class_table,
     _pl_class_table,
+    _unlabeled_text,
     class_gap_closure,
     data_key,
     ensure_data,
@@ -146,3 +147,11 @@ def test_pseudo_labels_per_class_split_what_theta_dropped_from_what_was_mislabel
     row = next(line for line in table if line.startswith("| car |"))
     assert row == "| car | 4 | 0.750 / 0.500 / 0.667 | 0.750 / 0.500 / 0.667 |"
     assert _pl_class_table({}) == []
+
+
+def test_unlabeled_frames_line_names_teachers_and_every_seed() -> None:
+    u = {"teacher_1": 0.45, "teacher_2": 0.41, "teacher_3": 0.44}
+    u |= {"supervised_20": 0.43, "supervised_20_per_seed": [0.42, 0.44]}
+    (line, blank) = _unlabeled_text({"miou_unlabeled": u})
+    assert "teachers 0.4500 / 0.4100 / 0.4400, S_20 0.4300 (0.4200 / 0.4400)" in line
+    assert blank == "" and _unlabeled_text({}) == []
