@@ -32,6 +32,10 @@ class LabelCountError(DataError):
     code = "label-count"
 
 
+class FrameCountError(LabelCountError):
+    """A prediction folder holds fewer frames than its sequence's ``labels`` (evaluation)."""
+
+
 class NonFiniteError(DataError):
     """NaN or infinite point coordinates/intensity (or times, poses)."""
 

@@ -26,7 +26,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from models.classmap import ClassMap
-from models.errors import DataError, LabelCountError, LayoutError, UnreadableFileError
+from models.errors import (
+    DataError,
+    FrameCountError,
+    LabelCountError,
+    LayoutError,
+    UnreadableFileError,
+)
 from models.formats.semantickitti import read_label
 
 EPS = 1e-15  # the official evaluator's epsilon in the IoU and accuracy denominators
@@ -154,7 +160,7 @@ def _sequence_pairs(
     if missing:
         raise LabelCountError(pr_dir, f"predictions without ground truth: {', '.join(missing[:5])}")
     if not only_predicted and len(gts) != len(prs):
-        raise LabelCountError(
+        raise FrameCountError(
             pr_dir, f"{len(prs)} prediction files but {len(gts)} label files in {gt_dir}"
         )
     return [(gts[k], prs[k]) for k in sorted(prs)]

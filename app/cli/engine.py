@@ -382,7 +382,14 @@ def pseudo_label_cmd(
         f"(coverage {manifest['coverage']:.3f})"
     )
     none = [k for k, n in manifest["class_points"].items() if n == 0]
-    if none:  # a student trained from this folder learns these from D^l alone, if at all
+    counts = manifest["counts"]
+    if manifest["theta"] is not None and counts["points"] and not counts["labeled_points"]:
+        typer.echo(
+            f"warning: theta {manifest['theta']:g} kept no point (every confidence is below "
+            "it): lower --theta, or choose it with --target-precision and --val",
+            err=True,
+        )
+    elif none:  # a student trained from this folder learns these from D^l alone, if at all
         typer.echo(f"warning: no pseudo-labeled points of: {', '.join(none)}", err=True)
 
 

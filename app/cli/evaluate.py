@@ -80,17 +80,22 @@ def evaluate_cmd(
 ) -> None:
     """Confusion matrix, per-class IoU, mIoU and accuracy, computed like evaluate_semantics.py."""
     from models.classmap import ClassMap
+    from models.errors import FrameCountError
     from models.metrics import evaluate_folders
 
     cmap = ClassMap.resolve(class_map)
-    result = evaluate_folders(
-        data,
-        pred,
-        cmap,
-        sequences=_parse_sequences(sequences),
-        only_predicted=only_predicted,
-        thetas=_parse_thetas(thetas),
-    )
+    try:
+        result = evaluate_folders(
+            data,
+            pred,
+            cmap,
+            sequences=_parse_sequences(sequences),
+            only_predicted=only_predicted,
+            thetas=_parse_thetas(thetas),
+        )
+    except FrameCountError as exc:
+        # a pseudo-label folder covers the unlabeled frames only: say how to evaluate it
+        raise fail(f"{exc} (--only-predicted evaluates just the predicted frames)") from None
     result["class_map"] = cmap.name
     if as_json:
         typer.echo(json.dumps(result, indent=2))

@@ -84,8 +84,16 @@ def test_full_chain(workdir: Path) -> None:
     man = json.loads((pl / "manifest.json").read_text())
     assert man["counts"]["frames"] == 6  # 5 frames x 2 sequences, first 2 of each labeled
     assert sorted(man["frames"]["00"]) == [2, 3, 4]
-    none = [k for k, n in man["class_points"].items() if n == 0]
+    # theta 0 keeps every point: the warning names the classes no point was labeled as
+    code, out, err = _pseudo_label(d, run, workdir / "pl-all", "--theta", "0")
+    every = json.loads((workdir / "pl-all" / "manifest.json").read_text())
+    assert code == 0 and every["coverage"] == 1.0
+    none = [k for k, n in every["class_points"].items() if n == 0]
     assert none and f"warning: no pseudo-labeled points of: {', '.join(none)}" in err
+    # a theta that keeps nothing says so, and how to choose one
+    code, out, err = _pseudo_label(d, run, workdir / "pl-none", "--lambda", "0", "--theta", "1")
+    assert code == 0 and "coverage 0.000" in out
+    assert "warning: theta 1 kept no point" in err and "--target-precision" in err
     lab = read_label(pl / "sequences" / "00" / "predictions" / "000002.label")
     assert lab.shape == (400,) and lab.dtype == np.uint32
 

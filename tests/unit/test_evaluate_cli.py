@@ -87,6 +87,8 @@ def test_only_predicted_frames(tmp_path):
     res = RUNNER.invoke(cli, ["evaluate", str(data), str(pred)])
     assert res.exit_code == 2
     assert "1 prediction files but 2 label files" in res.stderr
+    assert "(--only-predicted evaluates just the predicted frames)" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
     res = RUNNER.invoke(cli, ["evaluate", str(data), str(pred), "--only-predicted", "--json"])
     assert res.exit_code == 0 and json.loads(res.stdout)["scans"] == 3
 
