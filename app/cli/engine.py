@@ -98,6 +98,7 @@ def _setup_torch() -> None:
 def base_config(path: Path | None, classmap: ClassMap) -> TrainConfig:
     """Training config from ``--config`` (YAML or JSON), with K set from the class map."""
     import yaml
+    from pydantic import ValidationError
 
     from models.training import TrainConfig
 
@@ -113,9 +114,11 @@ def base_config(path: Path | None, classmap: ClassMap) -> TrainConfig:
     net["num_classes"] = classmap.num_classes
     try:
         return TrainConfig.model_validate({**doc, "network": net})
-    except Exception as exc:  # pydantic.ValidationError: report it on one line
+    except ValidationError as exc:  # one line naming the first bad field and why
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "config"
         where = path if path is not None else "config"
-        raise ValueError(f"{where}: invalid training config: {str(exc).splitlines()[0]}") from None
+        raise ValueError(f"{where}: invalid training config: {field}: {err['msg']}") from None
 
 
 def with_window(cfg: TrainConfig, past: int, future: int, **over: Any) -> TrainConfig:
@@ -229,6 +232,7 @@ def train_teachers_cmd(
     cm = ClassMap.resolve(class_map)
     seqs = find_sequences(data)
     rs = parse_ranges(ranges)
+    base = base_config(config, cm)  # a bad config fails before any work or warning
     import warnings
 
     with warnings.catch_warnings(record=True) as caught:
@@ -240,7 +244,6 @@ def train_teachers_cmd(
         typer.echo(f"warning: {w.message}", err=True)
     if not split.labeled:
         raise fail("no labeled frames in the split")
-    base = base_config(config, cm)
     val_refs = _val_refs(val, cm)
     out.mkdir(parents=True, exist_ok=True)
     teachers = []

@@ -188,6 +188,14 @@ def test_errors_are_one_line(workdir: Path) -> None:
         ("pseudo-label", str(d), "--teachers", str(workdir / "nope"), "--out", str(workdir / "x")),
         ("train-teachers", str(d), "--ranges", "1,x", "--out", str(workdir / "y")),
         ("train-teachers", str(workdir / "empty"), "--out", str(workdir / "y")),
+        (
+            "train-teachers",
+            str(d),
+            "--config",
+            str(workdir / "bad.yaml"),
+            "--out",
+            str(workdir / "y"),
+        ),
         ("train-student", str(d), "--pseudo-labels", str(workdir), "--out", str(workdir / "z")),
         (
             "train-student",
@@ -219,12 +227,15 @@ def test_errors_are_one_line(workdir: Path) -> None:
         ("no-such-command",),
     ]
     (workdir / "empty").mkdir(exist_ok=True)
+    (workdir / "bad.yaml").write_text("class_weighting: inverse\n")
     for args in cases:
         code, out, err = _run(*args)
         assert code == 2, (args, out, err)
         lines = err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: "), (args, err)
     assert not (workdir / "y").exists() and not (workdir / "z").exists()
+    err = _run("train-teachers", str(d), "--config", str(workdir / "bad.yaml"), "--out", "y")[2]
+    assert "bad.yaml: invalid training config: class_weighting: Input should be" in err
 
 
 def test_parsers() -> None:
