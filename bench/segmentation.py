@@ -33,6 +33,7 @@ import torch
 
 from models.atomic import atomic_write_text
 from models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from models.class_balance import ClassWeighting
 from models.classmap import ClassMap
 from models.concordance import IGNORE_ID, PseudoLabels, Theta, apply_threshold, below_threshold
 from models.dataset import FrameRef
@@ -127,6 +128,8 @@ class Scale:
     # the oracle; e.g. {"channels": (48, 64, 96)}); the teachers keep the default backbone.
     # {}: every model the same network.
     single_scan_backbone: dict[str, Any] = field(default_factory=dict)
+    # Per-class cross-entropy weights of every model (TrainConfig.class_weighting).
+    class_weighting: ClassWeighting = "none"
 
 
 # The world loses 30 % of returns at random (SynthConfig.dropout, default 0.05): at the
@@ -216,6 +219,7 @@ def base_config(scale: Scale, num_classes: int) -> TrainConfig:
         device="cpu",
         lr=scale.lr,
         calibrate=scale.calibrate,
+        class_weighting=scale.class_weighting,
     )
 
 
@@ -978,6 +982,7 @@ def run(
             "eval_frames_per_sequence": scale.eval_frames,
             "val_frames": len(val),
             "calibrated_teachers": scale.calibrate,
+            "class_weighting": scale.class_weighting,
             "temperatures": {
                 k: round(v.temperature, 4) for k, v in trained.items() if k.startswith("teacher")
             },

@@ -81,12 +81,26 @@ def weighted_cross_entropy(
     labels: Tensor,
     weights: Tensor | None = None,
     ignore_index: int = IGNORE_ID,
+    class_weights: Tensor | None = None,
 ) -> Tensor:
-    """``sum_i c_i CE_i / M`` over the M non-ignored points; ``logits: (N, K)`` float."""
+    """``sum_i c_i w_{y_i} CE_i / M`` over the M non-ignored points; ``logits: (N, K)``
+    float; ``class_weights``: ``(K,)`` float ``w`` (``None`` = 1 for every class)."""
     _check_inputs(logits, labels, weights, "logits")
+    if class_weights is not None:
+        k = logits.shape[1]
+        if class_weights.shape != (k,):
+            got = tuple(class_weights.shape)
+            raise DataError("class_weights", f"expected ({k},), got shape {got}")
+        if not bool(class_weights.isfinite().all()) or bool((class_weights < 0).any()):
+            raise DataError("class_weights", "must be finite and non-negative")
+        class_weights = class_weights.to(device=logits.device, dtype=torch.float32)
     y = labels.long()
     ce = nnf.cross_entropy(
-        _at_least_float32(logits), y, reduction="none", ignore_index=ignore_index
+        _at_least_float32(logits),
+        y,
+        weight=class_weights,
+        reduction="none",
+        ignore_index=ignore_index,
     )
     keep = y != ignore_index
     if weights is not None:
@@ -101,19 +115,27 @@ def student_loss(
     weights: Tensor | None = None,
     ignore_index: int = IGNORE_ID,
     lovasz_weight: float = 1.0,
+    class_weights: Tensor | None = None,
 ) -> Tensor:
     """Confidence-weighted CE + ``lovasz_weight`` x weighted Lovász-softmax; a scalar.
 
     ``logits``: ``(N, K)`` float (any dtype; computed in float32); ``labels``: ``(N,)``
     int64 training ids with ``ignore_index`` for don't-care; ``weights``: ``(N,)`` float
-    confidences c in [0, 1] (``None`` = human labels, c = 1). Returns 0 (with grad) when
-    every point is ignored.
+    confidences c in [0, 1] (``None`` = human labels, c = 1); ``class_weights``: ``(K,)``
+    per-class factors of the cross-entropy only (Lovász-softmax already averages over the
+    classes present). Returns 0 (with grad) when every point is ignored.
     """
-    if weights is not None and weights.numel() and (
-        bool((weights < 0).any()) or bool((weights > 1).any()) or not bool(weights.isfinite().all())
+    if (
+        weights is not None
+        and weights.numel()
+        and (
+            bool((weights < 0).any())
+            or bool((weights > 1).any())
+            or not bool(weights.isfinite().all())
+        )
     ):
         raise DataError("weights", "confidences must be finite and lie in [0, 1]")
-    ce = weighted_cross_entropy(logits, labels, weights, ignore_index)
+    ce = weighted_cross_entropy(logits, labels, weights, ignore_index, class_weights)
     if lovasz_weight == 0.0:
         return ce
     probs = torch.softmax(_at_least_float32(logits), dim=1)

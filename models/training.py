@@ -22,8 +22,10 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from models.calibration import fit_temperature
 from models.calibration import nll as calibration_nll
 from models.checkpoint import Checkpoint, save_checkpoint
+from models.class_balance import ClassWeighting, class_weights, label_counts
 from models.classmap import ClassMap
 from models.dataset import AugmentConfig, FrameRef, WindowDataset, augment, collate
+from models.formats.semantickitti import read_label
 from models.inference import logits_of
 from models.losses import student_loss
 from models.metrics import SegmentationEvaluator
@@ -61,6 +63,11 @@ class TrainConfig(BaseModel):
         description="Fit a softmax temperature on the validation frames (when given) and "
         "store it in the checkpoint; the concordance compares confidences across teachers.",
     )
+    class_weighting: ClassWeighting = Field(
+        "none",
+        description="Per-class cross-entropy weights from the training labels' class shares "
+        "(models.class_balance): 'inverse_sqrt' lifts rare classes; 'none': every point alike.",
+    )
     labeled_fraction_per_batch: float | None = Field(
         None,
         gt=0,
@@ -74,6 +81,20 @@ class TrainConfig(BaseModel):
         if self.labeled_fraction_per_batch is not None and self.batch_size < 2:
             raise ValueError("labeled_fraction_per_batch needs batch_size >= 2")
         return self
+
+
+def training_class_weights(
+    config: TrainConfig, data: list[FrameRef], classmap: ClassMap
+) -> npt.NDArray[np.float32] | None:
+    """``(K,)`` cross-entropy weights of ``config.class_weighting`` from the labels ``data``
+    trains on (pseudo-labels included, their ignored points not); ``None`` for "none"."""
+    if config.class_weighting == "none":
+        return None
+    counts = label_counts(
+        (classmap.to_train(read_label(r.label_path()), r.label_path()) for r in data),
+        classmap.num_classes,
+    )
+    return class_weights(counts, config.class_weighting, classmap.ignore)
 
 
 def _autocast(cfg: TrainConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:
@@ -226,6 +247,11 @@ def train(
         metrics = dict(resume.metrics)
         start_epoch = resume.epoch
     ds = WindowDataset(data, config.network, classmap, workers=config.search_workers)
+    weights = training_class_weights(config, data, classmap)
+    if weights is not None:
+        pairs = zip(classmap.class_names, weights.tolist(), strict=True)
+        metrics["class_weights"] = {n: round(w, 4) for n, w in pairs}
+    cw = None if weights is None else torch.from_numpy(weights).to(device)
     ckpt = Checkpoint(config.network, classmap.to_yaml(), {}, config.model_dump(mode="json"))
     step = start_epoch * per_epoch
     for epoch in range(start_epoch, config.epochs):
@@ -244,6 +270,7 @@ def train(
                 batch.labels.to(device),
                 batch.weights.to(device),
                 lovasz_weight=config.lovasz_weight,
+                class_weights=cw,
             )
             opt.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]

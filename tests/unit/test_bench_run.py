@@ -47,3 +47,13 @@ def test_single_scan_backbone_override_leaves_the_teachers_alone() -> None:
     assert single_scan_config(base, FULL) == base  # no overrides: the same config
     with pytest.raises(ValueError, match="chanels"):  # a typo is an error, not a no-op
         single_scan_config(base, dataclasses.replace(FULL, single_scan_backbone={"chanels": 8}))
+
+
+def test_class_weighting_override_reaches_teachers_and_single_scan_models() -> None:
+    scale = dataclasses.replace(FULL, **overrides(["class_weighting='inverse_sqrt'"]))
+    base = base_config(scale, 20)
+    assert with_window(base, 3, 3).class_weighting == "inverse_sqrt"
+    assert single_scan_config(base, scale).class_weighting == "inverse_sqrt"
+    assert base_config(FULL, 20).class_weighting == "none"
+    with pytest.raises(ValueError, match="class_weighting"):  # pydantic names a bad scheme
+        base_config(dataclasses.replace(FULL, class_weighting="inverse"), 20)  # type: ignore[arg-type]

@@ -197,10 +197,32 @@ def test_training_steps_reduce_the_loss():
         (torch.zeros(4, 3), torch.zeros(4, dtype=torch.long), torch.ones(3), "weights"),
         (torch.zeros(4, 3), torch.zeros(4, dtype=torch.long), torch.full((4,), 1.5), "weights"),
         (torch.zeros(4, 3), torch.zeros(4, dtype=torch.long), torch.full((4,), -0.1), "weights"),
-        (torch.zeros(4, 3), torch.zeros(4, dtype=torch.long), torch.full((4,), math.nan),
-         "weights"),
+        (
+            torch.zeros(4, 3),
+            torch.zeros(4, dtype=torch.long),
+            torch.full((4,), math.nan),
+            "weights",
+        ),
     ],
 )
 def test_bad_input_names_the_field(logits, labels, weights, field):
     with pytest.raises(DataError, match=f"^{field}: "):
         student_loss(logits, labels, weights)
+
+
+def test_class_weights_scale_each_points_cross_entropy_by_its_class():
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(40, 4, generator=g)
+    labels = torch.randint(0, 4, (40,), generator=g)  # some ignored (0)
+    c = torch.rand(40, generator=g)
+    w = torch.tensor([0.0, 2.0, 0.5, 1.0])
+    ce = torch.nn.functional.cross_entropy(logits, labels, reduction="none")
+    keep = labels != 0
+    want = (ce * c * w[labels])[keep].sum() / keep.sum()
+    got = weighted_cross_entropy(logits, labels, c, class_weights=w)
+    assert got.item() == pytest.approx(want.item(), rel=1e-5)
+    ones = student_loss(logits, labels, c, class_weights=torch.ones(4))
+    assert ones.item() == pytest.approx(student_loss(logits, labels, c).item(), rel=1e-6)
+    for bad, why in ((torch.ones(3), r"expected \(4,\)"), (-w, "non-negative")):
+        with pytest.raises(DataError, match=why):
+            student_loss(logits, labels, class_weights=bad)

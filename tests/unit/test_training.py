@@ -193,3 +193,18 @@ def test_warm_start_takes_the_weights_of_any_window_and_refuses_other_layers(seq
     )
     with pytest.raises(ValueError, match="init checkpoint does not fit this network"):
         train(_cfg(network=wider), refs, CM, init=teacher)
+
+
+def test_class_weighting_weights_rare_classes_and_records_the_weights(seq: Path) -> None:
+    refs = [FrameRef(seq, i) for i in range(3)]
+    ckpt = train(_cfg(epochs=1, class_weighting="inverse_sqrt"), refs, CM)
+    w = ckpt.metrics["class_weights"]
+    counts = np.zeros(CM.num_classes, np.int64)
+    for r in refs:
+        counts += np.bincount(load_targets(r, 600, CM)[0], minlength=CM.num_classes)
+    names = CM.class_names
+    seen = [k for k in CM.evaluated_ids if counts[k]]
+    assert w[names[0]] == 0 and all(w[names[k]] > 0 for k in seen)
+    rarest, commonest = min(seen, key=lambda k: counts[k]), max(seen, key=lambda k: counts[k])
+    assert counts[rarest] < counts[commonest] and w[names[rarest]] > w[names[commonest]]
+    assert "class_weights" not in train(_cfg(epochs=1), refs, CM).metrics
