@@ -4,22 +4,27 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from bench.temporal_gain import markdown, measure
+from models.splits import AbsentClassWarning
 
 
 def test_measure_reports_both_models_and_their_difference(tmp_path: Path) -> None:
-    row = measure(
-        {"dropout": 0.3},
-        2,
-        tmp_path,
-        ("teacher_3", "oracle"),
-        frames=5,
-        beams=4,
-        columns=32,
-        eval_frames=3,
-        val_frames=2,
-        test_sequences=1,
-    )
+    # 4 beams x 32 columns x 5 frames: the labeled frames lack several classes, and say so
+    with pytest.warns(AbsentClassWarning, match="classes absent from the labeled set"):
+        row = measure(
+            {"dropout": 0.3},
+            2,
+            tmp_path,
+            ("teacher_3", "oracle"),
+            frames=5,
+            beams=4,
+            columns=32,
+            eval_frames=3,
+            val_frames=2,
+            test_sequences=1,
+        )
     assert row["synth"] == {"dropout": 0.3} and row["steps"] == 2 and row["beams"] == 4
     assert row["points_per_scan"] > 0
     for part in ("unlabeled", "test"):
