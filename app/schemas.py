@@ -54,6 +54,11 @@ class TrainingParams(BaseModel):
         description="train_student / retrain: start the student from the promoted student's "
         "weights instead of from scratch (default: from scratch)",
     )
+    class_weighting: Literal["none", "inverse_sqrt"] | None = Field(
+        None,
+        description="training: per-class cross-entropy weights from the training labels' "
+        "class shares ('inverse_sqrt' lifts rare classes; default 'none')",
+    )
     target_precision: float | None = Field(
         None,
         gt=0.0,

@@ -157,6 +157,7 @@ def _train_one(
         lr=float(ctx.job.params.get("lr") or ctx.settings.train_lr),
         seed=int(ctx.job.params.get("seed", 0)),
         device=ctx.settings.device,
+        class_weighting=ctx.job.params.get("class_weighting") or "none",
     )
 
     def progress(epoch: int, step: int, total: int, loss: float) -> None:
@@ -170,7 +171,7 @@ def _register(
 ) -> int:
     """Upsert the model version of this job, role and window; returns its id."""
     blob = store.put_bytes(ckpt.to_bytes())
-    keep = ("val_miou", "val_iou", "loss", "temperature")
+    keep = ("val_miou", "val_iou", "loss", "temperature", "class_weights")
     metrics = {k: v for k, v in ckpt.metrics.items() if k in keep}
     metrics.update(extra)
     with ctx.session() as db:

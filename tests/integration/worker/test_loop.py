@@ -128,7 +128,9 @@ def run_loop(st: Any, data: Path) -> None:
     # --- a student warm-started from the promoted one, with its own step budget over HTTP
     (promoted,) = api.get(f"/api/v1/projects/{pid}/models", role="student", promoted="true")
     warm = api.wait_job(
-        api.start_job(pid, "train_student", warm_start=True, steps=4, lr=1e-4)["id"],
+        api.start_job(
+            pid, "train_student", warm_start=True, steps=4, lr=1e-4, class_weighting="inverse_sqrt"
+        )["id"],
         timeout_s=300,
     )
     assert warm["status"] == "succeeded", warm["error"]
@@ -136,6 +138,10 @@ def run_loop(st: Any, data: Path) -> None:
     assert warm["result"]["warm_start_from"] == promoted["id"]
     model = api.get(f"/api/v1/models/{warm['result']['student']}")
     assert model["metrics"]["warm_start_from"] == promoted["id"]
+    weights = model["metrics"]["class_weights"]  # the rare classes weigh more, ignore 0
+    assert weights["unlabeled"] == 0 and max(weights.values()) > 1 > min(
+        w for w in weights.values() if w > 0
+    )
 
     # --- download: the streamed zip has the CLI's layout and says how to read the votes
     with zipfile.ZipFile(io.BytesIO(api.get(f"/api/v1/sequences/{s0}/pseudo-labels.zip"))) as zf:
