@@ -33,7 +33,7 @@ import torch
 
 from models.atomic import atomic_write_text
 from models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from models.class_balance import ClassWeighting
+from models.class_balance import ClassWeighting, label_counts
 from models.classmap import ClassMap
 from models.concordance import IGNORE_ID, PseudoLabels, Theta, apply_threshold, below_threshold
 from models.dataset import FrameRef
@@ -233,9 +233,7 @@ def pool_class_iou(iou: dict[str, dict[str, float]], seeds: tuple[int, ...]) -> 
 
 def class_points(labels: Iterable[np.ndarray], classmap: ClassMap) -> dict[str, int]:
     """Ground-truth points per evaluated class over ``labels``, training-id arrays."""
-    n = np.zeros(classmap.num_classes, dtype=np.int64)
-    for y in labels:
-        n += np.bincount(y, minlength=classmap.num_classes)
+    n = label_counts(labels, classmap.num_classes)
     names = classmap.class_names
     return {names[k]: int(n[k]) for k in classmap.evaluated_ids}
 

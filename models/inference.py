@@ -279,7 +279,7 @@ def pseudo_label_dataset(
             )
     ct = best_teacher(teachers)
     total = sum(len(v) for v in frames.values())
-    done = points = kept = 0
+    done = points = 0
     per_class = np.zeros(classmap.num_classes, dtype=np.int64)
     per_seq: dict[str, list[int]] = {}
     for root, indices in frames.items():
@@ -288,11 +288,11 @@ def pseudo_label_dataset(
             write_pseudo_labels(out_root, seq.name, seq.frame_names[i], pl, classmap)
             per_seq.setdefault(seq.name, []).append(i)
             points += len(pl.label)
-            kept += int((pl.label != 0).sum())
             per_class += np.bincount(pl.label, minlength=classmap.num_classes)
             done += 1
             if progress is not None:
                 progress(done, total)
+    kept = int(per_class.sum() - per_class[0])  # every point not written as ignore (0)
     manifest: dict[str, Any] = {
         "format": "concord-pseudo-labels/1",
         "method": method,
