@@ -108,8 +108,8 @@ def celery_config(settings: Settings) -> dict[str, Any]:
 
 # Task modules a worker imports: every task, or (the control worker, worker.control_app)
 # only beat's ticks, which need no torch (about 60 instead of 290 MiB per process).
-TASK_MODULES = ("worker.tasks", "worker.reconciler", "worker.schedule")
 CONTROL_TASK_MODULES = ("worker.reconciler", "worker.schedule")
+TASK_MODULES = ("worker.tasks", *CONTROL_TASK_MODULES)
 
 
 def make_celery(settings: Settings | None = None) -> Celery:
