@@ -8,10 +8,10 @@ import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
+from models.class_balance import label_counts
 from models.classmap import ClassMap
 from models.dataset import FrameRef
 from models.errors import DataError, LayoutError
@@ -127,13 +127,8 @@ def make_split(
 
 def class_counts(refs: list[FrameRef], classmap: ClassMap) -> np.ndarray:
     """(K,) int64 number of points per training id over the label files of ``refs``."""
-    counts = np.zeros(classmap.num_classes, np.int64)
-    for r in refs:
-        path: Path = r.label_path()
-        counts += np.bincount(
-            classmap.to_train(read_label(path), path), minlength=classmap.num_classes
-        )
-    return counts
+    labels = (classmap.to_train(read_label(r.label_path()), r.label_path()) for r in refs)
+    return label_counts(labels, classmap.num_classes)
 
 
 def absent_classes(refs: list[FrameRef], classmap: ClassMap) -> list[str]:

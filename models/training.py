@@ -22,16 +22,16 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from models.calibration import fit_temperature
 from models.calibration import nll as calibration_nll
 from models.checkpoint import Checkpoint, save_checkpoint
-from models.class_balance import ClassWeighting, class_weights, label_counts
+from models.class_balance import ClassWeighting, class_weights
 from models.classmap import ClassMap
 from models.dataset import AugmentConfig, FrameRef, WindowDataset, augment, collate
-from models.formats.semantickitti import read_label
 from models.inference import logits_of
 from models.losses import student_loss
 from models.metrics import SegmentationEvaluator
 from models.networks.config import NetworkConfig
 from models.networks.device import resolve_device
 from models.networks.registry import build_network
+from models.splits import class_counts
 
 F32 = npt.NDArray[np.float32]
 
@@ -90,11 +90,7 @@ def training_class_weights(
     trains on (pseudo-labels included, their ignored points not); ``None`` for "none"."""
     if config.class_weighting == "none":
         return None
-    counts = label_counts(
-        (classmap.to_train(read_label(r.label_path()), r.label_path()) for r in data),
-        classmap.num_classes,
-    )
-    return class_weights(counts, config.class_weighting, classmap.ignore)
+    return class_weights(class_counts(data, classmap), config.class_weighting, classmap.ignore)
 
 
 def _autocast(cfg: TrainConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:

@@ -41,6 +41,7 @@ from app.retrain_policy import PromotionDecision, decide_promotion
 from app.review_priority import PriorityWeights, class_frequencies, frame_priority, frame_stats
 from app.storage import BlobStore
 from models.checkpoint import Checkpoint, load_checkpoint
+from models.class_balance import label_counts
 from models.classmap import ClassMap
 from models.concordance import apply_threshold, concordance
 from models.dataset import FrameRef
@@ -333,11 +334,12 @@ def _labeled_class_freq(
     ctx: JobContext, conf: ProjectConf, view: ProjectView
 ) -> npt.NDArray[np.float64]:
     store = _store(ctx)
-    counts = np.zeros(conf.classmap.num_classes, dtype=np.int64)
-    for _seq, f in view.frames("labeled"):
-        if f.label_blob:
-            ids = conf.classmap.to_train(store.get_raw(f.label_blob, "<u4").astype(np.uint32))
-            counts += np.bincount(ids, minlength=len(counts))[: len(counts)]
+    labels = (
+        conf.classmap.to_train(store.get_raw(f.label_blob, "<u4").astype(np.uint32))
+        for _seq, f in view.frames("labeled")
+        if f.label_blob
+    )
+    counts = label_counts(labels, conf.classmap.num_classes)
     counts[0] = 0  # the ignore class is never "rare"
     return class_frequencies(counts)
 
