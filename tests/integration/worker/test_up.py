@@ -9,6 +9,7 @@ import re
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -62,6 +63,19 @@ def _kill_all(up: subprocess.Popen[bytes], pids: dict[str, int]) -> None:
             os.killpg(pid, signal.SIGKILL)
 
 
+@contextlib.contextmanager
+def _running_up(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], int, dict[str, int]]]:
+    """``up`` with its children booted: ``(up, port, name -> pid)``; killed afterwards."""
+    port = free_port()
+    up = _start_up(tmp_path, port)
+    pids: dict[str, int] = {}
+    try:
+        pids.update(_children(tmp_path, up, port))
+        yield up, port, pids
+    finally:
+        _kill_all(up, pids)
+
+
 def _wait_gone(pids: dict[str, int], timeout_s: float) -> list[str]:
     deadline = time.monotonic() + timeout_s
     while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
@@ -70,11 +84,7 @@ def _wait_gone(pids: dict[str, int], timeout_s: float) -> list[str]:
 
 
 def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
-    port = free_port()
-    up = _start_up(tmp_path, port)
-    pids: dict[str, int] = {}
-    try:
-        pids = _children(tmp_path, up, port)
+    with _running_up(tmp_path) as (up, port, pids):
         assert (tmp_path / "concord.db").is_file() and (tmp_path / "broker" / "data").is_dir()
         assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=10).status_code == 200
         time.sleep(3)  # let the workers finish booting before we interrupt them
@@ -86,20 +96,12 @@ def test_up_runs_everything_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
         os.killpg(up.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
         assert up.wait(60) == 0
         assert not _wait_gone(pids, 10)
-    finally:
-        _kill_all(up, pids)
 
 
 def test_children_do_not_outlive_a_killed_up(tmp_path: Path) -> None:
     # SIGKILL (the OOM killer, a supervisor's last resort) gives up no chance to stop them
-    port = free_port()
-    up = _start_up(tmp_path, port)
-    pids: dict[str, int] = {}
-    try:
-        pids = _children(tmp_path, up, port)
+    with _running_up(tmp_path) as (up, _port, pids):
         time.sleep(3)  # booted, as above
         up.kill()
         up.wait()
         assert not _wait_gone(pids, 30)  # SIGTERM from the kernel: Celery's warm shutdown
-    finally:
-        _kill_all(up, pids)
