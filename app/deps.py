@@ -10,13 +10,11 @@ from sqlalchemy.orm import Session
 
 from app.auth import Principal, authenticate
 from app.db.session import session_scope
-from app.db.tables import Project
 from app.metrics import Metrics
-from app.problems import Problem, not_found
+from app.problems import Problem
+from app.schemas import MAX_ID
 from app.settings import Settings
 from app.storage import BlobStore
-
-MAX_ID = 2_147_483_647  # PostgreSQL INTEGER; larger ids would be a database error, not a 404
 
 
 def get_settings_dep(request: Request) -> Settings:
@@ -82,11 +80,3 @@ ProjectId = Annotated[int, Path(ge=1, le=MAX_ID, description="Project id")]
 SequenceId = Annotated[int, Path(ge=1, le=MAX_ID, description="Sequence id")]
 FrameIndex = Annotated[int, Path(ge=0, le=MAX_ID, description="Frame index within the sequence")]
 ModelId = Annotated[int, Path(ge=1, le=MAX_ID, description="Model version id")]
-
-
-def visible_project(session: Session, principal: Principal, project_id: int) -> Project:
-    """The project if it exists and the key may see it; 404 otherwise (scoped keys see one)."""
-    project = session.get(Project, project_id) if principal.can_see(project_id) else None
-    if project is None:
-        raise not_found("project", project_id)
-    return project

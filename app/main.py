@@ -12,7 +12,17 @@ from fastapi import FastAPI
 from app import problems
 from app.body_limit import JsonBodyLimit
 from app.metrics import Metrics, MetricsMiddleware
-from app.routes import routers
+from app.routes import (
+    admin,
+    frames,
+    health,
+    jobs,
+    models,
+    projects,
+    pseudo_labels,
+    review,
+    sequences,
+)
 from app.settings import Settings, get_settings
 from app.storage import BlobStore
 
@@ -53,8 +63,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.store.sweep_scratch()  # leftovers of uploads a crash interrupted
     app.state.metrics = metrics
     problems.install(app)
-    for router, prefix in routers(API_PREFIX):
-        app.include_router(router, prefix=prefix)
+    # Probes and scrapers expect /healthz, /readyz and /metrics at the root.
+    app.include_router(health.router)
+    for module in (projects, sequences, frames, pseudo_labels, models, admin, jobs, review):
+        app.include_router(module.router, prefix=API_PREFIX)
     app.add_middleware(JsonBodyLimit, limit=settings.max_json_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics, api_prefix=API_PREFIX)
     app.openapi = lambda: _openapi_with_problems(app)  # type: ignore[method-assign]

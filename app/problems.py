@@ -18,6 +18,7 @@ from sqlalchemy.exc import DataError as SqlDataError
 from sqlalchemy.exc import IntegrityError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.loop.errors import LoopError
 from models.errors import DataError
 
 PROBLEM_JSON = "application/problem+json"
@@ -135,6 +136,11 @@ def install(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         headers = dict(exc.headers or {})
         return problem_response(request, Problem(exc.status_code, "http", detail, headers=headers))
+
+    @app.exception_handler(LoopError)
+    async def _loop(request: Request, exc: LoopError) -> JSONResponse:
+        problem = Problem(exc.http_status, exc.code, exc.detail, **exc.extra)
+        return problem_response(request, problem)
 
     @app.exception_handler(DataError)
     async def _data(request: Request, exc: DataError) -> JSONResponse:

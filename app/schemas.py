@@ -8,14 +8,16 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 from pydantic import BaseModel as _PydanticBase
 from pydantic import ConfigDict, Field, StringConstraints, field_validator
 
+from app.enums import JobStatus, JobType, KeyRole, ReviewStatus, Split
+
 # No control characters (NUL would be a database error) and no path separators.
 Name = Annotated[
     str, StringConstraints(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f/\\]+$")
 ]
-Split = Literal["labeled", "unlabeled", "validation"]
-ReviewStatus = Literal["none", "pending", "accepted", "rejected", "corrected"]
-Role = Literal["annotator", "admin"]
+Role = KeyRole
 MAX_RANGE = 16
+MAX_ID = 2_147_483_647  # PostgreSQL INTEGER; larger ids would be a database error, not a 404
+IdField = Annotated[int, Field(ge=1, le=MAX_ID)]
 T = TypeVar("T")
 SafeText = Annotated[str, StringConstraints(max_length=1000, pattern=r"^[^\x00]*$")]
 
@@ -262,6 +264,77 @@ class AuditOut(BaseModel):
     target_id: str | None
     details: dict[str, Any]
     at: dt.datetime
+
+
+# ---------------------------------------------------------------------------- jobs
+class JobParams(TrainingParams):
+    """Optional knobs; each job type reads the ones it understands."""
+
+    sequence_id: IdField | None = Field(None, description="pseudo_label/export: one sequence only")
+    model_version_id: IdField | None = Field(None, description="evaluate: this model version")
+    min_confidence: float | None = Field(None, ge=0.0, le=1.0, description="export filter")
+
+
+class JobCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    type: JobType
+    params: JobParams = Field(default_factory=JobParams)
+    idempotency_key: str | None = Field(None, min_length=1, max_length=200, pattern=r"^[!-~]+$")
+
+
+class Progress(BaseModel):
+    stage: str = "queued"
+    done: int = 0
+    total: int = 0
+    eta_s: float | None = None
+
+
+class JobOut(BaseModel):
+    id: int
+    project_id: int
+    type: JobType
+    params: dict[str, Any]
+    status: JobStatus
+    progress: Progress
+    attempts: int
+    error: str | None
+    result: dict[str, Any]
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    heartbeat_at: dt.datetime | None
+
+
+# ---------------------------------------------------------------------------- review
+class ReviewLinks(BaseModel):
+    scan: str
+    pseudo_labels: str
+    confidence: str
+    votes: str
+
+
+class ReviewItemOut(BaseModel):
+    id: int
+    project_id: int
+    frame_id: int
+    sequence_id: int
+    frame_index: int
+    frame_name: str
+    label_set_id: int
+    priority: float
+    stats: dict[str, Any]
+    status: str
+    claimed_by: int | None
+    lease_expires_at: dt.datetime | None
+    decision: str | None
+    decided_by: int | None
+    decided_at: dt.datetime | None
+    links: ReviewLinks
+
+
+class ReviewPage(BaseModel):
+    items: list[ReviewItemOut]
+    next_cursor: str | None = None
 
 
 class Page(BaseModel, Generic[T]):

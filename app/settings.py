@@ -14,6 +14,14 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+# The concordance defaults, one value for the CLI (``concord pseudo-label``) and a new
+# project of the service. theta 0.9 is the method's published threshold: a kept point is
+# one the teachers are confident and agree on, so a student trained on D^p learns few
+# wrong labels; a lower theta trades precision for coverage and is better chosen per run
+# from a precision target on validation frames (``target_precision``, models/theta_choice).
+DEFAULT_LAMBDA = 0.1
+DEFAULT_THETA = 0.9
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CONCORD_", env_file=None, extra="ignore")
@@ -50,7 +58,7 @@ class Settings(BaseSettings):
     reconcile_interval_s: float = 30.0
     reconcile_stale_after_s: float = 120.0
     review_lease_s: int = 600
-    # Worker part 2 (issue 5): queues, heartbeats, retries, scheduling
+    # Worker: queues, heartbeats, retries, scheduling
     queue_training: str = "training"
     queue_inference: str = "inference"
     # Beat's reconcile and retrain-policy ticks: a queue of their own, so a busy training
@@ -69,7 +77,7 @@ class Settings(BaseSettings):
     review_rare_class_freq: float = 0.01
     demo_sequences: int = 3
     demo_frames: int = 20
-    # Training budget (issue 5). CPU trainings are step-limited, so a step budget keeps the
+    # Training budget. CPU trainings are step-limited, so a step budget keeps the
     # cost of a run fixed as D^l grows; None keeps ``train_epochs``.
     train_steps: int | None = Field(
         None, ge=1, description="Optimiser steps per training run (overrides train_epochs)."
@@ -90,13 +98,17 @@ class Settings(BaseSettings):
         0.8, description="Stand-in reviewer accepts a frame whose kept points agree this much."
     )
 
-    # Data validation (issue 2): |R^T R - I| and |det R - 1| allowed in a rigid pose or Tr;
+    # Data validation: |R^T R - I| and |det R - 1| allowed in a rigid pose or Tr;
     # poses on disk carry ~7 significant digits, so 1e-3 only flags real scale/shear.
     pose_rigid_tol: float = Field(1e-3, gt=0)
 
-    # Engine (issue 3): pseudo-label defaults of the concordance rule
-    concordance_lambda: float = Field(0.1, ge=0, description="Agreement bonus per other teacher.")
-    concordance_theta: float = Field(0.9, description="Confidence below which a point is ignored.")
+    # Engine: pseudo-label defaults of the concordance rule, for the CLI and new projects
+    concordance_lambda: float = Field(
+        DEFAULT_LAMBDA, ge=0, description="Agreement bonus per other teacher."
+    )
+    concordance_theta: float = Field(
+        DEFAULT_THETA, ge=0, le=1, description="Confidence below which a point is ignored."
+    )
 
     log_level: str = "INFO"
 

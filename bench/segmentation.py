@@ -50,11 +50,12 @@ from models.sequence import Sequence, find_sequences
 from models.splits import make_split
 from models.synth.config import SynthConfig
 from models.synth.generate import generate_dataset
-from models.theta_choice import lowest_theta_at_precision
-from models.training import TrainConfig, steps_per_epoch, train
+from models.theta_choice import THETA_GRID, lowest_theta_at_precision
+from models.training import TrainConfig, epochs_for_steps, steps_per_epoch, train, with_window
 
 RESULTS = Path(__file__).resolve().parent / "results"
-THETAS = np.round(np.linspace(0.30, 0.99, 24), 4).astype(np.float32)
+# Candidate thresholds: the product's grid, so the bench chooses theta as the service does.
+THETAS = THETA_GRID
 PL_METHODS = ("concordance", "ct", "ensemble")  # the pseudo-labels the students learn from
 
 
@@ -190,12 +191,6 @@ def network(
     )
 
 
-def with_window(cfg: TrainConfig, past: int, future: int) -> TrainConfig:
-    """``cfg`` with its network's window set (the same encoder and backbone)."""
-    net = NetworkConfig.model_validate({**cfg.network.model_dump(), "past": past, "future": future})
-    return cfg.model_copy(update={"network": net})
-
-
 def single_scan_config(base: TrainConfig, scale: Scale) -> TrainConfig:
     """``base`` (the teachers' config at window 0:0) with the single-scan models' backbone
     overrides (``scale.single_scan_backbone``) applied; ``base`` itself when there are none."""
@@ -280,8 +275,9 @@ def represented_summary(doc: dict[str, Any]) -> dict[str, Any]:
 
 
 def with_steps(c: TrainConfig, refs: list[FrameRef], steps: int) -> TrainConfig:
-    """``c`` with the epochs that give ``refs`` ``steps`` optimisation steps."""
-    return c.model_copy(update={"epochs": max(1, round(steps / steps_per_epoch(c, refs)))})
+    """``c`` with the epochs that give ``refs`` ``steps`` optimisation steps (the product's
+    rule, ``models.training.epochs_for_steps``)."""
+    return c.model_copy(update={"epochs": epochs_for_steps(c, refs, steps)})
 
 
 def pool_seeds(miou: dict[str, float], seeds: tuple[int, ...]) -> dict[str, list[float]]:

@@ -114,9 +114,9 @@ def _vote_entropy(choice: NDArray[np.int64]) -> NDArray[np.float32]:
     return out
 
 
-def vote_stats(choice: NDArray[np.int64], label: NDArray[np.int64]) -> tuple[
-    NDArray[np.uint8], NDArray[np.uint64]
-]:
+def vote_stats(
+    choice: NDArray[np.int64], label: NDArray[np.int64]
+) -> tuple[NDArray[np.uint8], NDArray[np.uint64]]:
     """Votes ``(P,) uint8`` and agreement bitmask ``(P,) uint64`` of ``choice: (T, P)``
     teacher labels (-1 = no vote) for ``label: (P,)``."""
     agree = choice == label[None, :]
@@ -370,3 +370,15 @@ def ensemble(
         strongest=on_label[..., 0].argmax(axis=0).astype(np.int16),
     )
     return pl if theta is None else apply_threshold(pl, theta, ignore_id, num_classes=arr.shape[2])
+
+
+def teacher_disagreement(votes: NDArray[Any], n_teachers: int) -> float:
+    """Teacher disagreement of a frame, the one definition the service stores and ranks by:
+    the mean over its points of the share of the *other* teachers that did not vote for
+    ``k*``, ``1 - (votes - 1) / (T - 1)``, in ``[0, 1]``. ``votes``: (P,) agreement counts
+    ``1..T`` (``PseudoLabels.votes``). 0 for one teacher or an empty frame; with two
+    teachers it is the share of points where they differ."""
+    v = np.asarray(votes, dtype=np.float64).reshape(-1)
+    if n_teachers <= 1 or v.size == 0:
+        return 0.0
+    return float(np.mean(1.0 - np.clip(v - 1.0, 0.0, n_teachers - 1) / (n_teachers - 1)))

@@ -46,6 +46,13 @@ class TrainConfig(BaseModel):
 
     network: NetworkConfig = Field(default_factory=NetworkConfig)
     epochs: int = Field(10, ge=1)
+    steps: int | None = Field(
+        None,
+        ge=1,
+        description="Optimisation step budget; when set it decides the epochs "
+        "(epochs_for_steps) and ``epochs`` is ignored, so a run's cost stays fixed as the "
+        "data grows.",
+    )
     batch_size: int = Field(2, ge=1)
     lr: float = Field(1e-3, gt=0)
     weight_decay: float = Field(0.0, ge=0)
@@ -154,6 +161,54 @@ def epoch_batches(config: TrainConfig, data: list[FrameRef], epoch: int) -> list
     return [np.concatenate([lab_order[s * n_l : (s + 1) * n_l], p]) for s, p in enumerate(ps)]
 
 
+def epochs_for_steps(config: TrainConfig, data: list[FrameRef], steps: int) -> int:
+    """Epochs that give ``data`` about ``steps`` optimisation steps under ``config`` (at least
+    one): the one steps-to-epochs rule (batch mixing included, :func:`steps_per_epoch`)."""
+    return max(1, round(steps / steps_per_epoch(config, data)))
+
+
+def planned_epochs(config: TrainConfig, data: list[FrameRef]) -> int:
+    """Epochs a run of ``config`` on ``data`` trains: from ``steps`` when set, else ``epochs``."""
+    if config.steps is None:
+        return config.epochs
+    return epochs_for_steps(config, data, config.steps)
+
+
+def with_window(cfg: TrainConfig, past: int, future: int, **over: Any) -> TrainConfig:
+    """Copy of ``cfg`` with the network window set (the same encoder and backbone) and any
+    top-level fields of ``over`` that are not ``None`` replaced."""
+    net = NetworkConfig.model_validate({**cfg.network.model_dump(), "past": past, "future": future})
+    return cfg.model_copy(
+        update={"network": net, **{k: v for k, v in over.items() if v is not None}}
+    )
+
+
+def load_train_config(path: Path | None, num_classes: int) -> TrainConfig:
+    """Training config from a YAML or JSON file (defaults without one), K set to
+    ``num_classes``. Raises ``ValueError`` in one line naming the file and the first bad
+    field."""
+    import yaml
+    from pydantic import ValidationError
+
+    doc: dict[str, Any] = {}
+    if path is not None:
+        try:
+            doc = yaml.safe_load(Path(path).read_text("utf-8")) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ValueError(f"{path}: cannot read training config: {exc}") from exc
+        if not isinstance(doc, dict):
+            raise ValueError(f"{path}: training config must be a mapping")
+    net = dict(doc.get("network") or {})
+    net["num_classes"] = num_classes
+    try:
+        return TrainConfig.model_validate({**doc, "network": net})
+    except ValidationError as exc:  # one line naming the first bad field and why
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "config"
+        where = path if path is not None else "config"
+        raise ValueError(f"{where}: invalid training config: {field}: {err['msg']}") from None
+
+
 def evaluate_refs(
     net: torch.nn.Module, ds: WindowDataset, device: torch.device, classmap: ClassMap
 ) -> tuple[dict[str, Any], F32, npt.NDArray[np.int64]]:
@@ -221,7 +276,8 @@ def train(
     net = build_network(config.network).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     per_epoch = steps_per_epoch(config, data)
-    total = per_epoch * config.epochs
+    epochs = planned_epochs(config, data)
+    total = per_epoch * epochs
     sched: torch.optim.lr_scheduler.LRScheduler = (
         torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=config.lr * 0.02)
         if config.schedule == "cosine"
@@ -250,7 +306,7 @@ def train(
     cw = None if weights is None else torch.from_numpy(weights).to(device)
     ckpt = Checkpoint(config.network, classmap.to_yaml(), {}, config.model_dump(mode="json"))
     step = start_epoch * per_epoch
-    for epoch in range(start_epoch, config.epochs):
+    for epoch in range(start_epoch, epochs):
         t0 = time.perf_counter()
         net.train()
         rng = np.random.default_rng([config.seed, epoch, 1])
@@ -289,7 +345,7 @@ def train(
             optimizer=opt.state_dict(),
             scheduler=sched.state_dict(),
         )
-        if checkpoint_path is not None and epoch + 1 < config.epochs:
+        if checkpoint_path is not None and epoch + 1 < epochs:
             save_checkpoint(checkpoint_path, ckpt)
     if val:
         val_ds = WindowDataset(val, config.network, classmap, workers=config.search_workers)

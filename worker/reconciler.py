@@ -7,7 +7,7 @@ A job is *stale* when it is ``queued`` or ``running`` and its last sign of life
   filesystem broker's message consumed by a worker that then died) is simply re-sent;
 * a running job whose worker died (SIGKILL, OOM, machine lost) goes back to ``queued``
   and is re-sent. If its old owner is in fact alive, its next write fails the ownership
-  check (``attempts`` changed at the new claim) and it stops (see :mod:`worker.base`).
+  check (``attempts`` changed at the new claim) and it stops (see :mod:`app.loop.jobs`).
 
 Each re-enqueue touches ``heartbeat_at``, so a job waiting behind a long one gets at most
 one extra message per stale period; duplicates are dropped at claim time.
@@ -20,12 +20,14 @@ import logging
 from typing import Any
 
 from celery import Celery
-from sqlalchemy import func, or_, select, update
+from sqlalchemy import func, select, update
 
 from app.db.session import session_scope
 from app.db.tables import Job, utcnow
+from app.enums import ACTIVE_JOB, JobStatus
+from app.loop.enqueue import RECONCILE_TASK, enqueue_job
 from app.settings import Settings, get_settings
-from worker.celery_app import celery_app, enqueue_job
+from worker.celery_app import celery_app, sender
 
 log = logging.getLogger("concord.reconciler")
 
@@ -37,7 +39,7 @@ def stale_jobs(settings: Settings, now: dt.datetime | None = None) -> list[tuple
     with session_scope(settings.database_url) as s:
         rows = s.execute(
             select(Job.id, Job.type, Job.status)
-            .where(or_(Job.status == "queued", Job.status == "running"))
+            .where(Job.status.in_(ACTIVE_JOB))
             .where(last_seen < cutoff)
             .order_by(Job.id)
         ).all()
@@ -58,13 +60,13 @@ def reconcile(
             res = db.execute(
                 update(Job)
                 .where(Job.id == job_id, Job.status == status, last_seen < cutoff)
-                .values(status="queued", heartbeat_at=utcnow())
+                .values(status=JobStatus.QUEUED.value, heartbeat_at=utcnow())
             )
             won = bool(getattr(res, "rowcount", 0))
         if not won:
             continue
         try:
-            enqueue_job(job_id, job_type, app, s)
+            enqueue_job(job_id, job_type, sender(app), s)
         except Exception as exc:  # broker down: the next tick retries (heartbeat is fresh)
             log.warning("reconciler: could not enqueue job %s: %s", job_id, exc)
             continue
@@ -73,7 +75,7 @@ def reconcile(
     return sent
 
 
-@celery_app.task(name="concord.reconcile", ignore_result=True)
+@celery_app.task(name=RECONCILE_TASK, ignore_result=True)
 def reconcile_task(**_: Any) -> list[int]:
     """The beat entry point."""
     return reconcile()

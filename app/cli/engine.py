@@ -95,40 +95,6 @@ def _setup_torch() -> None:
     torch.set_num_threads(max(1, get_settings().torch_threads))
 
 
-def base_config(path: Path | None, classmap: ClassMap) -> TrainConfig:
-    """Training config from ``--config`` (YAML or JSON), with K set from the class map."""
-    import yaml
-    from pydantic import ValidationError
-
-    from models.training import TrainConfig
-
-    doc: dict[str, Any] = {}
-    if path is not None:
-        try:
-            doc = yaml.safe_load(path.read_text("utf-8")) or {}
-        except (OSError, yaml.YAMLError) as exc:
-            raise ValueError(f"{path}: cannot read training config: {exc}") from exc
-        if not isinstance(doc, dict):
-            raise ValueError(f"{path}: training config must be a mapping")
-    net = dict(doc.get("network") or {})
-    net["num_classes"] = classmap.num_classes
-    try:
-        return TrainConfig.model_validate({**doc, "network": net})
-    except ValidationError as exc:  # one line naming the first bad field and why
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "config"
-        where = path if path is not None else "config"
-        raise ValueError(f"{where}: invalid training config: {field}: {err['msg']}") from None
-
-
-def with_window(cfg: TrainConfig, past: int, future: int, **over: Any) -> TrainConfig:
-    """Copy of ``cfg`` with the network window (and any top-level fields) replaced."""
-    net = cfg.network.model_copy(update={"past": past, "future": future})
-    return cfg.model_copy(
-        update={"network": net, **{k: v for k, v in over.items() if v is not None}}
-    )
-
-
 class _Bar:
     """tqdm bar fed by the training progress callback."""
 
@@ -148,7 +114,8 @@ class _Bar:
             self.bar.close()
 
 
-def _val_refs(val: Path | None, classmap: ClassMap) -> list[FrameRef] | None:
+def _folder_val_refs(val: Path | None) -> list[FrameRef] | None:
+    """The labeled frames of the ``--val`` dataset folder."""
     if val is None:
         return None
     from models.dataset import FrameRef
@@ -162,7 +129,7 @@ def _val_refs(val: Path | None, classmap: ClassMap) -> list[FrameRef] | None:
     return refs
 
 
-def _train_one(
+def _fit(
     cfg: TrainConfig,
     refs: list[FrameRef],
     classmap: ClassMap,
@@ -172,30 +139,15 @@ def _train_one(
     progress: Progress,
     init: Path | None = None,
 ) -> dict[str, Any]:
-    from models.checkpoint import load_checkpoint, save_checkpoint
-    from models.training import train
+    """:func:`app.loop.training.fit` into ``out`` (resumed or kept when already there)."""
+    from app.loop.training import fit
+    from models.checkpoint import load_checkpoint
 
-    resume = None
-    if out.is_file():  # resume an interrupted run of the same config
-        old = load_checkpoint(out)
-        if old.network == cfg.network and old.epoch < cfg.epochs:
-            resume = old
-        elif old.network == cfg.network and old.epoch >= cfg.epochs and "val_miou" in old.metrics:
-            typer.echo(f"{out}: already trained, kept", err=True)
-            return old.metrics
-    ckpt = train(
-        cfg,
-        refs,
-        classmap,
-        val=val,
-        split=split,
-        progress=progress,
-        resume=resume,
-        checkpoint_path=out,
-        init=load_checkpoint(init) if init is not None and resume is None else None,
-    )
-    save_checkpoint(out, ckpt)
-    return ckpt.metrics
+    warm = load_checkpoint(init) if init is not None else None
+    done = fit(cfg, refs, classmap, val=val, progress=progress, init=warm, out=out, split=split)
+    if done.kept:
+        typer.echo(f"{out}: already trained, kept", err=True)
+    return done.checkpoint.metrics
 
 
 # ---------------------------------------------------------------------------- commands
@@ -227,12 +179,13 @@ def train_teachers_cmd(
     from models.classmap import ClassMap
     from models.sequence import find_sequences
     from models.splits import AbsentClassWarning, make_split, parse_frame_list
+    from models.training import load_train_config, with_window
 
     _setup_torch()
     cm = ClassMap.resolve(class_map)
     seqs = find_sequences(data)
     rs = parse_ranges(ranges)
-    base = base_config(config, cm)  # a bad config fails before any work or warning
+    base = load_train_config(config, cm.num_classes)  # fails before any work or warning
     import warnings
 
     with warnings.catch_warnings(record=True) as caught:
@@ -244,7 +197,7 @@ def train_teachers_cmd(
         typer.echo(f"warning: {w.message}", err=True)
     if not split.labeled:
         raise fail("no labeled frames in the split")
-    val_refs = _val_refs(val, cm)
+    val_refs = _folder_val_refs(val)
     out.mkdir(parents=True, exist_ok=True)
     teachers = []
     for n in rs:
@@ -257,7 +210,7 @@ def train_teachers_cmd(
             device=_settings_device(device),
         )
         path = out / f"teacher-p{cfg.network.past}-f{cfg.network.future}.pt"
-        metrics = _train_one(
+        metrics = _fit(
             cfg,
             split.labeled,
             cm,
@@ -480,8 +433,15 @@ def train_student_cmd(
                 refs.append(FrameRef(seq.root, i, labels=p.labels, confidence=p.confidence))
     if not refs:
         raise fail(f"{data}: no frame is labeled or pseudo-labeled by {pseudo_labels}")
+    from models.training import load_train_config, with_window
+
     cfg = with_window(
-        base_config(config, cm), past, 0, epochs=epochs, seed=seed, device=_settings_device(device)
+        load_train_config(config, cm.num_classes),
+        past,
+        0,
+        epochs=epochs,
+        seed=seed,
+        device=_settings_device(device),
     )
     out.mkdir(parents=True, exist_ok=True)
     split = {
@@ -492,7 +452,7 @@ def train_student_cmd(
     }
     path = out / STUDENT_FILE
     bar = _Bar(f"student {cfg.network.window_name}")
-    metrics = _train_one(cfg, refs, cm, path, _val_refs(val, cm), split, bar, init)
+    metrics = _fit(cfg, refs, cm, path, _folder_val_refs(val), split, bar, init)
     extra = f", val mIoU {metrics['val_miou']:.3f}" if metrics.get("val_miou") is not None else ""
     typer.echo(f"wrote {path} ({len(refs)} frames{extra})")
 

@@ -19,7 +19,9 @@ from sqlalchemy import ColumnElement, exists, or_, select
 from sqlalchemy.orm import Session
 
 from app.db.tables import FrameRow, Job, LabelSet, LabelSetFrame
+from app.enums import JobStatus, LabelSetKind
 from app.storage import BlobStore
+from models.concordance import teacher_disagreement
 
 
 def create_label_set(
@@ -61,7 +63,7 @@ def label_set_manifest(ls: LabelSet) -> dict[str, Any]:
     }
 
 
-def frame_stats(
+def frame_summary(
     labels: npt.NDArray[np.uint32],
     confidence: npt.NDArray[np.float32] | None,
     votes: npt.NDArray[np.uint8] | None,
@@ -69,8 +71,9 @@ def frame_stats(
     n_teachers: int | None = None,
 ) -> dict[str, Any]:
     """Summary of one frame: mean confidence, coverage (share with ``c >= theta``),
-    disagreement (share of points where not all ``n_teachers`` voted ``k*``, i.e.
-    ``votes < T``) and the semantic-id histogram ``{id: count}`` (instance bits dropped).
+    teacher disagreement (:func:`models.concordance.teacher_disagreement`, the same value
+    the review priority uses) and the semantic-id histogram ``{id: count}`` (instance bits
+    dropped).
 
     ``labels``: (N,) uint32 raw ids; ``confidence``: (N,) float32; ``votes``: (N,) uint8
     agreement counts."""
@@ -87,7 +90,7 @@ def frame_stats(
         if theta is not None:
             stats["coverage"] = float((confidence >= theta).mean())
     if votes is not None and votes.size and n_teachers is not None:
-        stats["disagreement"] = float((votes < n_teachers).mean())
+        stats["disagreement"] = teacher_disagreement(votes, n_teachers)
     return stats
 
 
@@ -121,7 +124,7 @@ def write_label_set_frame(
     if conf is not None and conf.shape != (n,):
         raise ValueError(f"confidence has {conf.size} entries for {n} points")
     vts = None if votes is None else _agreement_counts(votes, n, n_teachers)
-    stats = frame_stats(lab, conf, vts, theta, n_teachers)
+    stats = frame_summary(lab, conf, vts, theta, n_teachers)
     row = session.scalar(
         select(LabelSetFrame).where(
             LabelSetFrame.label_set_id == label_set_id, LabelSetFrame.frame_id == frame_id
@@ -175,7 +178,7 @@ def read_confidence(store: BlobStore, row: LabelSetFrame) -> npt.NDArray[np.floa
 def is_complete() -> ColumnElement[bool]:
     """SQL condition: the label set is whole, i.e. written by a job that succeeded (or by
     no job). A queued, running, cancelled or failed job's set may hold only some frames."""
-    done = exists().where(Job.id == LabelSet.job_id, Job.status == "succeeded")
+    done = exists().where(Job.id == LabelSet.job_id, Job.status == JobStatus.SUCCEEDED)
     return or_(LabelSet.job_id.is_(None), done)
 
 
@@ -183,7 +186,9 @@ def latest_complete_pseudo_set(session: Session, project_id: int) -> int | None:
     """Id of the project's newest complete pseudo label set (``None``: there is none)."""
     ls = session.scalar(
         select(LabelSet.id)
-        .where(LabelSet.project_id == project_id, LabelSet.kind == "pseudo", is_complete())
+        .where(
+            LabelSet.project_id == project_id, LabelSet.kind == LabelSetKind.PSEUDO, is_complete()
+        )
         .order_by(LabelSet.id.desc())
         .limit(1)
     )
@@ -206,7 +211,7 @@ def latest_pseudo(
             select(LabelSetFrame, LabelSet)
             .join(LabelSet, LabelSetFrame.label_set_id == LabelSet.id)
             .where(
-                LabelSet.kind == "pseudo",
+                LabelSet.kind == LabelSetKind.PSEUDO,
                 LabelSetFrame.frame_id.in_(frame_ids[start : start + IN_CHUNK]),
             )
             .order_by(LabelSet.created_at.desc(), LabelSet.id.desc())

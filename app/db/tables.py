@@ -31,17 +31,31 @@ from sqlalchemy import (
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from app.enums import (
+    Decision,
+    JobStatus,
+    KeyRole,
+    LabelSetKind,
+    ModelRole,
+    ReviewItemStatus,
+    ReviewStatus,
+    Split,
+    TaskType,
+    values,
+)
+from app.settings import DEFAULT_LAMBDA, DEFAULT_THETA
+
 BLOB_ID_LEN = 64  # sha256 hex
 
-SPLITS = ("labeled", "unlabeled", "validation")
-REVIEW_STATUSES = ("none", "pending", "accepted", "rejected", "corrected")
-LABEL_SET_KINDS = ("human", "pseudo")
-JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
-MODEL_ROLES = ("teacher", "student")
-REVIEW_ITEM_STATUSES = ("open", "claimed", "decided")
-REVIEW_DECISIONS = ("accept", "reject", "correct")
-ROLES = ("annotator", "admin")
-TASK_TYPES = ("segmentation", "detection")
+SPLITS = values(Split)
+REVIEW_STATUSES = values(ReviewStatus)
+LABEL_SET_KINDS = values(LabelSetKind)
+JOB_STATUSES = values(JobStatus)
+MODEL_ROLES = values(ModelRole)
+REVIEW_ITEM_STATUSES = values(ReviewItemStatus)
+REVIEW_DECISIONS = values(Decision)
+ROLES = values(KeyRole)
+TASK_TYPES = values(TaskType)
 
 
 def utcnow() -> dt.datetime:
@@ -96,12 +110,14 @@ class Project(Base):
     name: Mapped[str] = mapped_column(String(200), unique=True)
     class_map_name: Mapped[str] = mapped_column(String(200))
     class_map_yaml: Mapped[str] = mapped_column(Text)
-    task_type: Mapped[str] = mapped_column(_enum(TASK_TYPES, "task_type"), default="segmentation")
+    task_type: Mapped[str] = mapped_column(
+        _enum(TASK_TYPES, "task_type"), default=TaskType.SEGMENTATION.value
+    )
     teacher_ranges: Mapped[list[Any]] = mapped_column(JSON, default=lambda: [1, 2, 3])
     student_past: Mapped[int] = mapped_column(Integer, default=2)
     student_future: Mapped[int] = mapped_column(Integer, default=0)
-    lambda_: Mapped[float] = mapped_column("lambda", Float, default=0.1)
-    theta: Mapped[float] = mapped_column(Float, default=0.5)
+    lambda_: Mapped[float] = mapped_column("lambda", Float, default=DEFAULT_LAMBDA)
+    theta: Mapped[float] = mapped_column(Float, default=DEFAULT_THETA)
     retrain_after_n_accepted: Mapped[int | None] = mapped_column(Integer, nullable=True)
     retrain_cron: Mapped[str | None] = mapped_column(String(100), nullable=True)
     # Defaults merged into every retraining job's params (app.schemas.TrainingParams).
@@ -156,9 +172,9 @@ class FrameRow(Base):
     pose: Mapped[list[Any]] = mapped_column(JSON)
     time_s: Mapped[float | None] = mapped_column(Float, nullable=True)
     label_blob: Mapped[str | None] = mapped_column(String(BLOB_ID_LEN), nullable=True)
-    split: Mapped[str] = mapped_column(_enum(SPLITS, "split"), default="unlabeled")
+    split: Mapped[str] = mapped_column(_enum(SPLITS, "split"), default=Split.UNLABELED.value)
     review_status: Mapped[str] = mapped_column(
-        _enum(REVIEW_STATUSES, "review_status"), default="none"
+        _enum(REVIEW_STATUSES, "review_status"), default=ReviewStatus.NONE.value
     )
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
@@ -200,7 +216,9 @@ class Job(Base):
     )
     type: Mapped[str] = mapped_column(String(32))
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
-    status: Mapped[str] = mapped_column(_enum(JOB_STATUSES, "job_status"), default="queued")
+    status: Mapped[str] = mapped_column(
+        _enum(JOB_STATUSES, "job_status"), default=JobStatus.QUEUED.value
+    )
     # {stage, done, total, eta_s}
     progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
@@ -250,7 +268,8 @@ class LabelSetFrame(Base):
     votes_blob: Mapped[str | None] = mapped_column(String(BLOB_ID_LEN), nullable=True)
     mean_confidence: Mapped[float | None] = mapped_column(Float, nullable=True)
     coverage: Mapped[float | None] = mapped_column(Float, nullable=True)
-    disagreement: Mapped[float | None] = mapped_column(Float, nullable=True)  # share votes < T
+    # models.concordance.teacher_disagreement
+    disagreement: Mapped[float | None] = mapped_column(Float, nullable=True)
     class_histogram: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
@@ -288,7 +307,7 @@ class ReviewItem(Base):
     priority: Mapped[float] = mapped_column(Float)
     stats: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     status: Mapped[str] = mapped_column(
-        _enum(REVIEW_ITEM_STATUSES, "review_item_status"), default="open"
+        _enum(REVIEW_ITEM_STATUSES, "review_item_status"), default=ReviewItemStatus.OPEN.value
     )
     claimed_by: Mapped[int | None] = mapped_column(
         ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True

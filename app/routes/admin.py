@@ -10,9 +10,9 @@ from sqlalchemy import select
 from app.auth import KeyRequestError, create_key, revoke_key
 from app.db.audit import record
 from app.db.tables import ApiKey, AuditLog
-from app.deps import MAX_ID, Admin, SessionDep
+from app.deps import Admin, SessionDep
 from app.problems import Problem, not_found
-from app.schemas import AuditOut, KeyCreate, KeyCreated, KeyOut, Page
+from app.schemas import MAX_ID, AuditOut, KeyCreate, KeyCreated, KeyOut, Page
 
 router = APIRouter(prefix="/admin", tags=["admin"])
 KeyId = Annotated[int, Path(ge=1, le=MAX_ID, description="API key id")]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -22,7 +21,6 @@ from app.auth import Principal
 from app.db.audit import record
 from app.db.tables import FrameRow, Project
 from app.deps import (
-    MAX_ID,
     Annotator,
     FrameIndex,
     MetricsDep,
@@ -32,9 +30,9 @@ from app.deps import (
     StoreDep,
 )
 from app.problems import Problem, not_found
-from app.routes.projects import project_class_map
-from app.routes.sequences import visible_sequence
-from app.schemas import FrameOut, Page
+from app.responses import OCTET, blob_response
+from app.schemas import MAX_ID, FrameOut, Page
+from app.scoping import get_frame, project_class_map, visible_sequence
 from app.storage import CHUNK, BlobStore
 from app.upload import check_declared_length, data_problem, too_large
 from models.checks import nonrigid_indices
@@ -45,7 +43,6 @@ from models.formats.semantickitti import read_label
 from models.validation import check_scan
 
 router = APIRouter(tags=["frames"])
-OCTET = "application/octet-stream"
 
 
 def frame_out(f: FrameRow) -> FrameOut:
@@ -62,36 +59,6 @@ def frame_out(f: FrameRow) -> FrameOut:
         review_status=f.review_status,
         scan_url=f"{base}/scan",
         label_url=f"{base}/label" if f.label_blob else None,
-    )
-
-
-def get_frame(session: Session, sequence_id: int, index: int) -> FrameRow:
-    f = session.scalar(
-        select(FrameRow).where(FrameRow.sequence_id == sequence_id, FrameRow.index == index)
-    )
-    if f is None:
-        raise not_found(f"frame {index} of sequence", sequence_id)
-    return f
-
-
-def attachment(filename: str) -> str:
-    """A ``Content-Disposition`` value; names from archives are reduced to safe characters."""
-    safe = re.sub(r"[^A-Za-z0-9._-]", "_", filename)[:200] or "download"
-    return f'attachment; filename="{safe}"'
-
-
-def blob_response(
-    store: BlobStore, blob_id: str, filename: str, media_type: str = OCTET
-) -> StreamingResponse:
-    """Stream a blob as a download named ``filename``."""
-    return StreamingResponse(
-        store.iter_chunks(blob_id),
-        media_type=media_type,
-        headers={
-            "Content-Disposition": attachment(filename),
-            "Content-Length": str(store.size(blob_id)),
-            "ETag": f'"{blob_id}"',
-        },
     )
 
 

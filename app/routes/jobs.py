@@ -2,64 +2,26 @@
 
 from __future__ import annotations
 
-import datetime as dt
-from typing import Annotated, Any, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Response
-from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import select, update
+from sqlalchemy import select
 
-from app.db.tables import FrameRow, Job, ModelVersion, SequenceRow, utcnow
-from app.deps import MAX_ID, Admin, Annotator, ProjectId, SessionDep, visible_project
-from app.problems import conflict, invalid, not_found
-from app.schemas import Page, TrainingParams
+from app.db.tables import FrameRow, Job, ModelVersion, SequenceRow
+from app.deps import Admin, Annotator, ProjectId, SessionDep, SettingsDep
+from app.enums import FINISHED_JOB, JobStatus, JobType, Split
+from app.loop.enqueue import try_enqueue
+from app.loop.jobs import cancel_job as cancel_job_row
+from app.loop.jobs import create_job_row
+from app.loop.retrain import create_retrain_job
+from app.problems import conflict, invalid
+from app.schemas import MAX_ID, JobCreate, JobOut, JobParams, Page, Progress
+from app.scoping import visible_job, visible_project
 
 router = APIRouter(tags=["jobs"])
 
-JobType = Literal[
-    "train_teachers", "pseudo_label", "train_student", "evaluate", "export", "retrain"
-]
-JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="Job id")]
-Id = Annotated[int, Field(ge=1, le=MAX_ID)]
-
-
-class JobParams(TrainingParams):
-    """Optional knobs; each job type reads the ones it understands."""
-
-    sequence_id: Id | None = Field(None, description="pseudo_label/export: one sequence only")
-    model_version_id: Id | None = Field(None, description="evaluate: this model version")
-    min_confidence: float | None = Field(None, ge=0.0, le=1.0, description="export filter")
-
-
-class JobCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    type: JobType
-    params: JobParams = Field(default_factory=JobParams)
-    idempotency_key: str | None = Field(None, min_length=1, max_length=200, pattern=r"^[!-~]+$")
-
-
-class Progress(BaseModel):
-    stage: str = "queued"
-    done: int = 0
-    total: int = 0
-    eta_s: float | None = None
-
-
-class JobOut(BaseModel):
-    id: int
-    project_id: int
-    type: str
-    params: dict[str, Any]
-    status: str
-    progress: Progress
-    attempts: int
-    error: str | None
-    result: dict[str, Any]
-    created_at: dt.datetime
-    started_at: dt.datetime | None
-    finished_at: dt.datetime | None
-    heartbeat_at: dt.datetime | None
+TRAINING_JOBS = (JobType.TRAIN_TEACHERS, JobType.TRAIN_STUDENT, JobType.RETRAIN)
 
 
 def job_out(job: Job) -> JobOut:
@@ -99,14 +61,14 @@ def _check_refs(session: SessionDep, project_id: int, params: JobParams) -> None
             )
 
 
-def _labeled_frames(session: SessionDep, project_id: int) -> int:
+def _has_labeled_frames(session: SessionDep, project_id: int) -> bool:
     q = (
         select(FrameRow.id)
         .join(SequenceRow, FrameRow.sequence_id == SequenceRow.id)
-        .where(SequenceRow.project_id == project_id, FrameRow.split == "labeled")
+        .where(SequenceRow.project_id == project_id, FrameRow.split == Split.LABELED)
         .limit(1)
     )
-    return len(session.scalars(q).all())
+    return session.scalar(q) is not None
 
 
 @router.post("/projects/{project_id}/jobs", status_code=201, response_model=JobOut)
@@ -116,6 +78,7 @@ def create_job(
     session: SessionDep,
     principal: Admin,
     response: Response,
+    settings: SettingsDep,
 ) -> JobOut:
     """Create a job row, commit it, then enqueue its id (the broker only carries the id).
 
@@ -123,35 +86,27 @@ def create_job(
 
     A repeated ``idempotency_key`` returns the existing job (200) instead of a new one.
     """
-    from worker.celery_app import create_job_row, try_enqueue
-
     visible_project(session, principal, project_id)
     _check_refs(session, project_id, body.params)
-    if body.type in ("train_teachers", "train_student", "retrain") and not _labeled_frames(
-        session, project_id
-    ):
+    if body.type in TRAINING_JOBS and not _has_labeled_frames(session, project_id):
         raise conflict(f"project {project_id} has no labeled frames to train on")
     params = body.params.model_dump(exclude_none=True)
-    job, created = create_job_row(session, project_id, body.type, params, body.idempotency_key)
+    if body.type == JobType.RETRAIN:
+        job, created = create_retrain_job(session, project_id, params, body.idempotency_key)
+    else:
+        job, created = create_job_row(session, project_id, body.type, params, body.idempotency_key)
     session.commit()
     if created:
-        try_enqueue(job.id, job.type)
+        try_enqueue(job.id, job.type, settings=settings)
     else:
         response.status_code = 200
     return job_out(job)
 
 
-def _visible_job(session: SessionDep, principal: Annotator, job_id: int) -> Job:
-    job = session.get(Job, job_id)
-    if job is None or not principal.can_see(job.project_id):
-        raise not_found("job", job_id)
-    return job
-
-
 @router.get("/jobs/{job_id}", response_model=JobOut)
 def get_job(job_id: JobId, session: SessionDep, principal: Annotator) -> JobOut:
     """Status, progress (stage, done/total, ETA), attempts, error and result of a job."""
-    return job_out(_visible_job(session, principal, job_id))
+    return job_out(visible_job(session, principal, job_id))
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobOut)
@@ -160,17 +115,10 @@ def cancel_job(job_id: JobId, session: SessionDep, principal: Admin) -> JobOut:
 
     Cancelling a cancelled job is a no-op; a finished one is a 409.
     """
-    job = _visible_job(session, principal, job_id)
-    if job.status in ("succeeded", "failed"):
+    job = visible_job(session, principal, job_id)
+    if job.status in FINISHED_JOB:
         raise conflict(f"job {job_id} already {job.status}", job_status=job.status)
-    session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.status.in_(("queued", "running")))
-        .values(status="cancelled", finished_at=utcnow())
-    )
-    session.commit()
-    session.refresh(job)
-    if job.status != "cancelled":  # finished between the read and the update
+    if not cancel_job_row(session, job):  # finished between the read and the update
         raise conflict(f"job {job_id} already {job.status}", job_status=job.status)
     return job_out(job)
 

@@ -7,14 +7,13 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
-from sqlalchemy.orm import Session
 
-from app.auth import Principal
 from app.db.tables import ModelVersion
-from app.deps import Admin, ModelId, ProjectId, SessionDep, StoreDep, visible_project
+from app.deps import Admin, ModelId, ProjectId, SessionDep, StoreDep
 from app.problems import not_found
-from app.routes.frames import OCTET, blob_response
+from app.responses import OCTET, blob_response
 from app.schemas import ModelVersionOut
+from app.scoping import visible_model, visible_project
 
 router = APIRouter(tags=["models"])
 
@@ -33,13 +32,6 @@ def model_out(m: ModelVersion) -> ModelVersionOut:
         job_id=m.job_id,
         created_at=m.created_at,
     )
-
-
-def visible_model(session: Session, principal: Principal, model_id: int) -> ModelVersion:
-    m = session.get(ModelVersion, model_id)
-    if m is None or not principal.can_see(m.project_id):
-        raise not_found("model version", model_id)
-    return m
 
 
 @router.get("/projects/{project_id}/models", response_model=list[ModelVersionOut])

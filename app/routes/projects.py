@@ -9,9 +9,10 @@ from sqlalchemy import func, select, update
 
 from app.db.audit import record
 from app.db.tables import FrameRow, Project, SequenceRow, utcnow
-from app.deps import Admin, Annotator, ProjectId, SessionDep, visible_project
+from app.deps import Admin, Annotator, ProjectId, SessionDep, SettingsDep
 from app.problems import Problem, conflict
 from app.schemas import ProjectCreate, ProjectOut, ProjectSettings, SplitRequest, SplitResult
+from app.scoping import visible_project
 from models.classmap import ClassMap
 from models.errors import DataError
 
@@ -40,11 +41,6 @@ def project_out(p: Project) -> ProjectOut:
     )
 
 
-def project_class_map(p: Project) -> ClassMap:
-    """The project's class map, parsed from the YAML stored with it."""
-    return ClassMap.from_yaml_text(p.class_map_yaml, name=p.class_map_name)
-
-
 CLEARABLE = frozenset({"retrain_after_n_accepted", "retrain_cron", "retrain_params"})
 
 
@@ -69,7 +65,10 @@ def _apply_settings(p: Project, body: ProjectSettings) -> None:
     response_model_by_alias=True,
     summary="Create a project (global admin)",
 )
-def create_project(body: ProjectCreate, session: SessionDep, principal: Admin) -> ProjectOut:
+def create_project(
+    body: ProjectCreate, session: SessionDep, settings: SettingsDep, principal: Admin
+) -> ProjectOut:
+    """A new project; lambda and theta default to the CLI's (``CONCORD_CONCORDANCE_*``)."""
     if not principal.is_global:
         raise Problem(403, "forbidden", "only a global admin key may create projects")
     if body.class_map == "custom":
@@ -103,6 +102,8 @@ def create_project(body: ProjectCreate, session: SessionDep, principal: Admin) -
         class_map_name=cmap_name,
         class_map_yaml=yaml_text,
         task_type=body.task_type,
+        lambda_=settings.concordance_lambda,
+        theta=settings.concordance_theta,
         retrain_params={},
         review_settings={},
     )

@@ -1,85 +1,36 @@
-"""The review queue: most doubtful pseudo-labeled frames first, claimed with a lease.
+"""The review queue over HTTP: most doubtful pseudo-labeled frames first, claimed with a
+lease; decisions and their effect on the frame are :mod:`app.loop.review`'s.
 
-Order: ``priority`` descending (see :mod:`app.review_priority` and ``docs/SERVICE.md``),
+Order: ``priority`` descending (see :mod:`app.loop.review` and ``docs/SERVICE.md``),
 then item id ascending; the cursor is the last item's ``priority:id``. Items are listed
-while undecided and not under another reviewer's live lease.
-
-Decisions (idempotent: repeating the same decision returns the same result, a different
-one is a 409):
-
-* ``accept``: the pseudo-label becomes the frame's human-verified label; the frame joins
-  ``D^l`` (split ``labeled``).
-* ``reject``: the frame leaves ``D^p`` and stays in ``D^u`` (split ``unlabeled``).
-* ``correct``: an uploaded ``.label`` (uint32 raw ids, one per point) becomes the frame's
-  label in ``D^l``.
-
-Every claim, release and decision is written to the audit log. After a decision the
-retraining policy is checked, so the count trigger fires at once.
+while undecided and not under another reviewer's live lease. After a decision the
+retraining policy (:mod:`app.loop.retrain`) is checked, so the count trigger fires at once.
 """
 
 from __future__ import annotations
 
-import datetime as dt
-from typing import Annotated, Any, Literal
+import logging
+from typing import Annotated
 
-import numpy as np
 from fastapi import APIRouter, File, Path, Query, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import Response
-from pydantic import BaseModel
+from fastapi.responses import StreamingResponse
 from sqlalchemy import and_, or_, select
 
-from app.db.audit import record
-from app.db.tables import FrameRow, LabelSetFrame, Project, ReviewItem, utcnow
-from app.deps import (
-    MAX_ID,
-    Annotator,
-    ProjectId,
-    SessionDep,
-    SettingsDep,
-    StoreDep,
-    visible_project,
-)
-from app.problems import Problem, conflict, invalid, not_found
-from models.classmap import ClassMap
-from models.errors import DataError
+from app.db.tables import FrameRow, LabelSetFrame, ReviewItem, utcnow
+from app.deps import Annotator, ProjectId, SessionDep, SettingsDep, StoreDep
+from app.enums import Decision, ReviewItemStatus
+from app.loop import review
+from app.loop.retrain import maybe_schedule_retrain
+from app.problems import invalid, not_found
+from app.responses import NPY, blob_response
+from app.schemas import MAX_ID, ReviewItemOut, ReviewLinks, ReviewPage
+from app.scoping import visible_project, visible_review_item
 
+log = logging.getLogger("concord.api")
 router = APIRouter(tags=["review"])
 
 ItemId = Annotated[int, Path(ge=1, le=MAX_ID, description="Review item id")]
-Decision = Literal["accept", "reject", "correct"]
-NEW_STATUS = {"accept": "accepted", "reject": "rejected", "correct": "corrected"}
-
-
-class ReviewLinks(BaseModel):
-    scan: str
-    pseudo_labels: str
-    confidence: str
-    votes: str
-
-
-class ReviewItemOut(BaseModel):
-    id: int
-    project_id: int
-    frame_id: int
-    sequence_id: int
-    frame_index: int
-    frame_name: str
-    label_set_id: int
-    priority: float
-    stats: dict[str, Any]
-    status: str
-    claimed_by: int | None
-    lease_expires_at: dt.datetime | None
-    decision: str | None
-    decided_by: int | None
-    decided_at: dt.datetime | None
-    links: ReviewLinks
-
-
-class ReviewPage(BaseModel):
-    items: list[ReviewItemOut]
-    next_cursor: str | None = None
 
 
 def _out(request: Request, item: ReviewItem, frame: FrameRow, lsf: LabelSetFrame) -> ReviewItemOut:
@@ -140,10 +91,10 @@ def review_queue(
         select(ReviewItem, FrameRow, LabelSetFrame)
         .join(FrameRow, ReviewItem.frame_id == FrameRow.id)
         .join(LabelSetFrame, ReviewItem.label_set_frame_id == LabelSetFrame.id)
-        .where(ReviewItem.project_id == project_id, ReviewItem.status != "decided")
+        .where(ReviewItem.project_id == project_id, ReviewItem.status != ReviewItemStatus.DECIDED)
         .where(
             or_(
-                ReviewItem.status == "open",
+                ReviewItem.status == ReviewItemStatus.OPEN,
                 ReviewItem.lease_expires_at < now,
                 ReviewItem.claimed_by == principal.key_id,
             )
@@ -163,37 +114,19 @@ def review_queue(
     return ReviewPage(items=items, next_cursor=nxt)
 
 
-def _item(
-    session: SessionDep, principal: Annotator, item_id: int, lock: bool = False
-) -> ReviewItem:
-    item = session.get(ReviewItem, item_id, with_for_update=lock)
-    if item is None or not principal.can_see(item.project_id):
-        raise not_found("review item", item_id)
-    return item
-
-
 def _full(request: Request, session: SessionDep, item: ReviewItem) -> ReviewItemOut:
     frame = session.get(FrameRow, item.frame_id)
     lsf = session.get(LabelSetFrame, item.label_set_frame_id)
-    assert frame is not None and lsf is not None
+    if frame is None or lsf is None:
+        raise not_found("frame of review item", item.id)
     return _out(request, item, frame, lsf)
-
-
-def _held_by_other(item: ReviewItem, key_id: int, now: dt.datetime) -> bool:
-    return (
-        item.status == "claimed"
-        and item.claimed_by is not None
-        and item.claimed_by != key_id
-        and item.lease_expires_at is not None
-        and item.lease_expires_at > now
-    )
 
 
 @router.get("/review-items/{item_id}", response_model=ReviewItemOut)
 def get_item(
     item_id: ItemId, request: Request, session: SessionDep, principal: Annotator
 ) -> ReviewItemOut:
-    return _full(request, session, _item(session, principal, item_id))
+    return _full(request, session, visible_review_item(session, principal, item_id))
 
 
 @router.post("/review-items/{item_id}/claim", response_model=ReviewItemOut)
@@ -208,20 +141,8 @@ def claim(
 
     409 while another reviewer's lease is live, or when the item is already decided.
     """
-    item = _item(session, principal, item_id, lock=True)
-    now = utcnow()
-    if item.status == "decided":
-        raise conflict(f"review item {item_id} is already decided", decision=item.decision)
-    if _held_by_other(item, principal.key_id, now):
-        raise conflict(
-            f"review item {item_id} is claimed by another reviewer",
-            lease_expires_at=item.lease_expires_at.isoformat() if item.lease_expires_at else None,
-        )
-    item.status = "claimed"
-    item.claimed_by = principal.key_id
-    item.lease_expires_at = now + dt.timedelta(seconds=settings.review_lease_s)
-    record(session, principal.key_id, "review.claim", "review_item", item.id)
-    session.flush()
+    item = visible_review_item(session, principal, item_id, lock=True)
+    review.claim(session, item, principal.key_id, settings.review_lease_s)
     return _full(request, session, item)
 
 
@@ -230,39 +151,9 @@ def release(
     item_id: ItemId, request: Request, session: SessionDep, principal: Annotator
 ) -> ReviewItemOut:
     """Give the lease back (only its holder or an admin); releasing an open item is a no-op."""
-    item = _item(session, principal, item_id, lock=True)
-    if item.status == "claimed":
-        if item.claimed_by != principal.key_id and not principal.is_admin:
-            raise conflict(f"review item {item_id} is claimed by another reviewer")
-        item.status = "open"
-        item.claimed_by = None
-        item.lease_expires_at = None
-        record(session, principal.key_id, "review.release", "review_item", item.id)
-    session.flush()
+    item = visible_review_item(session, principal, item_id, lock=True)
+    review.release(session, item, principal.key_id, principal.is_admin)
     return _full(request, session, item)
-
-
-def _validate_label(data: bytes, frame: FrameRow, cmap: ClassMap, name: str) -> np.ndarray:
-    if len(data) % 4:
-        raise Problem(
-            422,
-            "label-size",
-            f"{name}: {len(data)} bytes is not a multiple of 4 (uint32 labels)",
-            member=name,
-        )
-    raw = np.frombuffer(data, dtype="<u4")
-    if len(raw) != frame.point_count:
-        raise Problem(
-            422,
-            "label-count",
-            f"{name}: {len(raw)} labels for {frame.point_count} points",
-            member=name,
-        )
-    try:
-        cmap.to_train(raw.astype(np.uint32), name)
-    except DataError as exc:
-        raise Problem(422, exc.code, str(exc), member=name) from None
-    return raw
 
 
 def _decide(
@@ -275,65 +166,19 @@ def _decide(
     label: bytes | None = None,
     label_name: str = "label",
 ) -> ReviewItemOut:
-    item = _item(session, principal, item_id, lock=True)
-    now = utcnow()
-    if item.status == "decided":
-        if item.decision == decision and (decision != "correct" or _same_label(item, label)):
-            return _full(request, session, item)  # idempotent repeat
-        raise conflict(
-            f"review item {item_id} already decided: {item.decision}", decision=item.decision
-        )
-    if _held_by_other(item, principal.key_id, now):
-        raise conflict(f"review item {item_id} is claimed by another reviewer")
-    frame = session.get(FrameRow, item.frame_id, with_for_update=True)
-    lsf = session.get(LabelSetFrame, item.label_set_frame_id)
-    if frame is None or lsf is None:
-        raise not_found("frame of review item", item_id)
-    if decision == "correct":
-        assert label is not None
-        project = session.get(Project, item.project_id)
-        assert project is not None
-        cmap = ClassMap.from_yaml_text(project.class_map_yaml, name=project.class_map_name)
-        raw = _validate_label(label, frame, cmap, label_name)
-        blob = store.put_bytes(raw.astype("<u4").tobytes())
-        item.corrected_label_blob = blob
-        frame.label_blob, frame.split = blob, "labeled"
-    elif decision == "accept":
-        frame.label_blob, frame.split = lsf.label_blob, "labeled"
-    frame.review_status = NEW_STATUS[decision]
-    item.status, item.decision = "decided", decision
-    item.decided_by, item.decided_at = principal.key_id, now
-    item.lease_expires_at = None
-    record(
-        session,
-        principal.key_id,
-        f"review.{decision}",
-        "review_item",
-        item.id,
-        frame_id=frame.id,
-        label_set_frame_id=lsf.id,
-    )
+    item = visible_review_item(session, principal, item_id, lock=True)
+    review.decide(session, store, item, decision, principal.key_id, label, label_name)
     session.commit()
     _check_policy(request, item.project_id)
     return _full(request, session, item)
 
 
-def _same_label(item: ReviewItem, label: bytes | None) -> bool:
-    import hashlib
-
-    return label is not None and hashlib.sha256(label).hexdigest() == item.corrected_label_blob
-
-
 def _check_policy(request: Request, project_id: int) -> None:
     """Count trigger: start a retraining now if enough frames were accepted/corrected."""
-    import logging
-
-    from worker.schedule import maybe_schedule_retrain
-
     try:
         maybe_schedule_retrain(project_id, request.app.state.settings)
     except Exception as exc:  # the beat tick checks again; a decision never fails on this
-        logging.getLogger("concord.api").warning("retrain policy check failed: %s", exc)
+        log.warning("retrain policy check failed: %s", exc)
 
 
 @router.post("/review-items/{item_id}/accept", response_model=ReviewItemOut)
@@ -341,7 +186,7 @@ def accept(
     item_id: ItemId, request: Request, session: SessionDep, store: StoreDep, principal: Annotator
 ) -> ReviewItemOut:
     """The pseudo-label becomes the frame's human-verified label (the frame joins D^l)."""
-    return _decide(request, session, store, principal, item_id, "accept")
+    return _decide(request, session, store, principal, item_id, Decision.ACCEPT)
 
 
 @router.post("/review-items/{item_id}/reject", response_model=ReviewItemOut)
@@ -349,7 +194,7 @@ def reject(
     item_id: ItemId, request: Request, session: SessionDep, store: StoreDep, principal: Annotator
 ) -> ReviewItemOut:
     """Exclude the frame from D^p; it stays in D^u."""
-    return _decide(request, session, store, principal, item_id, "reject")
+    return _decide(request, session, store, principal, item_id, Decision.REJECT)
 
 
 @router.post("/review-items/{item_id}/correct", response_model=ReviewItemOut)
@@ -372,60 +217,54 @@ async def correct(
         store,
         principal,
         item_id,
-        "correct",
+        Decision.CORRECT,
         data,
         file.filename or "label",
     )
 
 
-def _blob_response(store: StoreDep, blob: str | None, media: str, filename: str) -> Response:
-    if blob is None:
-        raise not_found("blob", filename)
-    headers = {"Content-Disposition": f'attachment; filename="{filename}"'}
-    return Response(store.get_bytes(blob), media_type=media, headers=headers)
+def _item_frame(
+    session: SessionDep, principal: Annotator, item_id: int
+) -> tuple[ReviewItem, FrameRow, LabelSetFrame]:
+    item = visible_review_item(session, principal, item_id)
+    frame = session.get(FrameRow, item.frame_id)
+    lsf = session.get(LabelSetFrame, item.label_set_frame_id)
+    if frame is None or lsf is None:
+        raise not_found("frame of review item", item_id)
+    return item, frame, lsf
 
 
-@router.get("/review-items/{item_id}/scan", response_class=Response)
+@router.get("/review-items/{item_id}/scan", response_class=StreamingResponse)
 def item_scan(
     item_id: ItemId, session: SessionDep, store: StoreDep, principal: Annotator
-) -> Response:
+) -> StreamingResponse:
     """The frame's scan: ``.bin`` float32 (N, 4)."""
-    item = _item(session, principal, item_id)
-    frame = session.get(FrameRow, item.frame_id)
-    assert frame is not None
-    return _blob_response(store, frame.scan_blob, "application/octet-stream", f"{frame.name}.bin")
+    _, frame, _ = _item_frame(session, principal, item_id)
+    return blob_response(store, frame.scan_blob, f"{frame.name}.bin")
 
 
-def _lsf(session: SessionDep, principal: Annotator, item_id: int) -> tuple[LabelSetFrame, str]:
-    item = _item(session, principal, item_id)
-    lsf = session.get(LabelSetFrame, item.label_set_frame_id)
-    frame = session.get(FrameRow, item.frame_id)
-    assert lsf is not None and frame is not None
-    return lsf, frame.name
-
-
-@router.get("/review-items/{item_id}/pseudo-labels", response_class=Response)
+@router.get("/review-items/{item_id}/pseudo-labels", response_class=StreamingResponse)
 def item_labels(
     item_id: ItemId, session: SessionDep, store: StoreDep, principal: Annotator
-) -> Response:
+) -> StreamingResponse:
     """The pseudo-label: ``.label`` uint32 raw ids (0 = don't care, ``c < theta``)."""
-    lsf, name = _lsf(session, principal, item_id)
-    return _blob_response(store, lsf.label_blob, "application/octet-stream", f"{name}.label")
+    _, frame, lsf = _item_frame(session, principal, item_id)
+    return blob_response(store, lsf.label_blob, f"{frame.name}.label")
 
 
-@router.get("/review-items/{item_id}/confidence", response_class=Response)
+@router.get("/review-items/{item_id}/confidence", response_class=StreamingResponse)
 def item_confidence(
     item_id: ItemId, session: SessionDep, store: StoreDep, principal: Annotator
-) -> Response:
+) -> StreamingResponse:
     """Per-point concordance confidence: ``.npy`` float32 (N,)."""
-    lsf, name = _lsf(session, principal, item_id)
-    return _blob_response(store, lsf.confidence_blob, "application/octet-stream", f"{name}.npy")
+    _, frame, lsf = _item_frame(session, principal, item_id)
+    return blob_response(store, lsf.confidence_blob, f"{frame.name}.npy", NPY)
 
 
-@router.get("/review-items/{item_id}/votes", response_class=Response)
+@router.get("/review-items/{item_id}/votes", response_class=StreamingResponse)
 def item_votes(
     item_id: ItemId, session: SessionDep, store: StoreDep, principal: Annotator
-) -> Response:
+) -> StreamingResponse:
     """Agreement counts: ``.npy`` uint8 (N,), teachers whose argmax is the chosen label."""
-    lsf, name = _lsf(session, principal, item_id)
-    return _blob_response(store, lsf.votes_blob, "application/octet-stream", f"{name}.npy")
+    _, frame, lsf = _item_frame(session, principal, item_id)
+    return blob_response(store, lsf.votes_blob, f"{frame.name}.npy", NPY)

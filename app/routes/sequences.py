@@ -15,7 +15,6 @@ from app.auth import Principal
 from app.db.audit import record
 from app.db.tables import FrameRow, SequenceRow
 from app.deps import (
-    MAX_ID,
     Annotator,
     MetricsDep,
     ProjectId,
@@ -23,11 +22,10 @@ from app.deps import (
     SessionDep,
     SettingsDep,
     StoreDep,
-    visible_project,
 )
-from app.problems import Problem, not_found
-from app.routes.projects import project_class_map
-from app.schemas import Name, Page, SequenceCreate, SequenceOut
+from app.problems import Problem
+from app.schemas import MAX_ID, Name, Page, SequenceCreate, SequenceOut
+from app.scoping import project_class_map, visible_project, visible_sequence
 from app.storage import BlobStore
 from app.upload import (
     CONTENT_TYPES,
@@ -91,14 +89,6 @@ def sequence_out(s: SequenceRow, labeled: int) -> SequenceOut:
         labeled_frames=labeled,
         created_at=s.created_at,
     )
-
-
-def visible_sequence(session: Session, principal: Principal, sequence_id: int) -> SequenceRow:
-    """The sequence if the key may see its project; 404 otherwise."""
-    s = session.get(SequenceRow, sequence_id)
-    if s is None or not principal.can_see(s.project_id):
-        raise not_found("sequence", sequence_id)
-    return s
 
 
 @router.post(

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from app.db.session import get_engine
+from app.loop.export import folder_names
 from app.problems import Problem
-from app.routes.frames import attachment, parse_pose
-from app.routes.pseudo_labels import folder_names
+from app.responses import attachment
+from app.routes.frames import parse_pose
 from app.storage import BlobNotFoundError, BlobStore, sha256_file
 from app.upload import archive_kind, content_hash, safe_member_name
 

@@ -15,15 +15,21 @@ from app.db.labelsets import create_label_set, latest_complete_pseudo_set
 from app.db.migrate import upgrade
 from app.db.session import dispose_all, session_scope
 from app.db.tables import FrameRow, Job, Project, ReviewItem, SequenceRow, utcnow
+from app.loop.enqueue import visibility_timeout_s
+from app.loop.jobs import JobContext, JobStoppedError, claim
+from app.loop.materialize import materialize
+from app.loop.retrain import maybe_schedule_retrain, retrain_due
 from app.settings import Settings
 from app.storage import open_store
 from models.classmap import ClassMap
 from models.sequence import Sequence
-from worker.base import JobContext, JobStoppedError, _claim
-from worker.celery_app import celery_config, make_celery, visibility_timeout_s
-from worker.materialize import materialize
+from worker.celery_app import beat_schedule, celery_config, make_celery, sender
 from worker.reconciler import reconcile
-from worker.schedule import beat_schedule, maybe_schedule_retrain, retrain_due
+
+
+def _due(settings: Settings, project_id: int, now: dt.datetime | None = None) -> str | None:
+    with session_scope(settings.database_url) as db:
+        return retrain_due(db, project_id, now)
 
 
 @pytest.fixture
@@ -89,9 +95,9 @@ def test_celery_config_reliability_settings(settings: Settings) -> None:
 def test_claim_is_exclusive_and_writes_need_ownership(settings: Settings) -> None:
     pid = _project(settings)
     jid = _job(settings, pid)
-    info = _claim(jid, settings)
+    info = claim(jid, settings)
     assert info is not None and info.attempt == 1
-    assert _claim(jid, settings) is None  # a duplicate message does nothing
+    assert claim(jid, settings) is None  # a duplicate message does nothing
     import logging
 
     ctx = JobContext(info, settings, logging.LoggerAdapter(logging.getLogger("t"), {}))
@@ -124,14 +130,14 @@ def test_reconciler_requeues_only_stale_jobs(settings: Settings) -> None:
     # A second pass right away finds nothing stale (the re-enqueue touched the heartbeat).
     assert reconcile(settings, app=app) == []
     # The re-queued job can be claimed again, as a new attempt.
-    info = _claim(dead_running, settings)
+    info = claim(dead_running, settings)
     assert info is not None and info.attempt == 2
 
 
 def test_retrain_policy_count_trigger_creates_one_job(settings: Settings) -> None:
     pid = _project(settings, retrain_after_n_accepted=2)
     app = make_celery(settings)
-    assert retrain_due(pid, settings) is None
+    assert _due(settings, pid) is None
     with session_scope(settings.database_url) as db:
         from app.db.tables import FrameRow, LabelSet, LabelSetFrame, SequenceRow
 
@@ -152,30 +158,30 @@ def test_retrain_policy_count_trigger_creates_one_job(settings: Settings) -> Non
             db.add(ReviewItem(project_id=pid, frame_id=fr.id, label_set_frame_id=lsf.id,
                               priority=0.5, status="decided", decision=decision,
                               decided_at=utcnow()))  # fmt: skip
-    assert retrain_due(pid, settings) == "count"
-    first = maybe_schedule_retrain(pid, settings, app=app)
+    assert _due(settings, pid) == "count"
+    first = maybe_schedule_retrain(pid, settings, sender=sender(app))
     assert first is not None
-    assert maybe_schedule_retrain(pid, settings, app=app) is None  # one active at a time
+    assert maybe_schedule_retrain(pid, settings, sender=sender(app)) is None  # one active at a time
     with session_scope(settings.database_url) as db:
         jobs = db.scalars(select(Job).where(Job.type == "retrain")).all()
         assert [j.params["trigger"] for j in jobs] == ["count"]
         jobs[0].status = "succeeded"
     # Decisions counted since the last retraining: none new, so nothing is due.
-    assert retrain_due(pid, settings) is None
+    assert _due(settings, pid) is None
 
 
 def test_retrain_policy_cron_trigger(settings: Settings) -> None:
     pid = _project(settings, retrain_cron="* * * * *")
     later = utcnow() + dt.timedelta(minutes=2)
-    assert retrain_due(pid, settings, now=later) == "cron"
-    assert maybe_schedule_retrain(pid, settings, now=later, app=make_celery(settings))
+    assert _due(settings, pid, now=later) == "cron"
+    assert maybe_schedule_retrain(pid, settings, now=later, sender=sender(make_celery(settings)))
 
 
 def test_policy_retrain_takes_the_project_retrain_params(settings: Settings) -> None:
     defaults = {"warm_start": True, "target_precision": 0.95, "steps": 40}
     pid = _project(settings, retrain_cron="* * * * *", retrain_params=defaults)
     later = utcnow() + dt.timedelta(minutes=2)
-    job_id = maybe_schedule_retrain(pid, settings, now=later, app=make_celery(settings))
+    job_id = maybe_schedule_retrain(pid, settings, now=later, sender=sender(make_celery(settings)))
     assert job_id is not None
     assert _get(settings, job_id).params == {**defaults, "trigger": "cron"}
 

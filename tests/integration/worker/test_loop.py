@@ -158,7 +158,7 @@ def run_loop(st: Any, data: Path) -> None:
 
     # --- download: export zip of the latest pseudo-labels
     ex = api.wait_job(api.start_job(pid, "export")["id"], timeout_s=120)
-    assert ex["result"]["frames"] == 4  # D^u after retraining: 6 - accepted - corrected
+    assert ex["result"]["pseudo_frames"] == 4  # D^u after retraining: 6 - accepted - corrected
     store = BlobStore(Path(st.env["CONCORD_STORAGE_DIR"]))
     with zipfile.ZipFile(io.BytesIO(store.get_bytes(ex["result"]["blob"]))) as zf:
         (ls,) = json.loads(zf.read("manifest.json"))["label_sets"]

@@ -6,7 +6,8 @@ from datetime import UTC, datetime
 
 import pytest
 
-from app.retrain_policy import count_due, cron_due, decide_promotion, parse_cron
+from app.loop.cron import cron_due, parse_cron
+from app.loop.retrain import count_due, decide_promotion
 
 
 def utc(*a: int) -> datetime:

@@ -7,12 +7,12 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from app.review_priority import (
+from app.loop.review import (
     PriorityWeights,
     class_frequencies,
     frame_priority,
-    frame_stats,
     priority,
+    review_stats,
 )
 
 
@@ -21,7 +21,7 @@ def test_frame_stats_values() -> None:
     conf = np.array([1.0, 0.5, 0.9, 0.2], dtype=np.float32)
     votes = np.array([3, 1, 2, 3])
     freq = class_frequencies([0, 90, 10, 0])  # class 3 absent from D^l, 2 at 10 %
-    s = frame_stats(label, conf, votes, n_teachers=3, theta=0.9, class_freq=freq, rare_freq=0.2)
+    s = review_stats(label, conf, votes, n_teachers=3, theta=0.9, class_freq=freq, rare_freq=0.2)
     assert s.points == 4
     assert s.mean_confidence == pytest.approx(0.65)
     # disagreement per point: 0, 1, 0.5, 0 -> mean 0.375
@@ -31,21 +31,23 @@ def test_frame_stats_values() -> None:
 
 
 def test_single_teacher_has_no_disagreement_and_empty_frame() -> None:
-    s = frame_stats([1, 2], [0.3, 0.4], [1, 1], n_teachers=1, theta=0.5, class_freq=[0.5, 0.5, 0.5])
+    s = review_stats(
+        [1, 2], [0.3, 0.4], [1, 1], n_teachers=1, theta=0.5, class_freq=[0.5, 0.5, 0.5]
+    )
     assert s.disagreement == 0.0
-    e = frame_stats([], [], [], n_teachers=3, theta=0.5, class_freq=[1.0])
+    e = review_stats([], [], [], n_teachers=3, theta=0.5, class_freq=[1.0])
     assert (e.points, e.mean_confidence, e.coverage) == (0, 1.0, 1.0)
 
 
 def test_mismatched_lengths_raise() -> None:
     with pytest.raises(ValueError, match="lengths differ"):
-        frame_stats([1, 2], [0.3], [1, 1], n_teachers=2, theta=0.5, class_freq=[1.0])
+        review_stats([1, 2], [0.3], [1, 1], n_teachers=2, theta=0.5, class_freq=[1.0])
 
 
 def test_doubtful_frame_ranks_first() -> None:
     freq = class_frequencies([0, 50, 50])
-    sure = frame_stats([1] * 10, [1.0] * 10, [3] * 10, 3, 0.9, freq)
-    doubt = frame_stats([1] * 10, [0.4] * 10, [1] * 10, 3, 0.9, freq)
+    sure = review_stats([1] * 10, [1.0] * 10, [3] * 10, 3, 0.9, freq)
+    doubt = review_stats([1] * 10, [0.4] * 10, [1] * 10, 3, 0.9, freq)
     assert frame_priority(doubt) > frame_priority(sure)
     assert frame_priority(sure) == pytest.approx(0.0)
     assert frame_priority(doubt) == pytest.approx((0.6 + 1.0 + 0.0 + 1.0) / 4)

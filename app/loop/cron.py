@@ -1,13 +1,5 @@
-"""Retraining policy and promotion rule (pure functions; documented in ``docs/SERVICE.md``).
-
-* Count trigger: retrain once ``N`` frames were accepted or corrected since the last
-  retraining started (``N`` = the project's ``retrain_after``; ``None``/0 disables it).
-* Cron trigger: a five-field cron expression (``minute hour day-of-month month
-  day-of-week``, UTC; ``*``, ``*/s``, ``a-b``, ``a-b/s`` and lists) fires once per matching
-  minute since the last scheduled run.
-* Promotion: a new model version is promoted only when its validation mIoU beats the
-  currently promoted one by more than ``min_gain`` (strictly); with no promoted model the
-  first candidate is promoted. The decision and both numbers are recorded.
+"""Five-field cron expressions (``minute hour day-of-month month day-of-week``, UTC;
+``*``, ``*/s``, ``a-b``, ``a-b/s`` and lists), for the retraining policy's cron trigger.
 """
 
 from __future__ import annotations
@@ -112,42 +104,3 @@ def cron_due(expr: str, last_run: datetime, now: datetime, horizon_days: int = 4
 
 def _utc(t: datetime) -> datetime:
     return t.replace(tzinfo=UTC) if t.tzinfo is None else t.astimezone(UTC)
-
-
-def count_due(new_reviewed: int, retrain_after: int | None) -> bool:
-    """Count trigger: ``new_reviewed`` accepted/corrected frames since the last retraining."""
-    return bool(retrain_after) and retrain_after is not None and new_reviewed >= retrain_after
-
-
-@dataclass(frozen=True)
-class PromotionDecision:
-    promote: bool
-    candidate: float
-    incumbent: float | None
-    reason: str
-
-    def as_dict(self) -> dict[str, object]:
-        return {
-            "promote": self.promote,
-            "candidate_miou": self.candidate,
-            "incumbent_miou": self.incumbent,
-            "reason": self.reason,
-        }
-
-
-def decide_promotion(
-    candidate: float, incumbent: float | None, min_gain: float = 0.0
-) -> PromotionDecision:
-    """Promote ``candidate`` (validation mIoU) only if it beats ``incumbent`` by > ``min_gain``."""
-    if incumbent is None:
-        return PromotionDecision(True, candidate, None, "no promoted model yet")
-    if candidate > incumbent + min_gain:
-        return PromotionDecision(
-            True, candidate, incumbent, f"candidate {candidate:.4f} beats promoted {incumbent:.4f}"
-        )
-    return PromotionDecision(
-        False,
-        candidate,
-        incumbent,
-        f"candidate {candidate:.4f} does not beat promoted {incumbent:.4f}",
-    )

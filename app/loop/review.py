@@ -1,0 +1,338 @@
+"""Review: which pseudo-labeled frames a human should look at first, and what a decision
+does to a frame.
+
+Priority. Per frame we compute four statistics from its pseudo-label arrays, each in
+``[0, 1]``:
+
+* ``mean_confidence``: mean concordance confidence ``c`` over the frame's points;
+* ``disagreement``: :func:`models.concordance.teacher_disagreement`, the mean share of
+  the *other* teachers that did not vote for ``k*`` (0 when ``T == 1``);
+* ``rare_fraction``: fraction of points whose predicted class is rare in ``D^l``
+  (labeled frequency below ``rare_freq``, or absent);
+* ``coverage``: fraction of points with ``c >= theta`` (the rest become don't-care).
+
+The priority (higher = review first) is a weighted sum, documented in ``docs/SERVICE.md``::
+
+    priority = w_conf * (1 - mean_confidence) + w_dis * disagreement
+             + w_rare * rare_fraction + w_cov * (1 - coverage)
+
+normalised by the sum of the weights so it stays in ``[0, 1]``.
+
+Decisions (idempotent: repeating the same decision returns the same result, a different
+one is a :class:`~app.loop.errors.ConflictError`):
+
+* ``accept``: the pseudo-label becomes the frame's human-verified label; the frame joins
+  ``D^l`` (split ``labeled``).
+* ``reject``: the frame leaves ``D^p`` and stays in ``D^u`` (split ``unlabeled``).
+* ``correct``: an uploaded ``.label`` (uint32 raw ids, one per point) becomes the frame's
+  label in ``D^l``.
+
+Claims are leases: an item claimed by another reviewer whose lease is live cannot be
+claimed or decided. Every claim, release and decision is written to the audit log.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from sqlalchemy import delete, select, update
+from sqlalchemy.orm import Session
+
+from app.db.audit import record
+from app.db.tables import FrameRow, LabelSetFrame, Project, ReviewItem, utcnow
+from app.enums import Decision, ReviewItemStatus, ReviewStatus, Split
+from app.loop.errors import ConflictError, InvalidError, NotFoundError
+from app.storage import BlobStore
+from models.classmap import ClassMap
+from models.concordance import teacher_disagreement
+from models.errors import DataError
+
+
+@dataclass(frozen=True)
+class PriorityWeights:
+    """Weights of the four statistics (a project's ``review_settings`` may set them)."""
+
+    confidence: float = 1.0
+    disagreement: float = 1.0
+    rare: float = 1.0
+    coverage: float = 1.0
+
+    def total(self) -> float:
+        t = self.confidence + self.disagreement + self.rare + self.coverage
+        if t <= 0:
+            raise ValueError("review priority weights must sum to a positive number")
+        return t
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    mean_confidence: float
+    disagreement: float
+    rare_fraction: float
+    coverage: float
+    points: int
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+def class_frequencies(counts: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """Per-class point counts ``(K,)`` in ``D^l`` -> frequencies ``(K,) float64``.
+
+    Sums to 1; all zeros when ``D^l`` is empty.
+    """
+    c = np.asarray(counts, dtype=np.float64).reshape(-1)
+    total = c.sum()
+    return c / total if total > 0 else np.zeros_like(c)
+
+
+def review_stats(
+    label: npt.ArrayLike,
+    confidence: npt.ArrayLike,
+    votes: npt.ArrayLike,
+    n_teachers: int,
+    theta: float,
+    class_freq: npt.ArrayLike,
+    rare_freq: float = 0.01,
+) -> FrameStats:
+    """Statistics of one pseudo-labeled frame.
+
+    ``label``: (P,) int training ids ``k*`` (before the ``theta`` ignore), ``confidence``:
+    (P,) float32 ``c``, ``votes``: (P,) int number of teachers agreeing with ``k*``
+    (including the strongest one, so ``1..T``), ``class_freq``: (K,) float labeled-set
+    frequency per training id. Empty frames get confidence 1 and no disagreement.
+    """
+    lab = np.asarray(label).reshape(-1).astype(np.int64)
+    conf = np.asarray(confidence, dtype=np.float64).reshape(-1)
+    v = np.asarray(votes).reshape(-1).astype(np.float64)
+    freq = np.asarray(class_freq, dtype=np.float64).reshape(-1)
+    if not (len(lab) == len(conf) == len(v)):
+        raise ValueError(
+            f"label/confidence/votes lengths differ: {len(lab)}, {len(conf)}, {len(v)}"
+        )
+    p = len(lab)
+    if p == 0:
+        return FrameStats(1.0, 0.0, 0.0, 1.0, 0)
+    dis = teacher_disagreement(v, n_teachers)
+    # A class id outside the map's range counts as rare (never seen in D^l).
+    in_range = (lab >= 0) & (lab < len(freq))
+    f = np.where(in_range, freq[np.clip(lab, 0, len(freq) - 1)], 0.0) if len(freq) else np.zeros(p)
+    rare = float(np.mean(f < rare_freq))
+    return FrameStats(
+        mean_confidence=float(conf.mean()),
+        disagreement=dis,
+        rare_fraction=rare,
+        # Compare in float32, as the concordance threshold does, so c == theta counts.
+        coverage=float(np.mean(conf.astype(np.float32) >= np.float32(theta))),
+        points=p,
+    )
+
+
+def priority(
+    mean_confidence: npt.ArrayLike,
+    disagreement: npt.ArrayLike,
+    rare_fraction: npt.ArrayLike,
+    coverage: npt.ArrayLike,
+    weights: PriorityWeights | None = None,
+) -> npt.NDArray[np.float64]:
+    """Priority ``(F,) float64`` in ``[0, 1]`` for ``F`` frames (higher = review first)."""
+    w = weights or PriorityWeights()
+    mc = np.asarray(mean_confidence, dtype=np.float64)
+    score = (
+        w.confidence * (1.0 - mc)
+        + w.disagreement * np.asarray(disagreement, dtype=np.float64)
+        + w.rare * np.asarray(rare_fraction, dtype=np.float64)
+        + w.coverage * (1.0 - np.asarray(coverage, dtype=np.float64))
+    )
+    return np.clip(score / w.total(), 0.0, 1.0)
+
+
+def frame_priority(stats: FrameStats, weights: PriorityWeights | None = None) -> float:
+    """Priority of one frame from its :class:`FrameStats`."""
+    return float(
+        priority(
+            [stats.mean_confidence],
+            [stats.disagreement],
+            [stats.rare_fraction],
+            [stats.coverage],
+            weights,
+        )[0]
+    )
+
+
+def project_weights(review_settings: dict[str, Any]) -> PriorityWeights:
+    """The priority weights a project's ``review_settings`` set (1 for the others)."""
+    names = ("confidence", "disagreement", "rare", "coverage")
+    return PriorityWeights(**{k: float(review_settings[k]) for k in names if k in review_settings})
+
+
+def upsert_review_item(
+    db: Session,
+    project_id: int,
+    frame_id: int,
+    label_set_frame_id: int,
+    stats: FrameStats,
+    weights: PriorityWeights,
+    n_teachers: int,
+) -> ReviewItem:
+    """The frame's open review item for this label set frame, with its priority; unclaimed
+    items of older label sets of the frame are dropped (one open item per frame), and the
+    frame becomes ``pending``."""
+    db.execute(
+        delete(ReviewItem).where(
+            ReviewItem.frame_id == frame_id,
+            ReviewItem.status == ReviewItemStatus.OPEN,
+            ReviewItem.label_set_frame_id != label_set_frame_id,
+        )
+    )
+    item = db.scalar(select(ReviewItem).where(ReviewItem.label_set_frame_id == label_set_frame_id))
+    if item is None:
+        item = ReviewItem(
+            project_id=project_id, frame_id=frame_id, label_set_frame_id=label_set_frame_id
+        )
+        db.add(item)
+    item.priority = frame_priority(stats, weights)
+    item.stats = {**stats.as_dict(), "teachers": n_teachers}
+    db.execute(
+        update(FrameRow)
+        .where(FrameRow.id == frame_id)
+        .values(review_status=ReviewStatus.PENDING.value)
+    )
+    return item
+
+
+# ---------------------------------------------------------------------------- decisions
+NEW_STATUS = {
+    Decision.ACCEPT: ReviewStatus.ACCEPTED,
+    Decision.REJECT: ReviewStatus.REJECTED,
+    Decision.CORRECT: ReviewStatus.CORRECTED,
+}
+
+
+def held_by_other(item: ReviewItem, key_id: int, now: dt.datetime) -> bool:
+    """Is ``item`` under a live lease of a reviewer other than ``key_id``?"""
+    return (
+        item.status == ReviewItemStatus.CLAIMED
+        and item.claimed_by is not None
+        and item.claimed_by != key_id
+        and item.lease_expires_at is not None
+        and item.lease_expires_at > now
+    )
+
+
+def claim(db: Session, item: ReviewItem, key_id: int, lease_s: float) -> ReviewItem:
+    """Take (or extend) a lease of ``lease_s`` seconds on ``item`` for reviewer ``key_id``."""
+    now = utcnow()
+    if item.status == ReviewItemStatus.DECIDED:
+        raise ConflictError(f"review item {item.id} is already decided", decision=item.decision)
+    if held_by_other(item, key_id, now):
+        until = item.lease_expires_at.isoformat() if item.lease_expires_at else None
+        raise ConflictError(
+            f"review item {item.id} is claimed by another reviewer", lease_expires_at=until
+        )
+    item.status = ReviewItemStatus.CLAIMED.value
+    item.claimed_by = key_id
+    item.lease_expires_at = now + dt.timedelta(seconds=lease_s)
+    record(db, key_id, "review.claim", "review_item", item.id)
+    db.flush()
+    return item
+
+
+def release(db: Session, item: ReviewItem, key_id: int, is_admin: bool) -> ReviewItem:
+    """Give the lease back (only its holder or an admin); releasing an open item is a no-op."""
+    if item.status == ReviewItemStatus.CLAIMED:
+        if item.claimed_by != key_id and not is_admin:
+            raise ConflictError(f"review item {item.id} is claimed by another reviewer")
+        item.status = ReviewItemStatus.OPEN.value
+        item.claimed_by = None
+        item.lease_expires_at = None
+        record(db, key_id, "review.release", "review_item", item.id)
+    db.flush()
+    return item
+
+
+def checked_label(data: bytes, frame: FrameRow, cmap: ClassMap, name: str) -> npt.NDArray[Any]:
+    """A corrected ``.label`` file as (N,) uint32 raw ids, checked against the frame's point
+    count and the class map; :class:`InvalidError` naming ``name`` otherwise."""
+    if len(data) % 4:
+        raise InvalidError(
+            f"{name}: {len(data)} bytes is not a multiple of 4 (uint32 labels)",
+            code="label-size",
+            member=name,
+        )
+    raw = np.frombuffer(data, dtype="<u4")
+    if len(raw) != frame.point_count:
+        raise InvalidError(
+            f"{name}: {len(raw)} labels for {frame.point_count} points",
+            code="label-count",
+            member=name,
+        )
+    try:
+        cmap.to_train(raw.astype(np.uint32), name)
+    except DataError as exc:
+        raise InvalidError(str(exc), code=exc.code, member=name) from None
+    return raw
+
+
+def _same_label(item: ReviewItem, label: bytes | None) -> bool:
+    return label is not None and hashlib.sha256(label).hexdigest() == item.corrected_label_blob
+
+
+def decide(
+    db: Session,
+    store: BlobStore,
+    item: ReviewItem,
+    decision: Decision,
+    key_id: int,
+    label: bytes | None = None,
+    label_name: str = "label",
+) -> ReviewItem:
+    """Apply ``decision`` to ``item`` (locked by the caller) and its frame; audit-logged.
+
+    ``label``: the corrected ``.label`` bytes, required for ``correct``. Does not commit.
+    """
+    now = utcnow()
+    if item.status == ReviewItemStatus.DECIDED:
+        if item.decision == decision and (decision != Decision.CORRECT or _same_label(item, label)):
+            return item  # idempotent repeat
+        raise ConflictError(
+            f"review item {item.id} already decided: {item.decision}", decision=item.decision
+        )
+    if held_by_other(item, key_id, now):
+        raise ConflictError(f"review item {item.id} is claimed by another reviewer")
+    frame = db.get(FrameRow, item.frame_id, with_for_update=True)
+    lsf = db.get(LabelSetFrame, item.label_set_frame_id)
+    if frame is None or lsf is None:
+        raise NotFoundError("frame of review item", item.id)
+    if decision == Decision.CORRECT:
+        if label is None:
+            raise InvalidError("a correction needs the corrected .label file", field="file")
+        project = db.get(Project, item.project_id)
+        if project is None:
+            raise NotFoundError("project", item.project_id)
+        cmap = ClassMap.from_yaml_text(project.class_map_yaml, name=project.class_map_name)
+        raw = checked_label(label, frame, cmap, label_name)
+        blob = store.put_bytes(raw.astype("<u4").tobytes())
+        item.corrected_label_blob = blob
+        frame.label_blob, frame.split = blob, Split.LABELED.value
+    elif decision == Decision.ACCEPT:
+        frame.label_blob, frame.split = lsf.label_blob, Split.LABELED.value
+    frame.review_status = NEW_STATUS[decision].value
+    item.status, item.decision = ReviewItemStatus.DECIDED.value, Decision(decision).value
+    item.decided_by, item.decided_at = key_id, now
+    item.lease_expires_at = None
+    record(
+        db,
+        key_id,
+        f"review.{decision}",
+        "review_item",
+        item.id,
+        frame_id=frame.id,
+        label_set_frame_id=lsf.id,
+    )
+    return item
