@@ -57,7 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         lifespan=lifespan,
     )
-    metrics = Metrics()
+    metrics = Metrics(settings.database_url)
     app.state.settings = settings
     app.state.store = BlobStore(settings.blob_dir)
     app.state.store.sweep_scratch()  # leftovers of uploads a crash interrupted

@@ -1,4 +1,5 @@
-"""Prometheus metrics: requests by route template and status, durations, upload bytes.
+"""Prometheus metrics: requests by route template and status, durations, upload bytes,
+and the worker's per-task metrics (:mod:`app.task_metrics`, read from the job rows).
 
 Each app gets its own registry so several apps in one process (tests) do not collide.
 """
@@ -17,12 +18,16 @@ from prometheus_client import (
 )
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.task_metrics import TaskMetrics
+
 
 class Metrics:
     """The service's metric families in one registry."""
 
-    def __init__(self) -> None:
+    def __init__(self, database_url: str | None = None) -> None:
         self.registry = CollectorRegistry()
+        if database_url is not None:
+            self.registry.register(TaskMetrics(database_url))
         self.requests = Counter(
             "concord_http_requests_total",
             "HTTP requests by route template, method and status.",

@@ -124,8 +124,8 @@ class Settings(BaseSettings):
 
     @property
     def blob_dir(self) -> Path:
-        assert self.storage_dir is not None
-        return self.storage_dir
+        """Blob storage: ``storage_dir``, else ``<data_dir>/blobs``."""
+        return self.storage_dir or self.data_dir / "blobs"
 
     @property
     def broker_dir(self) -> Path:

@@ -37,6 +37,7 @@ from starlette.requests import Request
 
 from app.db.audit import record
 from app.db.tables import FrameRow, SequenceRow
+from app.enums import Split
 from app.problems import Problem
 from app.storage import CHUNK, BlobStore, sha256_file
 from models.classmap import ClassMap
@@ -519,7 +520,7 @@ def store_sequence(
                 pose=poses[i].tolist(),
                 time_s=None if times is None else float(times[i]),
                 label_blob=label_blob,
-                split="labeled" if label_blob else "unlabeled",
+                split=Split.LABELED if label_blob else Split.UNLABELED,
             )
         )
     try:

@@ -68,20 +68,18 @@ def api_argv(host: str, port: int) -> list[str]:
 
 
 def _stop(children: list[Child]) -> None:
-    live = [c for c in children if c.proc is not None and c.proc.poll() is None]
-    for c in live:
-        assert c.proc is not None
+    live = [c.proc for c in children if c.proc is not None and c.proc.poll() is None]
+    for proc in live:
         with contextlib.suppress(ProcessLookupError):
-            os.killpg(c.proc.pid, signal.SIGTERM)
+            os.killpg(proc.pid, signal.SIGTERM)
     deadline = time.monotonic() + STOP_GRACE_S
-    for c in live:
-        assert c.proc is not None
+    for proc in live:
         try:
-            c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            proc.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             with contextlib.suppress(ProcessLookupError):
-                os.killpg(c.proc.pid, signal.SIGKILL)
-            c.proc.wait()
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
 
 
 def _die_with_parent() -> None:  # pragma: no cover (runs in the forked child)
@@ -106,11 +104,10 @@ def run_children(children: list[Child]) -> int:
             typer.echo(f"concord up: started {c.name} (pid {c.proc.pid})", err=True)
         code = 0
         while not stopping["sig"]:
-            dead = [c for c in children if c.proc is not None and c.proc.poll() is not None]
+            dead = [(c.name, c.proc) for c in children if c.proc and c.proc.poll() is not None]
             if dead:
-                for c in dead:
-                    assert c.proc is not None
-                    typer.echo(f"concord up: {c.name} exited with {c.proc.returncode}", err=True)
+                for name, proc in dead:
+                    typer.echo(f"concord up: {name} exited with {proc.returncode}", err=True)
                 code = 1
                 break
             time.sleep(0.3)

@@ -26,6 +26,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db.tables import FrameRow, SequenceRow
+from app.enums import Split
 from app.storage import BlobStore
 from models.formats.semantickitti import write_poses, write_times
 
@@ -118,7 +119,7 @@ def materialize(
         sv = SequenceView(seq.id, seq.name, root)
         for fr in rows:
             _link(store.path(fr.scan_blob), vel / f"{fr.name}.bin")
-            if fr.split == "labeled" and fr.label_blob:
+            if fr.split == Split.LABELED and fr.label_blob:
                 _link(store.path(fr.label_blob), labels / f"{fr.name}.label")
             sv.frames.append(
                 FrameInfo(

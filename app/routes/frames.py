@@ -29,6 +29,7 @@ from app.deps import (
     SettingsDep,
     StoreDep,
 )
+from app.enums import Split
 from app.problems import Problem, not_found
 from app.responses import OCTET, blob_response
 from app.schemas import MAX_ID, FrameOut, Page
@@ -276,7 +277,8 @@ def _frame_target(session: Session, principal: Principal, sequence_id: int) -> C
             "create a sequence with a JSON body to upload frames",
         )
     project = session.get(Project, seq.project_id)
-    assert project is not None  # FK
+    if project is None:  # deleted since the sequence was read
+        raise not_found("project", seq.project_id)
     session.commit()  # release the SQLite write lock while the files arrive
     return project_class_map(project)
 
@@ -324,7 +326,7 @@ def _insert_frame(
         pose=new.pose,
         time_s=new.time_s,
         label_blob=label_blob,
-        split="labeled" if label_blob else "unlabeled",
+        split=Split.LABELED if label_blob else Split.UNLABELED,
     )
     try:
         with session.begin_nested():

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Query
 from fastapi.responses import StreamingResponse
@@ -10,6 +10,7 @@ from sqlalchemy import select
 
 from app.db.tables import ModelVersion
 from app.deps import Admin, ModelId, ProjectId, SessionDep, StoreDep
+from app.enums import ModelRole
 from app.problems import not_found
 from app.responses import OCTET, blob_response
 from app.schemas import ModelVersionOut
@@ -39,7 +40,7 @@ def list_models(
     project_id: ProjectId,
     session: SessionDep,
     principal: Admin,
-    role: Annotated[Literal["teacher", "student"] | None, Query()] = None,
+    role: Annotated[ModelRole | None, Query()] = None,
     promoted: Annotated[bool | None, Query()] = None,
 ) -> list[ModelVersionOut]:
     visible_project(session, principal, project_id)

@@ -10,6 +10,7 @@ from sqlalchemy import func, select, update
 from app.db.audit import record
 from app.db.tables import FrameRow, Project, SequenceRow, utcnow
 from app.deps import Admin, Annotator, ProjectId, SessionDep, SettingsDep
+from app.enums import Split
 from app.problems import Problem, conflict
 from app.schemas import ProjectCreate, ProjectOut, ProjectSettings, SplitRequest, SplitResult
 from app.scoping import visible_project
@@ -194,7 +195,7 @@ def set_split(
                     FrameRow.sequence_id == s.id,
                     FrameRow.index < cut,
                     FrameRow.label_blob.is_(None),
-                    FrameRow.split != "validation",
+                    FrameRow.split != Split.VALIDATION,
                 )
             )
             if unlabeled_head is not None:
@@ -205,10 +206,10 @@ def set_split(
                     field="labeled_percent",
                 )
             base = update(FrameRow).where(
-                FrameRow.sequence_id == s.id, FrameRow.split != "validation"
+                FrameRow.sequence_id == s.id, FrameRow.split != Split.VALIDATION
             )
-            session.execute(base.where(FrameRow.index < cut).values(split="labeled"))
-            session.execute(base.where(FrameRow.index >= cut).values(split="unlabeled"))
+            session.execute(base.where(FrameRow.index < cut).values(split=Split.LABELED.value))
+            session.execute(base.where(FrameRow.index >= cut).values(split=Split.UNLABELED.value))
     for fs in body.frames or []:
         frame = session.scalar(
             select(FrameRow)
@@ -226,7 +227,7 @@ def set_split(
                 f"frame {fs.index} of sequence {fs.sequence_id} is not in project {project_id}",
                 field="frames",
             )
-        if fs.split in ("labeled", "validation") and frame.label_blob is None:
+        if fs.split in (Split.LABELED, Split.VALIDATION) and frame.label_blob is None:
             raise Problem(
                 422,
                 "unlabeled-frame",
@@ -242,7 +243,7 @@ def set_split(
         .where(SequenceRow.project_id == project_id)
         .group_by(FrameRow.split)
     ).all()
-    counts = {"labeled": 0, "unlabeled": 0, "validation": 0} | {s: int(n) for s, n in rows}
+    counts = {str(s): 0 for s in Split} | {s: int(n) for s, n in rows}
     record(
         session,
         principal.key_id,

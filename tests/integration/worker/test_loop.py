@@ -15,11 +15,13 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from app.storage import BlobStore
 from bench.client import Api
 from tests.integration.worker.conftest import RedisServer, stack
 from tests.support.servers import create_key
+from tests.support.submission import check_submission
 
 pytestmark = pytest.mark.slow
 
@@ -160,12 +162,35 @@ def run_loop(st: Any, data: Path) -> None:
     ex = api.wait_job(api.start_job(pid, "export")["id"], timeout_s=120)
     assert ex["result"]["pseudo_frames"] == 4  # D^u after retraining: 6 - accepted - corrected
     store = BlobStore(Path(st.env["CONCORD_STORAGE_DIR"]))
-    with zipfile.ZipFile(io.BytesIO(store.get_bytes(ex["result"]["blob"]))) as zf:
+    archive = store.get_bytes(ex["result"]["blob"])
+    with zipfile.ZipFile(io.BytesIO(archive)) as zf:
         (ls,) = json.loads(zf.read("manifest.json"))["label_sets"]
         assert ls["label_set_id"] == ex["result"]["label_set_id"] and ls["n_teachers"] == 2
-        votes_files = [n for n in zf.namelist() if "/votes/" in n]
+        votes_files = [n for n in zf.namelist() if "/votes/" in n and n.endswith(".npy")]
         assert len(votes_files) == 4
         assert all(np.load(io.BytesIO(zf.read(n))).dtype == np.uint8 for n in votes_files)
+    # one exporter: the job's archive is the HTTP zip of that label set, byte for byte, and
+    # both pass the official layout check (folders by sequence name, every scan predicted)
+    http_zip = api.get(
+        f"/api/v1/projects/{pid}/pseudo-labels.zip", label_set_id=ex["result"]["label_set_id"]
+    )
+    assert http_zip == archive
+    for blob in (archive, http_zip):
+        with zipfile.ZipFile(io.BytesIO(blob)) as zf:
+            check_submission(zf, data, ["00", "01"])
+    # every scan of both sequences: 4 pseudo-labeled, the rest (D^l, validation) human
+    assert ex["result"]["frames"] == 12 and ex["result"]["sources"] == {"pseudo": 4, "human": 8}
+
+    # --- the worker's per-task metrics, exported by the API from the job rows
+    metrics = _task_metrics(httpx.get(f"{st.base_url}/metrics").text)
+    for task in ("concord.train_teachers", "concord.pseudo_label", "concord.export"):
+        assert metrics["concord_task_runs_total", task] >= 1
+        assert metrics["concord_task_failures_total", task] == 0
+        assert metrics["concord_task_runtime_seconds_count", task] >= 1
+        assert metrics["concord_task_queue_seconds_count", task] >= 1
+        assert metrics["concord_task_runtime_seconds_sum", task] > 0
+    assert metrics["concord_task_runs_total", "concord.retrain"] == 1
+    assert metrics["concord_task_retries_total", "concord.retrain"] == 0
 
     # --- theta from a precision target on the validation split instead of the project's 0.6
     tp = api.wait_job(api.start_job(pid, "pseudo_label", target_precision=0.5)["id"], timeout_s=300)
@@ -188,6 +213,17 @@ def run_loop(st: Any, data: Path) -> None:
     for job in (own, default):
         api.http.post(f"/api/v1/jobs/{job['id']}/cancel")
     assert httpx.get(f"{st.base_url}/api/v1/jobs/{ex['id']}").status_code == 401
+
+
+def _task_metrics(text: str) -> dict[tuple[str, str], float]:
+    """``(sample name, task) -> value`` of the ``concord_task_*`` samples of a scrape."""
+    out: dict[tuple[str, str], float] = {}
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            per_task = not {"le", "status"} & set(sample.labels)
+            if sample.name.startswith("concord_task_") and per_task:
+                out[sample.name, sample.labels["task"]] = sample.value
+    return out
 
 
 def test_loop_postgres_redis(
