@@ -35,7 +35,6 @@ from bench.segmentation import (
     train_all,
     validation_frames,
     with_steps,
-    with_window,
 )
 from models.atomic import atomic_write_text
 from models.classmap import ClassMap
@@ -43,6 +42,7 @@ from models.dataset import FrameRef
 from models.inference import Predictor
 from models.sequence import Sequence, find_sequences
 from models.splits import make_split
+from models.training import with_window
 
 OUT = RESULTS / "temporal-gain.json"
 

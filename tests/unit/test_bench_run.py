@@ -7,7 +7,8 @@ import dataclasses
 import pytest
 
 from bench.run import overrides
-from bench.segmentation import FULL, base_config, network, single_scan_config, with_window
+from bench.segmentation import FULL, base_config, network, single_scan_config
+from models.training import with_window
 
 
 def test_overrides_read_python_literals_of_scale_fields() -> None:
