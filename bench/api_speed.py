@@ -1,4 +1,4 @@
-"""Speed and memory of the HTTP API on real-size scans (issue 4).
+"""Speed and memory of the HTTP API on real-size scans.
 
 Goals: an archive upload is streamed and validated without holding it in memory (server
 peak RSS grows by far less than the archive), and uploads, scan downloads and the streamed

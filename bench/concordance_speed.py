@@ -1,4 +1,4 @@
-"""Speed of the concordance rule against one ``probs.max(axis=0)`` pass (issue 3, section 3).
+"""Speed of the concordance rule against one ``probs.max(axis=0)`` pass.
 
 Goal: on ``3 x 120,000 x 20`` float32 probabilities, ``concordance()`` takes at most 3x the
 time of ``probs.max(axis=0)`` over the same array. Runs are interleaved (baseline,

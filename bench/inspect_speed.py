@@ -1,4 +1,4 @@
-"""Speed of ``concord inspect`` and of window building on a real-sized sequence (issue 2).
+"""Speed of ``concord inspect`` and of window building on a real-sized sequence.
 
 Goal: ``inspect`` stays quick on a 4000-frame sequence of ~120k-point scans (it reads scan
 sizes, label files and, unless ``--fast``, the point values for the NaN/inf check), and one

@@ -1,4 +1,4 @@
-"""The paper's protocol on synthetic data (issue 3, section 6).
+"""The paper's protocol on synthetic data.
 
 Training sequences are split 20% labeled (first frames) / 80% unlabeled; separate
 validation and test sequences. Trained: the supervised single-scan student ``S_{0:0}`` on
@@ -70,7 +70,7 @@ class Scale:
     # street, as in SemanticKITTI) were measured and dropped: with 60 labeled frames the
     # single-scan S_20 came within 0.02-0.03 mIoU of every teacher, temporal context no
     # longer paid, and no pseudo-label could teach the student anything
-    # (bench/results/experiments/segmentation-long-drives-*, docs/ENGINE.md).
+    # (bench/results/experiments/segmentation-long-drives-*, docs/experiments.md, item 8).
     frames: int
     beams: int
     columns: int
@@ -83,7 +83,7 @@ class Scale:
     # Seeds of the single-scan models (S_20, the three students, the oracle): each is
     # trained once per seed on the same pseudo-labels, and every reported single-scan
     # mIoU (and the gap closure, and the floors) is the mean over the seeds. One seed moves
-    # a single-scan model by up to 0.07 (docs/ENGINE.md, item 12), more than the gaps the
+    # a single-scan model by up to 0.07 (docs/experiments.md, item 12), more than the gaps the
     # floors compare. The teachers keep their own seeds (1, 2, 0 and the ensemble's 1, 2).
     single_scan_seeds: tuple[int, ...] = (0,)
     # Warm start: the three students, S_20 and the oracle all continue from the S_20 of
@@ -134,7 +134,7 @@ class Scale:
 
 # The world loses 30 % of returns at random (SynthConfig.dropout, default 0.05): at the
 # default a single scan is so complete that, trained to 2,160 steps, S_20 matched every
-# teacher and there was nothing for pseudo-labels to teach (docs/ENGINE.md, item 11).
+# teacher and there was nothing for pseudo-labels to teach (docs/experiments.md, item 11).
 WORLD: dict[str, Any] = {"dropout": 0.3}
 
 QUICK = Scale(

@@ -1,4 +1,4 @@
-"""Speed of the synthetic LiDAR world on one core (issue 2, section 3).
+"""Speed of the synthetic LiDAR world on one core.
 
 Goal: a 64 x 2048 scan (the default sensor) in well under a second on one core; target
 < 0.3 s. Measures the ray cast + noise + labels + boxes of one scan (``render``), and the
