@@ -32,7 +32,10 @@ STUDENT_FILE = "student.pt"
 DeviceOpt = Annotated[
     str | None, typer.Option("--device", help="auto, cpu or cuda (default: CONCORD_DEVICE).")
 ]
-EpochsOpt = Annotated[int | None, typer.Option("--epochs", min=1, help="Training epochs.")]
+EpochsOpt = Annotated[
+    int | None,
+    typer.Option("--epochs", min=1, help="Training epochs (instead of the config's steps)."),
+]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed (weights, order, augmentation).")]
 ConfigOpt = Annotated[
     Path | None,
@@ -93,6 +96,11 @@ def _setup_torch() -> None:
     from app.settings import get_settings
 
     torch.set_num_threads(max(1, get_settings().torch_threads))
+
+
+def _explicit_epochs(cfg: TrainConfig, epochs: int | None) -> TrainConfig:
+    """``--epochs`` wins over a step budget of the config file (``steps:``)."""
+    return cfg if epochs is None else cfg.model_copy(update={"steps": None})
 
 
 class _Bar:
@@ -209,6 +217,7 @@ def train_teachers_cmd(
             seed=seed,
             device=_settings_device(device),
         )
+        cfg = _explicit_epochs(cfg, epochs)
         path = out / f"teacher-p{cfg.network.past}-f{cfg.network.future}.pt"
         metrics = _fit(
             cfg,
@@ -443,6 +452,7 @@ def train_student_cmd(
         seed=seed,
         device=_settings_device(device),
     )
+    cfg = _explicit_epochs(cfg, epochs)
     out.mkdir(parents=True, exist_ok=True)
     split = {
         "labeled": manifest.get("labeled", {}),

@@ -220,6 +220,6 @@ def latest_pseudo(
             q = q.where(LabelSet.model_version_id == model_version_id)
         if label_set_id is not None:
             q = q.where(LabelSet.id == label_set_id)
-        for lsf, ls in session.execute(q).tuples():
+        for lsf, ls in session.execute(q):
             out.setdefault(lsf.frame_id, (lsf, ls))
     return out

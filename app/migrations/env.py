@@ -9,7 +9,8 @@ from app.db.tables import Base
 
 config = context.config
 _url = config.attributes.get("database_url") or config.get_main_option("sqlalchemy.url")
-assert _url, "no database URL given to the migration environment"
+if not _url:
+    raise RuntimeError("no database URL given to the migration environment")
 url: str = str(_url)
 
 
