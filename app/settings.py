@@ -68,6 +68,11 @@ class Settings(BaseSettings):
     task_max_retries: int = 3
     task_retry_backoff_s: float = 5.0
     worker_prefetch: int = 1
+    # Frames per chunk of a fanned-out job (pseudo-labeling): small enough that every
+    # worker gets a share and a chunk lost with its worker costs little, large enough
+    # that its fixed cost (claim, materialising its sequences) stays small beside the
+    # inference (~0.5 s a frame of 120,000 points on one CPU thread).
+    chunk_frames: int = Field(32, ge=1, description="Frames per chunk of a fanned-out job.")
     beat_schedule_file: Path | None = Field(
         None, description="Beat state; default <data_dir>/celerybeat-schedule"
     )

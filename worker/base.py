@@ -10,7 +10,8 @@ from typing import Any
 from celery import Task
 from celery.exceptions import SoftTimeLimitExceeded
 
-from app.loop.enqueue import job_queue
+from app.loop.chunks import ChunkContext, Finaliser, run_chunk
+from app.loop.enqueue import CHUNK_TASKS, job_queue
 from app.loop.jobs import JobContext, JobInfo, run_job
 from app.settings import get_settings
 
@@ -28,6 +29,38 @@ class JobTask(Task):  # type: ignore[misc]
             self.apply_async(args=[job.id], countdown=delay, queue=job_queue(job.type, settings))
 
         run_job(job_id, body, settings, retry_later, (SoftTimeLimitExceeded,))
+
+
+class ChunkTask(Task):  # type: ignore[misc]
+    """Base class of chunk tasks of a fanned-out job type (argument: the chunk id)."""
+
+    abstract = True
+    job_type: str = ""
+
+    def run_chunk(
+        self, chunk_id: int, body: Callable[[ChunkContext], dict[str, Any]], fin: Finaliser
+    ) -> None:
+        settings = get_settings()
+        queue = job_queue(self.job_type, settings)
+
+        def retry_later(cid: int, delay: float) -> None:
+            self.apply_async(args=[cid], countdown=delay, queue=queue)
+
+        worker = str(getattr(self.request, "hostname", "") or "")
+        run_chunk(chunk_id, body, fin, settings, retry_later, worker, (SoftTimeLimitExceeded,))
+
+
+def chunk_task(
+    app: Any, job_type: str, body: Callable[[ChunkContext], dict[str, Any]], fin: Finaliser
+) -> Any:
+    """Register the chunk task of ``job_type`` (its name from ``CHUNK_TASKS``)."""
+
+    @app.task(name=CHUNK_TASKS[job_type], base=ChunkTask, bind=True)  # type: ignore[index]
+    def _task(self: ChunkTask, chunk_id: int) -> None:
+        self.job_type = job_type
+        self.run_chunk(chunk_id, body, fin)
+
+    return _task
 
 
 def job_task(app: Any, name: str) -> Callable[[Callable[[JobContext], dict[str, Any]]], Any]:

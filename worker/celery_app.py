@@ -19,11 +19,14 @@ from celery.signals import worker_process_init
 from kombu.entity import Queue
 
 from app.loop.enqueue import (
+    CHUNK_TASKS,
+    FINALISE_TASK,
     JOB_TASKS,
     RECONCILE_TASK,
     RETRAIN_TICK_TASK,
     CelerySender,
     broker_transport_options,
+    job_queue,
     queue_name,
 )
 from app.settings import Settings, get_settings
@@ -54,6 +57,9 @@ def celery_config(settings: Settings) -> dict[str, Any]:
     training, inference = settings.queue_training, settings.queue_inference
     control = settings.queue_control
     routes = {task: {"queue": queue_name(kind, settings)} for task, kind in JOB_TASKS.values()}
+    for job_type, task in CHUNK_TASKS.items():  # a chunk goes where its job goes
+        routes[task] = {"queue": job_queue(job_type, settings)}
+    routes[FINALISE_TASK] = {"queue": inference}
     routes[RECONCILE_TASK] = {"queue": control}
     routes[RETRAIN_TICK_TASK] = {"queue": control}
     return {

@@ -231,6 +231,35 @@ class Job(Base):
     heartbeat_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
 
 
+class JobChunk(Base):
+    """One chunk of a fanned-out job: a slice of its frames, claimed and heartbeaten like a
+    job (``attempts`` is the owner's token), so the reconciler re-sends a chunk lost with
+    its worker. ``result`` holds what the finaliser needs (per-frame review statistics)."""
+
+    __tablename__ = "job_chunks"
+    __table_args__ = (
+        UniqueConstraint("job_id", "index"),
+        Index("ix_job_chunks_status_heartbeat", "status", "heartbeat_at"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    index: Mapped[int] = mapped_column(Integer)
+    frame_ids: Mapped[list[Any]] = mapped_column(JSON)
+    status: Mapped[str] = mapped_column(
+        _enum(JOB_STATUSES, "job_chunk_status"), default=JobStatus.QUEUED.value
+    )
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    worker: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    done: Mapped[int] = mapped_column(Integer, default=0)
+    total: Mapped[int] = mapped_column(Integer)
+    result: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    heartbeat_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+
+
 class LabelSet(Base):
     """A set of per-frame labels: human (imported/accepted) or pseudo (from a model version)."""
 

@@ -28,6 +28,10 @@ JOB_TASKS: dict[JobType, tuple[str, str]] = {
     JobType.PSEUDO_LABEL: ("concord.pseudo_label", "inference"),
     JobType.EXPORT: ("concord.export", "inference"),
 }
+# Fanned-out job types (app.loop.chunks): the task of one chunk (argument: the chunk id),
+# on the job's queue, and the finaliser the reconciler re-sends (argument: the job id).
+CHUNK_TASKS: dict[JobType, str] = {JobType.PSEUDO_LABEL: "concord.pseudo_label_chunk"}
+FINALISE_TASK = "concord.finalise_job"
 # Beat's periodic tasks, on the control queue.
 RECONCILE_TASK = "concord.reconcile"
 RETRAIN_TICK_TASK = "concord.retrain_tick"
@@ -136,4 +140,19 @@ def try_enqueue(
         return True
     except Exception as exc:
         log.warning("enqueue of job %s failed (reconciler will retry): %s", job_id, exc)
+        return False
+
+
+def try_send_chunk(
+    chunk_id: int, job_type: str, sender: Sender | None = None, settings: Settings | None = None
+) -> bool:
+    """Send chunk ``chunk_id`` of a ``job_type`` job to the job's queue; logs instead of
+    raising (the committed chunk row stays ``queued`` and the reconciler re-sends it)."""
+    s = settings or get_settings()
+    try:
+        task = CHUNK_TASKS[JobType(job_type)]
+        (sender or sender_for(s)).send(task, chunk_id, job_queue(job_type, s))
+        return True
+    except Exception as exc:
+        log.warning("send of chunk %s failed (reconciler will retry): %s", chunk_id, exc)
         return False

@@ -1,28 +1,40 @@
 """What each job type does, as a body ``(ctx) -> result dict`` over the domain steps; the
 worker registers one Celery task per body (``worker/tasks.py``).
 
-Idempotency (a job may run twice: reconciler, redelivery, retry): model versions are
-upserted by ``(job, role, window)``, the label set of a job is found by its job id, label
-set frames by ``(label set, frame)`` and review items by label set frame; blobs are
-content-addressed. A re-run therefore leaves the same rows and files, and frames already
-stored by an earlier attempt are skipped (a killed pseudo-label job resumes).
+Idempotency (a job or a chunk may run twice: reconciler, redelivery, retry): model
+versions are upserted by ``(job, role, window)``, the label set of a job is found by its
+job id, label set frames by ``(label set, frame)`` and review items by label set frame;
+blobs are content-addressed. A re-run therefore leaves the same rows and files; a killed
+pseudo-label job loses at most the chunks its worker held, which the reconciler re-sends.
 """
 
 from __future__ import annotations
 
+import shutil
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from app.db.labelsets import latest_complete_pseudo_set
-from app.db.tables import LabelSetFrame, ModelVersion
+from app.db.tables import FrameRow, LabelSetFrame, ModelVersion
 from app.enums import JobType, ModelRole, ReviewStatus, Split
+from app.loop.chunks import ChunkContext, Finaliser, fan_out
 from app.loop.export import plan_export, project_sequences, stream_zip
-from app.loop.jobs import JobContext, JobFailedError
-from app.loop.materialize import ProjectView, blob_path
-from app.loop.project import ProjectConf, job_store, with_view
-from app.loop.pseudo_label import predictor, promoted_teachers, pseudo_label_project
+from app.loop.jobs import JobContext, JobFailedError, JobInfo
+from app.loop.materialize import ProjectView, blob_path, materialize
+from app.loop.project import ProjectConf, job_store, project_conf, with_view, work_dir
+from app.loop.pseudo_label import (
+    finish_labeling,
+    label_frames,
+    labeling_plan,
+    plan_label_set,
+    predictor,
+    promoted_teachers,
+    pseudo_label_project,
+)
 from app.loop.retrain import promote
 from app.loop.training import human_refs, train_and_register, validation_refs
 from app.storage import BlobStore
@@ -203,8 +215,41 @@ def train_teachers(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dic
 
 @with_view
 def pseudo_label(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dict[str, Any]:
-    """Pseudo-label ``D^u`` of a sequence or the project with the promoted teachers."""
-    return pseudo_label_project(ctx, conf, view, _teachers(ctx))
+    """Pseudo-label ``D^u`` of a sequence or the project with the promoted teachers: plan
+    the label set here, then fan the frames out in chunks (:func:`pseudo_label_chunk` on
+    any inference worker, :func:`finish_pseudo_label` once at the end)."""
+    plan = plan_label_set(ctx, conf, view, _teachers(ctx))
+    frames = [f.frame_id for _seq, f in view.frames(Split.UNLABELED)]
+    if not frames:
+        with ctx.session() as db:
+            return finish_labeling(db, ctx.job.project_id, conf, plan, [])
+    fan_out(ctx, frames)
+
+
+def pseudo_label_chunk(ctx: ChunkContext) -> dict[str, Any]:
+    """One chunk of a pseudo-label job: its frames, labeled with the job's plan, over a view
+    of their sequences; the records :func:`finish_pseudo_label` opens review items from.
+    A frame that left ``D^u`` since the plan (a reviewer labeled it) is skipped."""
+    wanted = set(ctx.chunk.frame_ids)
+    with ctx.session() as db:
+        conf = project_conf(db, ctx.job.project_id)
+        plan = labeling_plan(db, ctx.job.id)
+        seqs = db.scalars(select(FrameRow.sequence_id).where(FrameRow.id.in_(wanted))).all()
+    work = work_dir(ctx).with_name(f"job-{ctx.job.id}-chunk-{ctx.chunk.index}")
+    try:
+        with ctx.session() as db:
+            view = materialize(db, job_store(ctx), ctx.job.project_id, work, sorted(set(seqs)))
+        frames = [(s, f) for s, f in view.frames(Split.UNLABELED) if f.frame_id in wanted]
+        return {"frames": label_frames(ctx, conf, plan, frames)}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def finish_pseudo_label(db: Session, job: JobInfo, chunks: list[dict[str, Any]]) -> dict[str, Any]:
+    """The finaliser: open the review items of every chunk's frames; the job's result."""
+    conf = project_conf(db, job.project_id)
+    frames = [fr for c in chunks for fr in c.get("frames", [])]
+    return finish_labeling(db, job.project_id, conf, labeling_plan(db, job.id), frames)
 
 
 @with_view
@@ -282,6 +327,11 @@ def export(ctx: JobContext) -> dict[str, Any]:
         "sources": sources,
     }
 
+
+# Fanned-out job types: the body of one chunk and the finaliser of the job.
+CHUNK_BODIES: dict[JobType, tuple[Callable[[ChunkContext], dict[str, Any]], Finaliser]] = {
+    JobType.PSEUDO_LABEL: (pseudo_label_chunk, finish_pseudo_label),
+}
 
 BODIES = {
     JobType.TRAIN_TEACHERS: train_teachers,

@@ -30,7 +30,7 @@ from sqlalchemy.exc import InterfaceError, OperationalError
 from sqlalchemy.orm import Session
 
 from app.db.session import session_scope
-from app.db.tables import Job, utcnow
+from app.db.tables import Job, JobChunk, utcnow
 from app.enums import ACTIVE_JOB, JobStatus, JobType
 from app.settings import Settings
 
@@ -49,6 +49,11 @@ PROGRESS_MIN_INTERVAL_S = 0.5
 
 class JobStoppedError(Exception):
     """The job was cancelled or handed to another attempt: stop without writing results."""
+
+
+class JobDeferredError(Exception):
+    """The job goes on in its chunks (:mod:`app.loop.chunks`): the parent task ends without
+    finishing it; the finaliser of its last chunk does."""
 
 
 class JobFailedError(Exception):
@@ -164,6 +169,12 @@ def cancel_job(db: Session, job: Job) -> bool:
         .where(Job.id == job.id, Job.status.in_(ACTIVE_JOB))
         .values(status=JobStatus.CANCELLED.value, finished_at=utcnow())
     )
+    # chunks that have not started never will (their claim checks the job anyway)
+    db.execute(
+        update(JobChunk)
+        .where(JobChunk.job_id == job.id, JobChunk.status == JobStatus.QUEUED)
+        .values(status=JobStatus.CANCELLED.value, finished_at=utcnow())
+    )
     db.commit()
     db.refresh(job)
     return job.status == JobStatus.CANCELLED
@@ -202,7 +213,8 @@ def finish(ctx: JobContext, status: JobStatus, **values: Any) -> bool:
 
 @dataclass(frozen=True)
 class Outcome:
-    """How one attempt ended: ``succeeded``, ``failed``, ``retry``, ``stopped`` or ``skipped``."""
+    """How one attempt ended: ``succeeded``, ``failed``, ``retry``, ``stopped``, ``skipped``
+    or ``deferred`` (fanned out into chunks)."""
 
     kind: str
     info: JobInfo | None = None
@@ -241,6 +253,9 @@ def run_job(
     except JobStoppedError:
         adapter.info("job %s stopped (cancelled or taken over)", info.id)
         return Outcome("stopped", info)
+    except JobDeferredError:
+        adapter.info("job %s fanned out into chunks", info.id)
+        return Outcome("deferred", info)
     except TRANSIENT_ERRORS as exc:
         return _retry_or_fail(ctx, exc, retry_later)
     except time_limit_errors:

@@ -1,11 +1,13 @@
 """Pseudo-labeling a project, as small named steps.
 
-:func:`pseudo_label_project` runs them for one job: load the promoted teachers
-(:func:`promoted_teachers`, :func:`predictor`), choose theta (:func:`job_theta`), find or
-create the job's label set (:func:`label_set_for_job`), the labeled class shares the rare
-statistic needs (:func:`labeled_class_shares`), skip frames an earlier attempt stored,
-then per frame infer and combine (:func:`label_frame`) and store it with its review item
-(:func:`store_frame`). A re-run of the job leaves the same rows and files.
+A job plans once (:func:`plan_label_set`: the promoted teachers, theta, the labeled class
+shares the rare statistic needs, all recorded in the job's label set), labels frames
+(:func:`label_frames`: per frame infer and combine, :func:`label_frame`, and store it,
+:func:`store_frame`) and at the end opens the review items of every frame at once
+(:func:`finish_labeling`). A fanned-out job (:mod:`app.loop.chunks`) labels its frames in
+chunks on many workers, each chunk reading the plan back from the label set; a retraining
+labels in its own process (:func:`pseudo_label_project`). A re-run leaves the same rows and
+files: the label set is found by job id, frames upsert by ``(label set, frame)``.
 """
 
 from __future__ import annotations
@@ -19,12 +21,13 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db.labelsets import write_label_set_frame
-from app.db.tables import LabelSet, LabelSetFrame, ModelVersion
+from app.db.tables import LabelSet, ModelVersion
 from app.enums import LabelSetKind, ModelRole, Split
 from app.loop.jobs import JobContext, JobFailedError
 from app.loop.materialize import FrameInfo, ProjectView, SequenceView
 from app.loop.project import ProjectConf, job_store
 from app.loop.review import (
+    FrameStats,
     class_frequencies,
     project_weights,
     review_stats,
@@ -86,9 +89,7 @@ def label_set_for_job(
     project_id: int,
     job_id: int,
     teachers: list[ModelVersion],
-    lam: float,
-    theta: float,
-    theta_choice: dict[str, Any] | None,
+    params: dict[str, Any],
 ) -> int:
     """The job's pseudo label set (found by job id, so a re-run reuses it); its id."""
     ls = db.scalar(select(LabelSet).where(LabelSet.job_id == job_id))
@@ -99,9 +100,7 @@ def label_set_for_job(
             job_id=job_id,
             model_version_id=teachers[0].id,
             params={
-                "lambda": lam,
-                "theta": theta,
-                **({"theta_choice": theta_choice} if theta_choice else {}),
+                **params,
                 "method": "concordance",
                 "teachers": [t.id for t in teachers],
                 "n_teachers": len(teachers),
@@ -124,6 +123,69 @@ def labeled_class_shares(
     counts = label_counts(labels, conf.classmap.num_classes)
     counts[0] = 0  # the ignore class is never "rare"
     return class_frequencies(counts)
+
+
+@dataclass(frozen=True)
+class LabelingPlan:
+    """What every chunk of a pseudo-label job labels with, as its label set records it."""
+
+    label_set_id: int
+    teacher_ids: list[int]
+    teacher_blobs: list[str]
+    theta: float
+    theta_choice: dict[str, Any] | None
+    class_shares: npt.NDArray[np.float64]
+    rare_freq: float
+
+
+def plan_label_set(
+    ctx: JobContext, conf: ProjectConf, view: ProjectView, teachers: list[ModelVersion]
+) -> LabelingPlan:
+    """Choose theta, count the labeled class shares and create the job's label set."""
+    if not teachers:
+        raise JobFailedError("no promoted teachers: run train_teachers (or retrain) first")
+    store = job_store(ctx)
+    theta, theta_choice = conf.theta, None
+    if ctx.job.params.get("target_precision") is not None:
+        nets = [predictor(store, str(t.checkpoint_blob), ctx.settings.device) for t in teachers]
+        theta, theta_choice = job_theta(ctx, conf, view, store, nets)
+    shares = labeled_class_shares(store, conf, view)
+    rare = float(conf.review.get("rare_class_freq", ctx.settings.review_rare_class_freq))
+    params = {
+        "lambda": conf.lam,
+        "theta": theta,
+        **({"theta_choice": theta_choice} if theta_choice else {}),
+        "class_shares": [float(x) for x in shares],
+        "rare_class_freq": rare,
+    }
+    with ctx.session() as db:
+        label_set_for_job(db, ctx.job.project_id, ctx.job.id, teachers, params)
+        return labeling_plan(db, ctx.job.id)
+
+
+def labeling_plan(db: Session, job_id: int) -> LabelingPlan:
+    """The plan of pseudo-label job ``job_id``, read back from its label set."""
+    ls = db.scalar(select(LabelSet).where(LabelSet.job_id == job_id))
+    if ls is None:
+        raise JobFailedError(f"job {job_id} has no label set (its plan was never written)")
+    p = dict(ls.params or {})
+    ids = [int(t) for t in p["teachers"]]
+    blobs = dict(
+        db.execute(
+            select(ModelVersion.id, ModelVersion.checkpoint_blob).where(ModelVersion.id.in_(ids))
+        ).all()
+    )
+    if any(blobs.get(t) is None for t in ids):
+        raise JobFailedError("a teacher of this pseudo-label job was deleted")
+    return LabelingPlan(
+        int(ls.id),
+        ids,
+        [str(blobs[t]) for t in ids],
+        float(p["theta"]),
+        p.get("theta_choice"),
+        np.asarray(p.get("class_shares", []), dtype=np.float64),
+        float(p.get("rare_class_freq", 0.01)),
+    )
 
 
 @dataclass(frozen=True)
@@ -153,85 +215,82 @@ def label_frame(
 def store_frame(
     db: Session,
     store: BlobStore,
-    project_id: int,
-    label_set_id: int,
+    plan: LabelingPlan,
     frame_id: int,
     labeled: LabeledFrame,
-    theta: float,
-    n_teachers: int,
-    review: dict[str, Any],
-    class_shares: npt.NDArray[np.float64],
-    rare_freq: float,
-) -> None:
-    """Write the frame into the label set and (re)rank its review item."""
+) -> dict[str, Any]:
+    """Write the frame into the label set; what its review item needs (opened by
+    :func:`finish_labeling`) and its point counts."""
     pl = labeled.pl
+    n = len(plan.teacher_ids)
     # votes: (P,) uint8 agreement counts, the same file `concord pseudo-label` writes.
     lsf = write_label_set_frame(
-        db,
-        store,
-        label_set_id,
-        frame_id,
-        labeled.raw,
-        pl.confidence,
-        pl.votes,
-        theta,
-        n_teachers=n_teachers,
-    )
+        db, store, plan.label_set_id, frame_id, labeled.raw, pl.confidence, pl.votes,
+        plan.theta, n_teachers=n,
+    )  # fmt: skip
     stats = review_stats(
-        pl.label, pl.confidence, pl.votes, n_teachers, theta, class_shares, rare_freq
+        pl.label, pl.confidence, pl.votes, n, plan.theta, plan.class_shares, plan.rare_freq
     )
-    upsert_review_item(db, project_id, frame_id, lsf.id, stats, project_weights(review), n_teachers)
+    return {
+        "frame_id": frame_id,
+        "label_set_frame_id": int(lsf.id),
+        "stats": stats.as_dict(),
+        "points": len(labeled.raw),
+        "kept": int((labeled.raw != 0).sum()),
+    }
+
+
+def label_frames(
+    ctx: JobContext,
+    conf: ProjectConf,
+    plan: LabelingPlan,
+    frames: list[tuple[SequenceView, FrameInfo]],
+) -> list[dict[str, Any]]:
+    """Label and store ``frames`` (progress in frames); one :func:`store_frame` record each.
+    The teachers come from this process's cache (loaded once per checkpoint)."""
+    store = job_store(ctx)
+    nets = [predictor(store, b, ctx.settings.device) for b in plan.teacher_blobs]
+    out = []
+    for i, (seq, f) in enumerate(frames):
+        ctx.progress("pseudo_label", i, len(frames))
+        labeled = label_frame(nets, seq, f, conf, plan.theta)
+        with ctx.session() as db:
+            out.append(store_frame(db, store, plan, f.frame_id, labeled))
+    ctx.progress("pseudo_label", len(frames), len(frames))
+    return out
+
+
+def finish_labeling(
+    db: Session, project_id: int, conf: ProjectConf, plan: LabelingPlan,
+    frames: list[dict[str, Any]],
+) -> dict[str, Any]:  # fmt: skip
+    """Open (or re-rank) the review item of every labeled frame; the job's summary."""
+    weights = project_weights(conf.review)
+    n = len(plan.teacher_ids)
+    for fr in frames:
+        st = fr["stats"]
+        stats = FrameStats(**{**st, "points": int(st["points"])})
+        upsert_review_item(
+            db, project_id, int(fr["frame_id"]), int(fr["label_set_frame_id"]), stats, weights, n
+        )
+    points = sum(int(fr["points"]) for fr in frames)
+    kept = sum(int(fr["kept"]) for fr in frames)
+    return {
+        "label_set_id": plan.label_set_id,
+        "frames": len(frames),
+        "teachers": plan.teacher_ids,
+        "coverage_new_frames": kept / points if points else None,
+        "theta": plan.theta,
+        "theta_choice": plan.theta_choice,
+    }
 
 
 def pseudo_label_project(
     ctx: JobContext, conf: ProjectConf, view: ProjectView, teachers: list[ModelVersion]
 ) -> dict[str, Any]:
-    """Pseudo-label every ``D^u`` frame of ``view`` with ``teachers``; returns a summary."""
-    if not teachers:
-        raise JobFailedError("no promoted teachers: run train_teachers (or retrain) first")
-    store = job_store(ctx)
-    nets = [predictor(store, str(t.checkpoint_blob), ctx.settings.device) for t in teachers]
-    theta, theta_choice = job_theta(ctx, conf, view, store, nets)
+    """Pseudo-label every ``D^u`` frame of ``view`` with ``teachers`` in this process (a
+    retraining); returns the summary."""
+    plan = plan_label_set(ctx, conf, view, teachers)
+    frames = label_frames(ctx, conf, plan, list(view.frames(Split.UNLABELED)))
     with ctx.session() as db:
-        label_set_id = label_set_for_job(
-            db, ctx.job.project_id, ctx.job.id, teachers, conf.lam, theta, theta_choice
-        )
-        done_ids = set(
-            db.scalars(
-                select(LabelSetFrame.frame_id).where(LabelSetFrame.label_set_id == label_set_id)
-            ).all()
-        )
-    shares = labeled_class_shares(store, conf, view)
-    rare = float(conf.review.get("rare_class_freq", ctx.settings.review_rare_class_freq))
-    todo = list(view.frames(Split.UNLABELED))
-    points = kept = 0
-    for i, (seq, f) in enumerate(todo):
-        ctx.progress("pseudo_label", i, len(todo))
-        if f.frame_id in done_ids:  # stored by an earlier attempt of this job
-            continue
-        labeled = label_frame(nets, seq, f, conf, theta)
-        with ctx.session() as db:
-            store_frame(
-                db,
-                store,
-                ctx.job.project_id,
-                label_set_id,
-                f.frame_id,
-                labeled,
-                theta,
-                len(nets),
-                conf.review,
-                shares,
-                rare,
-            )
-        points += len(labeled.raw)
-        kept += int((labeled.raw != 0).sum())
-    ctx.progress("pseudo_label", len(todo), len(todo))
-    return {
-        "label_set_id": label_set_id,
-        "frames": len(todo),
-        "teachers": [t.id for t in teachers],
-        "coverage_new_frames": kept / points if points else None,
-        "theta": theta,
-        "theta_choice": theta_choice,
-    }
+        return finish_labeling(db, ctx.job.project_id, conf, plan, frames)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sqlalchemy import select
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
@@ -21,6 +22,7 @@ from app.db.tables import (
     ApiKey,
     FrameRow,
     Job,
+    JobChunk,
     LabelSet,
     LabelSetFrame,
     ModelVersion,
@@ -31,7 +33,8 @@ from app.db.tables import (
 )
 from app.enums import Decision, JobStatus, JobType, Split
 from app.loop import review
-from app.loop.enqueue import JOB_TASKS, job_queue
+from app.loop.chunks import ChunkContext, fan_out, finalise, run_chunk, split_chunks
+from app.loop.enqueue import CHUNK_TASKS, JOB_TASKS, job_queue
 from app.loop.errors import ConflictError, InvalidError
 from app.loop.export import plan_export, project_sequences
 from app.loop.jobs import JobInfo, cancel_job, create_job_row, run_job
@@ -376,3 +379,93 @@ def test_export_plan_fills_every_frame_and_names_folders_by_sequence(
         ]
         assert plan.manifest["label_set_id"] == lsf.label_set_id
         assert plan.sources() == {"pseudo": 1, "human": 1, "none": 1}
+
+
+# ---------------------------------------------------------------------------- chunks
+def _fanned_out(settings: Settings, frames: int, chunk: int) -> tuple[int, SentMessages]:
+    """A running pseudo-label job fanned out into chunks of ``chunk`` of ``frames`` ids."""
+    jid = _queued(settings, JobType.PSEUDO_LABEL)
+    sent = SentMessages()
+    s = settings.model_copy(update={"chunk_frames": chunk})
+    out = run_job(jid, lambda ctx: fan_out(ctx, list(range(frames)), sent), s, lambda j, d: None)
+    assert out.kind == "deferred"
+    return jid, sent
+
+
+def test_a_fanned_out_job_finishes_once_after_its_last_chunk(settings: Settings) -> None:
+    jid, sent = _fanned_out(settings, frames=5, chunk=2)
+    assert [t for t, _i, _q in sent.sent] == [CHUNK_TASKS[JobType.PSEUDO_LABEL]] * 3
+    assert {q for _t, _i, q in sent.sent} == {settings.queue_inference}
+    job = _job(settings, jid)
+    assert job.status == JobStatus.RUNNING and job.progress["total"] == 5
+    calls: list[list[dict[str, object]]] = []
+
+    def fin(db: Session, job: JobInfo, chunks: list[dict[str, object]]) -> dict[str, object]:
+        calls.append(chunks)
+        return {"frames": sum(len(c["ids"]) for c in chunks)}  # type: ignore[arg-type]
+
+    def body(ctx: ChunkContext) -> dict[str, object]:
+        ctx.progress("pseudo_label", 1, len(ctx.chunk.frame_ids))
+        return {"ids": ctx.chunk.frame_ids}
+
+    ids = [i for _t, i, _q in sent.sent]
+    never = lambda c, d: None  # noqa: E731
+    assert run_chunk(ids[0], body, fin, settings, never, "w1").kind == "succeeded"
+    assert run_chunk(ids[0], body, fin, settings, never, "w1").kind == "skipped"  # duplicate
+    assert run_chunk(ids[1], body, fin, settings, never, "w2").kind == "succeeded"
+    mid = _job(settings, jid)
+    assert mid.status == JobStatus.RUNNING and calls == []
+    assert mid.progress["done"] == 4 and mid.progress["chunks_done"] == 2
+    assert run_chunk(ids[2], body, fin, settings, never, "w1").kind == "succeeded"
+    job = _job(settings, jid)
+    assert job.status == JobStatus.SUCCEEDED and job.result == {"frames": 5}
+    assert len(calls) == 1 and [c["ids"] for c in calls[0]] == [[0, 1], [2, 3], [4]]
+    assert not finalise(jid, settings, fin) and len(calls) == 1  # exactly once
+    with session_scope(settings.database_url) as db:
+        workers = db.scalars(select(JobChunk.worker).order_by(JobChunk.index)).all()
+    assert workers == ["w1", "w2", "w1"]
+
+
+def test_cancelling_a_fanned_out_job_stops_its_chunks(settings: Settings) -> None:
+    jid, sent = _fanned_out(settings, frames=4, chunk=1)
+    ids = [i for _t, i, _q in sent.sent]
+
+    def fin(db: Session, job: JobInfo, chunks: list[dict[str, object]]) -> dict[str, object]:
+        raise AssertionError("a cancelled job is never finalised")
+
+    def cancel_then_report(ctx: ChunkContext) -> dict[str, object]:
+        with session_scope(settings.database_url) as db:
+            job = db.get(Job, jid)
+            assert job is not None and cancel_job(db, job)
+        ctx.progress("pseudo_label", 1, 1)  # the started chunk stops here
+        return {}
+
+    never = lambda c, d: None  # noqa: E731
+    assert run_chunk(ids[0], cancel_then_report, fin, settings, never).kind == "stopped"
+    for cid in ids[1:]:  # not started: never run
+        assert run_chunk(cid, cancel_then_report, fin, settings, never).kind == "skipped"
+    with session_scope(settings.database_url) as db:
+        states = db.scalars(select(JobChunk.status).order_by(JobChunk.index)).all()
+    assert states == [JobStatus.RUNNING] + [JobStatus.CANCELLED] * 3
+    assert _job(settings, jid).status == JobStatus.CANCELLED
+
+
+def test_a_failed_chunk_fails_its_job(settings: Settings) -> None:
+    jid, sent = _fanned_out(settings, frames=2, chunk=1)
+
+    def bad(ctx: ChunkContext) -> dict[str, object]:
+        raise ValueError("frame 7 has no points")
+
+    def fin(db: Session, job: JobInfo, chunks: list[dict[str, object]]) -> dict[str, object]:
+        raise AssertionError("a failed job is never finalised")
+
+    out = run_chunk(sent.sent[0][1], bad, fin, settings, lambda c, d: None)
+    assert out.kind == "failed"
+    job = _job(settings, jid)
+    assert job.status == JobStatus.FAILED and "chunk 0: ValueError" in (job.error or "")
+    assert run_chunk(sent.sent[1][1], bad, fin, settings, lambda c, d: None).kind == "skipped"
+
+
+def test_chunks_split_in_order() -> None:
+    assert split_chunks([1, 2, 3, 4, 5], 2) == [[1, 2], [3, 4], [5]]
+    assert split_chunks([], 3) == []
