@@ -2,21 +2,28 @@
 # all sharing the blob storage volume. Same code as `concord up`; only settings differ.
 #   docker compose up --build -d
 #   docker compose exec api concord admin create-key --role admin
-# Scale out: `docker compose up -d --scale worker-inference=4` (see docs/SERVICE.md).
+# Scale out: `docker compose up -d --scale worker-inference=4` (see docs/SERVICE.md): a
+# pseudo-label job is split into chunks of CONCORD_CHUNK_FRAMES frames and every inference
+# worker takes chunks.
+# GPU: `CONCORD_GPU_WORK=all docker compose --profile gpu up -d` starts worker-gpu (NVIDIA
+# runtime, CUDA torch) and routes inference and training to its `gpu` queue
+# (CONCORD_GPU_WORK=inference or training sends only that kind; the others keep their CPU
+# workers). Every service reads the same CONCORD_GPU_WORK: the API and beat send by it.
 
 x-concord-image: &image
   build:
     context: .
-    dockerfile_inline: |
+    dockerfile_inline: &dockerfile |
       FROM python:3.11-slim
       WORKDIR /srv/concord
       ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONUNBUFFERED=1
+      ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
       COPY pyproject.toml README.md ./
       COPY app ./app
       COPY models ./models
       COPY worker ./worker
       COPY bench ./bench
-      RUN pip install --no-cache-dir torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu \
+      RUN pip install --no-cache-dir torch==2.13.0 --index-url "$$TORCH_INDEX" \
        && pip install --no-cache-dir .
   image: concord:latest
 
@@ -29,6 +36,7 @@ x-concord-env: &env
   CONCORD_PORT: "8000"
   CONCORD_TORCH_THREADS: "2"
   CONCORD_LOG_LEVEL: INFO
+  CONCORD_GPU_WORK: ${CONCORD_GPU_WORK:-none}
 
 x-depends: &depends
   postgres:
@@ -84,6 +92,36 @@ services:
       api: {condition: service_healthy}  # schema migrated
     healthcheck:
       test: ["CMD-SHELL", "celery -A worker.celery_app:celery_app inspect ping -d inference@$$HOSTNAME -t 5"]
+      interval: 30s
+      timeout: 15s
+      retries: 5
+
+  worker-gpu:
+    # Inference and training on CUDA, from the `gpu` queue; only with `--profile gpu`.
+    profiles: [gpu]
+    build:
+      context: .
+      dockerfile_inline: *dockerfile
+      args:
+        TORCH_INDEX: https://download.pytorch.org/whl/cu128
+    image: concord:gpu
+    command: ["concord", "worker", "--queues", "gpu", "--name", "gpu"]
+    environment:
+      <<: *env
+      CONCORD_DEVICE: cuda
+    volumes: [blobs:/data]
+    depends_on:
+      <<: *depends
+      api: {condition: service_healthy}
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A worker.celery_app:celery_app inspect ping -d gpu@$$HOSTNAME -t 5"]
       interval: 30s
       timeout: 15s
       retries: 5

@@ -64,6 +64,11 @@ class Settings(BaseSettings):
     # Beat's reconcile and retrain-policy ticks: a queue of their own, so a busy training
     # or inference worker never delays finding lost jobs or starting a due retrain
     queue_control: str = "control"
+    # GPU workers (``concord worker --queues gpu`` with CONCORD_DEVICE=cuda): which kinds of
+    # work go to the gpu queue instead of their own. Producers (API, workers, beat) and
+    # consumers must agree, so it is set for the whole deployment (docker-compose.yml).
+    queue_gpu: str = "gpu"
+    gpu_work: Literal["none", "inference", "training", "all"] = "none"
     heartbeat_interval_s: float = 10.0
     task_max_retries: int = 3
     task_retry_backoff_s: float = 5.0
@@ -102,6 +107,10 @@ class Settings(BaseSettings):
     demo_accept_agreement: float = Field(
         0.8, description="Stand-in reviewer accepts a frame whose kept points agree this much."
     )
+
+    # The pseudo-label zip's members: "deflate" (level 1) or "stored" (bench/service_speed
+    # measures both on real-size label files; the default is the faster to deliver).
+    export_compression: Literal["stored", "deflate"] = "deflate"
 
     # Data validation: |R^T R - I| and |det R - 1| allowed in a rigid pose or Tr;
     # poses on disk carry ~7 significant digits, so 1e-3 only flags real scale/shear.

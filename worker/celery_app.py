@@ -59,7 +59,7 @@ def celery_config(settings: Settings) -> dict[str, Any]:
     routes = {task: {"queue": queue_name(kind, settings)} for task, kind in JOB_TASKS.values()}
     for job_type, task in CHUNK_TASKS.items():  # a chunk goes where its job goes
         routes[task] = {"queue": job_queue(job_type, settings)}
-    routes[FINALISE_TASK] = {"queue": inference}
+    routes[FINALISE_TASK] = {"queue": queue_name("inference", settings)}
     routes[RECONCILE_TASK] = {"queue": control}
     routes[RETRAIN_TICK_TASK] = {"queue": control}
     return {
@@ -75,7 +75,7 @@ def celery_config(settings: Settings) -> dict[str, Any]:
         "worker_concurrency": settings.worker_concurrency,
         "task_soft_time_limit": settings.task_soft_time_limit_s,
         "task_time_limit": settings.task_hard_time_limit_s,
-        "task_queues": (Queue(training), Queue(inference), Queue(control)),
+        "task_queues": tuple(Queue(q) for q in (training, inference, control, settings.queue_gpu)),
         "task_default_queue": inference,
         "task_routes": routes,
         "task_serializer": "json",

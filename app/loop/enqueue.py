@@ -45,7 +45,10 @@ class Sender(Protocol):
 
 
 def queue_name(kind: str, settings: Settings) -> str:
-    """Concrete queue for a queue kind (``training``/``inference``), from settings."""
+    """Concrete queue for a queue kind (``training``/``inference``), from settings: the gpu
+    queue when ``CONCORD_GPU_WORK`` sends that kind there."""
+    if settings.gpu_work in (kind, "all"):
+        return settings.queue_gpu
     return settings.queue_training if kind == "training" else settings.queue_inference
 
 

@@ -209,24 +209,30 @@ def _npy(arr: np.ndarray[Any, Any]) -> bytes:
     return buf.getvalue()
 
 
-def _member(name: str) -> zipfile.ZipInfo:
+# CONCORD_EXPORT_COMPRESSION -> zip member method (deflate at level 1, the fastest)
+COMPRESSION = {"stored": zipfile.ZIP_STORED, "deflate": zipfile.ZIP_DEFLATED}
+
+
+def _member(name: str, method: int = zipfile.ZIP_DEFLATED) -> zipfile.ZipInfo:
     info = zipfile.ZipInfo(name, date_time=ZIP_TIME)
     if name.endswith("/"):
         info.external_attr = (0o40777 << 16) | 0x10  # a directory, as ZipFile.mkdir writes
     else:
-        info.compress_type = zipfile.ZIP_DEFLATED
+        info.compress_type = method
         info.external_attr = 0o600 << 16
     return info
 
 
-def stream_zip(store: BlobStore, plan: ExportPlan) -> Iterator[bytes]:
-    """Yield the archive of ``plan`` member by member (memory: one frame at a time)."""
+def stream_zip(store: BlobStore, plan: ExportPlan, compression: str = "deflate") -> Iterator[bytes]:
+    """Yield the archive of ``plan`` member by member (memory: one frame at a time);
+    ``compression``: ``stored`` or ``deflate`` (``CONCORD_EXPORT_COMPRESSION``)."""
     sink = _Sink()
     files: list[dict[str, Any]] = []
     min_conf = plan.min_confidence
+    method = COMPRESSION[compression]
 
     def put(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
-        zf.writestr(_member(name), data, compresslevel=1)
+        zf.writestr(_member(name, method), data, compresslevel=1)
 
     with zipfile.ZipFile(sink, "w") as zf:
         # validate_submission.py looks for explicit directory entries ("sequences/SS/predictions/").

@@ -313,7 +313,7 @@ def export(ctx: JobContext) -> dict[str, Any]:
     total = len(plan.frames) + 2  # directory entries, the frames, the manifest
 
     def chunks() -> Any:
-        for i, chunk in enumerate(stream_zip(store, plan)):
+        for i, chunk in enumerate(stream_zip(store, plan, ctx.settings.export_compression)):
             ctx.progress("export", min(i + 1, total), total)
             yield chunk
 

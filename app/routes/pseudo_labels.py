@@ -13,7 +13,15 @@ from sqlalchemy.orm import Session
 
 from app.db.labelsets import is_complete, latest_pseudo
 from app.db.tables import FrameRow, LabelSet, LabelSetFrame, SequenceRow
-from app.deps import Annotator, FrameIndex, ProjectId, SequenceId, SessionDep, StoreDep
+from app.deps import (
+    Annotator,
+    FrameIndex,
+    ProjectId,
+    SequenceId,
+    SessionDep,
+    SettingsDep,
+    StoreDep,
+)
 from app.loop.export import filtered_labels, plan_export, project_sequences, stream_zip
 from app.problems import not_found
 from app.responses import NPY, OCTET, ZIP, attachment, blob_response
@@ -136,13 +144,14 @@ def zip_response(
     min_conf: float,
     include_labeled: bool,
     filename: str,
+    compression: str,
 ) -> StreamingResponse:
     plan = plan_export(
         session, seqs, project_id, model_version_id, label_set_id, min_conf, include_labeled
     )
     session.commit()  # everything is planned: release the database before streaming
     return StreamingResponse(
-        stream_zip(store, plan),
+        stream_zip(store, plan, compression),
         media_type=ZIP,
         headers={"Content-Disposition": attachment(filename)},
     )
@@ -165,6 +174,7 @@ def download_sequence_zip(
     sequence_id: SequenceId,
     session: SessionDep,
     store: StoreDep,
+    settings: SettingsDep,
     principal: Annotator,
     model_version_id: ModelFilter = None,
     label_set_id: SetFilter = None,
@@ -182,6 +192,7 @@ def download_sequence_zip(
         min_confidence,
         include_labeled,
         f"sequence-{s.id}-pseudo-labels.zip",
+        settings.export_compression,
     )
 
 
@@ -192,6 +203,7 @@ def download_project_zip(
     project_id: ProjectId,
     session: SessionDep,
     store: StoreDep,
+    settings: SettingsDep,
     principal: Annotator,
     model_version_id: ModelFilter = None,
     label_set_id: SetFilter = None,
@@ -210,4 +222,5 @@ def download_project_zip(
         min_confidence,
         include_labeled,
         f"project-{project_id}-pseudo-labels.zip",
+        settings.export_compression,
     )

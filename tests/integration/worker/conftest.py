@@ -96,6 +96,7 @@ class Stack:
     workers: list[subprocess.Popen[bytes]] = field(default_factory=list)
     beat: subprocess.Popen[bytes] | None = None
     logs: list[Path] = field(default_factory=list)
+    names: dict[int, str] = field(default_factory=dict)  # worker pid -> its node name
 
     def api(self) -> Api:
         return Api(self.base_url, self.key)
@@ -113,13 +114,25 @@ class Stack:
         queues = ",".join(
             self.env[f"CONCORD_QUEUE_{q}"] for q in ("TRAINING", "INFERENCE", "CONTROL")
         )
+        name = f"w{uuid.uuid4().hex[:6]}"
         w = self._spawn(
-            ["worker", "--queues", queues, "--name", f"w{uuid.uuid4().hex[:6]}",
+            ["worker", "--queues", queues, "--name", name,
              "--concurrency", "1", "--loglevel", "info"],
             "worker",
         )  # fmt: skip
         self.workers.append(w)
+        self.names[w.pid] = name
         return w
+
+    def kill_worker(self, name: str) -> None:
+        """SIGKILL the process group of worker ``name`` (its main process and pool child)."""
+        import os
+        import signal
+
+        w = next(w for w in self.workers if self.names[w.pid] == name)
+        os.killpg(w.pid, signal.SIGKILL)
+        w.wait(10)
+        self.workers.remove(w)
 
     def start_beat(self) -> None:
         self.beat = self._spawn(["beat", "--loglevel", "info"], "beat")

@@ -51,12 +51,23 @@ def test_compose_environment_names_real_settings() -> None:
         service = COMPOSE["services"][name]
         assert service["environment"] == env and service["command"][0] == "concord", name
         assert service["image"] == "concord:latest"
+    gpu = COMPOSE["services"]["worker-gpu"]  # the gpu profile: same settings, on CUDA
+    assert gpu["environment"] == {**env, "CONCORD_DEVICE": "cuda"}
+    assert gpu["command"][:4] == ["concord", "worker", "--queues", Settings().queue_gpu]
+    devices = gpu["deploy"]["resources"]["reservations"]["devices"]
+    assert devices[0]["driver"] == "nvidia" and "gpu" in devices[0]["capabilities"]
+    assert Settings(gpu_work=_interpolated(env["CONCORD_GPU_WORK"])).gpu_work == "none"
+
+
+def _interpolated(value: str) -> str:
+    """``${VAR:-default}`` as compose expands it with ``VAR`` unset: the default."""
+    return re.sub(r"\$\{\w+:-([^}]*)\}", r"\1", value)
 
 
 def _local_env(data: Path, database_url: str, broker_url: str, port: int) -> dict[str, str]:
     """The compose environment with its addresses pointed at this machine."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("CONCORD_")}
-    env.update({k: str(v) for k, v in COMPOSE["x-concord-env"].items()})
+    env.update({k: _interpolated(str(v)) for k, v in COMPOSE["x-concord-env"].items()})
     env.update(
         {
             "CONCORD_DATABASE_URL": database_url,

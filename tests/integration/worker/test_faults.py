@@ -1,4 +1,5 @@
-"""Faults: a worker SIGKILLed mid-job, and Redis restarted with an empty queue.
+"""Faults: one of two workers SIGKILLed mid pseudo-label job, and Redis restarted with an
+empty queue.
 
 Both run on PostgreSQL with a private redis-server (never the shared one), so a restart
 touches nothing of other test runs.
@@ -13,7 +14,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import create_engine, func, select
 
-from app.db.tables import LabelSet, LabelSetFrame, ReviewItem
+from app.db.tables import JobChunk, LabelSet, LabelSetFrame, ReviewItem
 from tests.integration.worker.conftest import RedisServer, make_dataset, stack
 from tests.integration.worker.test_loop import setup_project
 
@@ -26,38 +27,47 @@ def long_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_dataset(tmp_path_factory.mktemp("synth-long"), (("00", 40, 3), ("01", 4, 4)))
 
 
-def test_sigkill_mid_pseudo_label_finishes_with_one_label_set(
+def test_pseudo_label_chunks_over_two_workers_survive_one_sigkilled(
     tmp_path: Path, pg_url: str, private_redis: RedisServer, long_dataset: Path
 ) -> None:
-    with stack(tmp_path, pg_url, private_redis.url) as st:
+    """Both workers take chunks; one is SIGKILLed holding a chunk; the reconciler re-sends
+    that chunk to the survivor and the job ends with one label set."""
+    with stack(tmp_path, pg_url, private_redis.url, workers=2,
+               extra={"CONCORD_CHUNK_FRAMES": "3"}) as st:  # fmt: skip
         api = st.api()
         pid, _s0, _s1 = setup_project(api, long_dataset, "faults")
         api.set_split(pid, {"labeled_percent": 10})
         api.wait_job(api.start_job(pid, "train_teachers")["id"], timeout_s=300)
 
+        engine = create_engine(pg_url)
         job = api.start_job(pid, "pseudo_label")
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            j = api.job(job["id"])
-            if j["status"] == "running" and j["progress"]["done"] >= 2:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:  # until both workers hold a running chunk
+            with engine.connect() as db:
+                running = db.execute(
+                    select(JobChunk.worker, JobChunk.index).where(
+                        JobChunk.job_id == job["id"], JobChunk.status == "running"
+                    )
+                ).all()
+            if len({w for w, _i in running}) == 2:  # both take chunks
                 break
-            assert j["status"] in ("queued", "running"), j
+            assert api.job(job["id"])["status"] in ("queued", "running")
             time.sleep(0.05)
         else:
-            raise AssertionError(f"pseudo-label job never got going: {api.job(job['id'])}")
-        total = j["progress"]["total"]
-        assert j["progress"]["done"] < total, "job finished before it could be killed"
-        st.kill_workers()  # SIGKILL: no cleanup, the broker message stays unacknowledged
-        killed_at = api.job(job["id"])
-        assert killed_at["status"] == "running"
+            raise AssertionError(f"two workers never held chunks: {api.job(job['id'])}")
+        victim, lost_index = running[0]
+        st.kill_worker(victim.split("@")[0])  # SIGKILL: the chunk stays running, unacked
+        assert api.job(job["id"])["status"] == "running"
 
-        st.start_worker()
-        done = api.wait_job(job["id"], timeout_s=180)
-        assert done["attempts"] == 2
-        assert done["result"]["frames"] == total == 36
-
-        engine = create_engine(pg_url)
+        done = api.wait_job(job["id"], timeout_s=240)
+        assert done["attempts"] == 1  # the job itself was never retried: one chunk was
+        assert done["result"]["frames"] == done["progress"]["total"] == 36
         with engine.connect() as db:
+            chunks = db.execute(
+                select(JobChunk.index, JobChunk.status, JobChunk.attempts, JobChunk.worker)
+                .where(JobChunk.job_id == job["id"])
+                .order_by(JobChunk.index)
+            ).all()
             sets = db.scalars(select(LabelSet.id).where(LabelSet.job_id == job["id"])).all()
             assert len(sets) == 1
             n_rows = db.scalar(
@@ -83,13 +93,17 @@ def test_sigkill_mid_pseudo_label_finishes_with_one_label_set(
                 )
             ).all()
         engine.dispose()
+        assert len(chunks) == 12 and all(c.status == "succeeded" for c in chunks)
+        lost = next(c for c in chunks if c.index == lost_index)
+        assert lost.attempts == 2 and lost.worker != victim  # re-sent to the survivor
+        logs = "".join(p.read_text(errors="replace") for p in st.logs)
+        assert "re-sent chunk" in logs and logs.count(f"job {job['id']} finalised") == 1
         store = st.data_dir / "blobs" / "sha256"
         for lab, conf in blobs:
             assert (store / lab[:2] / lab[2:4] / lab).is_file()
             assert (store / conf[:2] / conf[2:4] / conf).is_file()
-        # No half-written blobs and no leftover work folder of the killed attempt.
-        assert not list(store.rglob(".tmp-*"))
-        assert not (st.data_dir / "work" / f"job-{job['id']}").exists()
+        assert not list(store.rglob(".tmp-*"))  # no half-written blobs
+        assert not list((st.data_dir / "work").glob(f"job-{job['id']}*"))
 
 
 def test_redis_restart_with_empty_queue_is_reconciled(

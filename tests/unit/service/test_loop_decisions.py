@@ -339,6 +339,14 @@ def test_job_queues_follow_the_job_type(settings: Settings) -> None:
     assert job_queue(JobType.EXPORT, settings) == settings.queue_inference
 
 
+def test_gpu_work_routes_its_kinds_to_the_gpu_queue(settings: Settings) -> None:
+    gpu = settings.model_copy(update={"gpu_work": "inference"})
+    assert job_queue(JobType.PSEUDO_LABEL, gpu) == gpu.queue_gpu == "gpu"
+    assert job_queue(JobType.TRAIN_TEACHERS, gpu) == settings.queue_training
+    every = settings.model_copy(update={"gpu_work": "all"})
+    assert {job_queue(t, every) for t in JOB_TASKS} == {"gpu"}
+
+
 # ---------------------------------------------------------------------------- training budget
 def test_one_steps_to_epochs_rule(tmp_path: Path) -> None:
     refs = [FrameRef(tmp_path, i) for i in range(5)]  # 3 batches of 2
