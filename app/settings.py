@@ -108,9 +108,11 @@ class Settings(BaseSettings):
         0.8, description="Stand-in reviewer accepts a frame whose kept points agree this much."
     )
 
-    # The pseudo-label zip's members: "deflate" (level 1) or "stored" (bench/service_speed
-    # measures both on real-size label files; the default is the faster to deliver).
-    export_compression: Literal["stored", "deflate"] = "deflate"
+    # The pseudo-label zip's members: "stored" or "deflate" (level 1). bench/service_speed
+    # measures both on real-size label files: stored streams ~80x faster for ~3x the bytes
+    # (confidences are float32 noise to deflate), so it is delivered sooner up to links far
+    # faster than deflate's own few MB/s; deflate only helps over a slow link.
+    export_compression: Literal["stored", "deflate"] = "stored"
 
     # Data validation: |R^T R - I| and |det R - 1| allowed in a rigid pose or Tr;
     # poses on disk carry ~7 significant digits, so 1e-3 only flags real scale/shear.

@@ -223,7 +223,7 @@ def _member(name: str, method: int = zipfile.ZIP_DEFLATED) -> zipfile.ZipInfo:
     return info
 
 
-def stream_zip(store: BlobStore, plan: ExportPlan, compression: str = "deflate") -> Iterator[bytes]:
+def stream_zip(store: BlobStore, plan: ExportPlan, compression: str = "stored") -> Iterator[bytes]:
     """Yield the archive of ``plan`` member by member (memory: one frame at a time);
     ``compression``: ``stored`` or ``deflate`` (``CONCORD_EXPORT_COMPRESSION``)."""
     sink = _Sink()
