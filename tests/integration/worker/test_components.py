@@ -14,7 +14,7 @@ from sqlalchemy import select
 from app.db.labelsets import create_label_set, latest_complete_pseudo_set
 from app.db.migrate import upgrade
 from app.db.session import dispose_all, session_scope
-from app.db.tables import FrameRow, Job, Project, ReviewItem, SequenceRow, utcnow
+from app.db.tables import FrameRow, Job, JobChunk, Project, ReviewItem, SequenceRow, utcnow
 from app.loop.enqueue import visibility_timeout_s
 from app.loop.jobs import JobContext, JobStoppedError, claim
 from app.loop.materialize import materialize
@@ -24,7 +24,7 @@ from app.storage import open_store
 from models.classmap import ClassMap
 from models.sequence import Sequence
 from worker.celery_app import beat_schedule, celery_config, make_celery, sender
-from worker.reconciler import reconcile
+from worker.reconciler import reconcile, reconcile_chunks
 
 
 def _due(settings: Settings, project_id: int, now: dt.datetime | None = None) -> str | None:
@@ -132,6 +132,33 @@ def test_reconciler_requeues_only_stale_jobs(settings: Settings) -> None:
     # The re-queued job can be claimed again, as a new attempt.
     info = claim(dead_running, settings)
     assert info is not None and info.attempt == 2
+
+
+def test_reconciler_resends_lost_chunks_not_their_job(settings: Settings) -> None:
+    pid = _project(settings)
+    jid = _job(settings, pid, "running", age_s=600, attempts=1)  # alive through its chunks
+    stale = utcnow() - dt.timedelta(seconds=600)
+    with session_scope(settings.database_url) as db:
+        rows = [
+            JobChunk(job_id=jid, index=0, frame_ids=[1], total=1, status="running",
+                     attempts=1, heartbeat_at=stale),  # its worker died
+            JobChunk(job_id=jid, index=1, frame_ids=[2], total=1, status="queued",
+                     heartbeat_at=stale),  # its message was lost
+            JobChunk(job_id=jid, index=2, frame_ids=[3], total=1, status="running",
+                     attempts=1, heartbeat_at=utcnow()),  # alive
+        ]  # fmt: skip
+        db.add_all(rows)
+    app = make_celery(settings)
+    assert reconcile(settings, app=app) == []  # the job itself is not re-sent
+    with session_scope(settings.database_url) as db:
+        states = db.scalars(select(JobChunk.status).order_by(JobChunk.index)).all()
+    assert states == ["queued", "queued", "running"]
+    assert _get(settings, jid).status == "running"
+    msgs = list((settings.data_dir / "broker" / "data").glob("*.msg"))
+    assert len(msgs) == 2
+    assert reconcile_chunks(settings, app=app) == []  # the heartbeats were touched
+    bodies = " ".join(m.read_text(errors="replace") for m in msgs)
+    assert "concord.pseudo_label_chunk" in bodies
 
 
 def test_retrain_policy_count_trigger_creates_one_job(settings: Settings) -> None:
