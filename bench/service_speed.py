@@ -379,7 +379,6 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         seqs = (int(s["id"]), int(warm["id"]))
         runs = [pl_run(api, env, pid, seqs, n, work) for n in (1, 2)]
         doc["pl_runs"] = runs
-        print(json.dumps(runs), flush=True)
         doc["pl_workers_speedup"] = round(runs[1]["scans_per_s"] / runs[0]["scans_per_s"], 3)
         cli = cli_pl(paths, args.points, min(4, args.frames - 6), work)
         doc["cli_pl_speed"] = cli
