@@ -11,17 +11,21 @@ Tie rule (same as ``np.argmax``): the lowest class index wins among equal probab
 the lowest teacher index wins among equal maxima. NaN or values outside ``[0, 1]`` are
 rejected with :class:`DataError`.
 
-Speed: the hot path is a single fused pass over ``(T, P, K)`` compiled with numba (about
-2x a contiguous ``probs.max(axis=0)``, see bench/concordance_speed.py), because every NumPy
+Speed: the hot path is compiled with numba, one pass over ``(T, P, K)`` that reduces every
+teacher row to one integer key (value bits above the class index), because every NumPy
 formulation needs reductions along the short innermost K axis: ``argmax(axis=2)`` alone
-costs ~10x that pass and the NumPy backend as a whole ~20x. The NumPy formulation is kept as
-``backend="numpy"`` (and as the fallback when numba is missing or the input needs the exact
-float path); both give bit-identical results (tested).
+costs ~10x a contiguous ``probs.max(axis=0)`` and the NumPy backend as a whole ~20x. For
+2-4 teachers a block kernel reduces the teachers' rows side by side and derives the outputs
+without branches; other T take the general kernel. ``threads`` splits the points over
+threads (the kernels release the GIL). Measured in bench/concordance_speed.py. The NumPy
+formulation is kept as ``backend="numpy"`` (and as the fallback when numba is missing or
+the input needs the exact float path); all give bit-identical results (tested).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, Literal
@@ -161,6 +165,8 @@ def _kernel_py(
     probs: NDArray[np.float32],
     bits: NDArray[np.int32],
     lam: float,
+    start: int,
+    stop: int,
     label: NDArray[np.int64],
     conf: NDArray[np.float32],
     votes: NDArray[np.uint8],
@@ -168,7 +174,8 @@ def _kernel_py(
     entropy: NDArray[np.float32],
     strongest: NDArray[np.int16],
 ) -> int:
-    """Fused single pass over ``probs: (T, P, K)``; ``bits`` is its int32 view.
+    """Fused single pass over points ``start:stop`` of ``probs: (T, P, K)``, any T <= 64;
+    ``bits`` is its int32 view.
 
     For non-negative floats the int32 bit pattern orders like the value, so
     ``(bits << 8) | (255 - k)`` is an integer key whose maximum gives the row's max and
@@ -176,7 +183,7 @@ def _kernel_py(
     Returns the number of suspicious rows (negative, > 1, NaN, inf): the caller then
     re-validates and recomputes on the exact float path.
     """
-    T, P, K = probs.shape
+    T, K = probs.shape[0], probs.shape[2]
     choice = np.empty(T, dtype=np.int64)
     neg_log = np.zeros(T + 1, dtype=np.float64)  # -log(n/T)/T for n teachers voting alike
     for n in range(1, T + 1):
@@ -184,7 +191,7 @@ def _kernel_py(
     one_bits = np.int64(0x3F800000)  # bit pattern of 1.0f
     lam32 = np.float32(lam)
     bad = 0
-    for p in range(P):
+    for p in range(start, stop):
         best_bits = np.int64(-1)
         best_t = 0
         for t in range(T):
@@ -224,28 +231,192 @@ def _kernel_py(
     return bad
 
 
-_kernel: Callable[..., int] | None = None
+_BLOCK = 256  # points per block of the 2-4 teacher kernel; its scratch (13 KiB) stays in L1
+
+
+def _kernel4_py(
+    probs: NDArray[np.float32],
+    bits: NDArray[np.int32],
+    lam: float,
+    start: int,
+    stop: int,
+    label: NDArray[np.int64],
+    conf: NDArray[np.float32],
+    votes: NDArray[np.uint8],
+    agreement: NDArray[np.uint64],
+    entropy: NDArray[np.float32],
+    strongest: NDArray[np.int16],
+) -> int:
+    """The same rule and outputs as :func:`_kernel_py` for ``2 <= T <= 4`` teachers, faster.
+
+    Why a second kernel: the general one reduces one teacher row at a time and then
+    decides per point with data-dependent branches, so it runs at about 2.5x a
+    ``probs.max(axis=0)`` pass. Here, per block of points, (1) one loop over K reduces all
+    teachers' rows side by side into their integer keys (independent chains the compiler
+    vectorises), and (2) a second loop over the block's points derives the outputs from the
+    keys with arithmetic only (no branches, no lookups), so it vectorises across points;
+    the vote entropy, which depends only on which teachers agree, is then looked up from a
+    64-entry table in a loop of its own. Teachers are padded to 4 with copies of the last
+    one, which never win the vote (the lowest teacher wins ties) and are masked out of votes
+    and entropy. The table adds the same float64 terms in the same order as the general
+    kernel, so the results are bit-identical. Returns 1 when some value is negative, > 1,
+    NaN or inf.
+    """
+    T, K = probs.shape[0], probs.shape[2]
+    neg_log = np.zeros(T + 1, dtype=np.float64)
+    for n in range(1, T + 1):
+        neg_log[n] = -math.log(n / T) / T
+    # The vote entropy depends only on which teachers agree: a 6-bit pattern of the pairs
+    # (0,1) (0,2) (0,3) (1,2) (1,3) (2,3). Each entry adds the general kernel's terms in its
+    # order; pairs with a padding teacher (index >= T) are ignored.
+    pair_a = (0, 0, 0, 1, 1, 2)
+    pair_b = (1, 2, 3, 2, 3, 3)
+    ent_table = np.empty(64, dtype=np.float32)
+    same = np.empty(4, dtype=np.int64)
+    for code in range(64):
+        same[:] = 1
+        for i in range(6):
+            if (code >> i) & 1 and pair_b[i] < T:
+                same[pair_a[i]] += 1
+                same[pair_b[i]] += 1
+        h = 0.0
+        for t in range(T):
+            h += neg_log[same[t]]
+        ent_table[code] = h if h > 0.0 else 0.0
+    one_bits = np.int64(0x3F800000)
+    lowest = np.int64(-(1 << 62))
+    lam32 = np.float32(lam)
+    t1, t2, t3 = min(1, T - 1), min(2, T - 1), min(3, T - 1)
+    v1, v2, v3 = -np.int64(T > 1), -np.int64(T > 2), -np.int64(T > 3)  # all-ones if present
+    keys = np.empty((4, _BLOCK), dtype=np.int64)
+    y_bits = np.empty(_BLOCK, dtype=np.int32)
+    y_star = y_bits.view(np.float32)
+    agree = np.empty(_BLOCK, dtype=np.int64)
+    pattern = np.empty(_BLOCK, dtype=np.int64)
+    ored = np.int32(0)  # sign bit set iff some value is negative (or -0.0, -NaN)
+    top = np.int64(0)  # largest key: above 1.0f iff some value is > 1, +inf or +NaN
+    for first in range(start, stop, _BLOCK):
+        n = min(_BLOCK, stop - first)
+        # (1) row keys, teachers side by side; T = 3 gets a loop without padding
+        if T == 3:
+            for j in range(n):
+                a0 = a1 = a2 = lowest
+                p = first + j
+                for k in range(K):
+                    b0, b1, b2 = bits[0, p, k], bits[1, p, k], bits[2, p, k]
+                    a0 = max(a0, (np.int64(b0) << 8) | (255 - k))
+                    a1 = max(a1, (np.int64(b1) << 8) | (255 - k))
+                    a2 = max(a2, (np.int64(b2) << 8) | (255 - k))
+                    ored |= (b0 | b1) | b2
+                keys[0, j] = a0
+                keys[1, j] = a1
+                keys[2, j] = a2
+                keys[3, j] = a2
+        else:
+            for j in range(n):
+                a0 = a1 = a2 = a3 = lowest
+                p = first + j
+                for k in range(K):
+                    b0, b1, b2, b3 = bits[0, p, k], bits[t1, p, k], bits[t2, p, k], bits[t3, p, k]
+                    a0 = max(a0, (np.int64(b0) << 8) | (255 - k))
+                    a1 = max(a1, (np.int64(b1) << 8) | (255 - k))
+                    a2 = max(a2, (np.int64(b2) << 8) | (255 - k))
+                    a3 = max(a3, (np.int64(b3) << 8) | (255 - k))
+                    ored |= (b0 | b1) | (b2 | b3)
+                keys[0, j] = a0
+                keys[1, j] = a1
+                keys[2, j] = a2
+                keys[3, j] = a3
+        # (2) outputs from the keys, lane-wise over the block's points
+        for j in range(n):
+            a0, a1, a2, a3 = keys[0, j], keys[1, j], keys[2, j], keys[3, j]
+            top = max(top, max(max(a0, a1), max(a2, a3)))
+            # the strongest opinion, lowest teacher on ties: value bits above a teacher rank
+            s = max(
+                max(((a0 >> 8) << 2) | 3, ((a1 >> 8) << 2) | 2),
+                max(((a2 >> 8) << 2) | 1, (a3 >> 8) << 2),
+            )
+            best = 3 - (s & 3)
+            y_bits[j] = np.int32(s >> 2)
+            k0, k1, k2, k3 = 255 - (a0 & 255), 255 - (a1 & 255), 255 - (a2 & 255), 255 - (a3 & 255)
+            ks = k0 * (best == 0) + k1 * (best == 1) + k2 * (best == 2) + k3 * (best == 3)
+            e0, e1, e2, e3 = np.int64(k0 == ks), v1 & (k1 == ks), v2 & (k2 == ks), v3 & (k3 == ks)
+            pattern[j] = (
+                np.int64(k0 == k1)
+                | (np.int64(k0 == k2) << 1)
+                | (np.int64(k0 == k3) << 2)
+                | (np.int64(k1 == k2) << 3)
+                | (np.int64(k1 == k3) << 4)
+                | (np.int64(k2 == k3) << 5)
+            )
+            p = first + j
+            label[p] = ks
+            votes[p] = e0 + e1 + e2 + e3
+            agreement[p] = np.uint64(e0 | (e1 << 1) | (e2 << 2) | (e3 << 3))
+            strongest[p] = best
+            agree[j] = e0 + e1 + e2 + e3 - 1
+        # y_star aliases y_bits, so confidence gets its own loop; a table lookup would keep
+        # the loop above from vectorising, so entropy gets one too
+        for j in range(n):
+            c = y_star[j] + lam32 * np.float32(agree[j])
+            conf[first + j] = c if c < np.float32(1.0) else np.float32(1.0)
+        for j in range(n):
+            entropy[first + j] = ent_table[pattern[j]]
+    return int(ored < 0 or (top >> 8) > one_bits)
+
+
+Kernel = Callable[..., int]
+_kernels: tuple[Kernel, Kernel] | None = None
 _numba_failed = False
+# Points per thread below which a second thread costs more than it saves.
+MIN_POINTS_PER_THREAD = 1 << 14
 
 
-def _get_kernel() -> Callable[..., int] | None:
-    """Compile the kernel on first use (cached on disk by numba); ``None`` without numba."""
-    global _kernel, _numba_failed
-    if _kernel is None and not _numba_failed:
+def _get_kernels() -> tuple[Kernel, Kernel] | None:
+    """(general, T <= 4) kernels, compiled on first use (cached on disk by numba);
+    ``None`` without numba."""
+    global _kernels, _numba_failed
+    if _kernels is None and not _numba_failed:
         try:
             import numba
         except ImportError:  # pragma: no cover - numba is a declared dependency
             _numba_failed = True
             return None
-        _kernel = numba.njit(cache=True, nogil=True, boundscheck=False)(_kernel_py)
-    return _kernel
+        jit = numba.njit(cache=True, nogil=True, boundscheck=False)
+        _kernels = (jit(_kernel_py), jit(_kernel4_py))
+    return _kernels
 
 
-def _concordance_numba(probs: NDArray[np.float32], lam: float) -> PseudoLabels | None:
+def _run_split(kernel: Kernel, args: tuple[Any, ...], outs: tuple[Any, ...], threads: int) -> int:
+    """Run ``kernel`` over the points in ``threads`` contiguous ranges, one per thread.
+
+    The kernels release the GIL and write disjoint ranges of ``outs``; the threads are
+    started and joined here, so none outlives the call (safe across ``fork``).
+    """
+    P = args[0].shape[1]
+    n = max(1, min(threads, P // MIN_POINTS_PER_THREAD))
+    bounds = [P * i // n for i in range(n + 1)]
+    bad = [0] * n
+
+    def work(i: int) -> None:
+        bad[i] = kernel(*args, bounds[i], bounds[i + 1], *outs)
+
+    helpers = [threading.Thread(target=work, args=(i,)) for i in range(1, n)]
+    for th in helpers:
+        th.start()
+    try:
+        work(0)
+    finally:
+        for th in helpers:
+            th.join()
+    return sum(bad)
+
+
+def _concordance_numba(probs: NDArray[np.float32], lam: float, threads: int) -> PseudoLabels | None:
     """``None`` when numba is missing, K > 256, or the input needs the exact float path."""
-    kernel = _get_kernel()
-    P, K = probs.shape[1], probs.shape[2]
-    if kernel is None or K > 256:
+    kernels = _get_kernels()
+    T, P, K = probs.shape
+    if kernels is None or K > 256:
         return None
     label = np.empty(P, dtype=np.int64)
     conf = np.empty(P, dtype=np.float32)
@@ -253,8 +424,9 @@ def _concordance_numba(probs: NDArray[np.float32], lam: float) -> PseudoLabels |
     agreement = np.empty(P, dtype=np.uint64)
     entropy = np.empty(P, dtype=np.float32)
     strongest = np.empty(P, dtype=np.int16)
-    bits = probs.view(np.int32)
-    bad = kernel(probs, bits, lam, label, conf, votes, agreement, entropy, strongest)
+    outs = (label, conf, votes, agreement, entropy, strongest)
+    kernel = kernels[1] if 2 <= T <= 4 else kernels[0]
+    bad = _run_split(kernel, (probs, probs.view(np.int32), lam), outs, threads)
     if bad:
         # raises on real problems; tiny negatives / overshoots within tolerance go the float way
         _check_range(probs.min(axis=2), probs.max(axis=2), "probs")
@@ -269,6 +441,7 @@ def concordance(
     theta: Theta = None,
     ignore_id: int = IGNORE_ID,
     backend: Backend = "auto",
+    threads: int = 1,
 ) -> PseudoLabels:
     """Concordance pseudo-labels of ``T >= 1`` teachers.
 
@@ -276,17 +449,21 @@ def concordance(
     ``lam``: agreement bonus per agreeing other teacher (>= 0). ``theta``: ``None`` (no
     threshold), a float, or a ``(K,)`` per-class array indexed by k*; points with
     ``c < theta`` get ``ignore_id``. ``backend``: ``"auto"`` (numba for large inputs),
-    ``"numba"`` or ``"numpy"``; all give the same result. Returns :class:`PseudoLabels`.
+    ``"numba"`` or ``"numpy"``; all give the same result. ``threads``: how many threads the
+    numba backend may split the points over (at least 16,384 points each; same result).
+    Returns :class:`PseudoLabels`.
     """
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
     arr = _as_probs(probs, 3, "probs")
     T = arr.shape[0]
     if not 1 <= T <= MAX_TEACHERS:
         raise DataError("probs", f"needs 1..{MAX_TEACHERS} teachers, got T={T}")
     lam = check_lambda(lam)
-    if backend == "numba" and _get_kernel() is None:
+    if backend == "numba" and _get_kernels() is None:
         raise RuntimeError("backend='numba' requested but numba is not installed")
     use_numba = backend == "numba" or (backend == "auto" and arr.size >= AUTO_NUMBA_MIN_SIZE)
-    pl = _concordance_numba(arr, lam) if use_numba else None
+    pl = _concordance_numba(arr, lam, threads) if use_numba else None
     if pl is None:
         pl = _concordance_numpy(arr, lam)
     return pl if theta is None else apply_threshold(pl, theta, ignore_id, num_classes=arr.shape[2])

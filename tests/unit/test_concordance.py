@@ -155,6 +155,55 @@ def test_larger_random_array_backends_identical():
     assert (a.agreement >> a.strongest.astype(np.uint64) & np.uint64(1)).all()
 
 
+FIELDS = ("label", "confidence", "votes", "agreement", "entropy", "strongest")
+
+
+def assert_identical(a: PseudoLabels, b: PseudoLabels) -> None:
+    for name in FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.mark.parametrize("teachers", [1, 2, 3, 4, 5])
+@pytest.mark.parametrize("classes", [1, 2, 19, 256])
+def test_fast_kernels_identical_to_numpy_with_many_ties(teachers, classes):
+    # T <= 4 runs the block kernel, T = 5 the general one; 1,000 + 7 points leave a partial
+    # block; values on a 1/8 grid make ties between classes and between teachers common.
+    rng = np.random.default_rng(teachers * 1000 + classes)
+    raw = rng.integers(0, 9, size=(teachers, 1007, classes)).astype(np.float64) + 1e-9
+    probs = normalise(raw)
+    probs[:, ::5] = np.round(probs[:, ::5] * 8) / 8
+    for lam in (0.0, 0.1, 0.5):
+        assert_identical(
+            concordance(probs, lam=lam, backend="numba"),
+            concordance(probs, lam=lam, backend="numpy"),
+        )
+
+
+def test_points_split_over_two_threads_give_the_same_result():
+    rng = np.random.default_rng(7)
+    for teachers in (3, 5):
+        probs = normalise(rng.random((teachers, 40_000, 20)))
+        one = concordance(probs, backend="numba", threads=1)
+        two = concordance(probs, backend="numba", threads=2)
+        assert_identical(one, two)
+        assert_identical(two, concordance(probs, backend="numpy"))
+
+
+@pytest.mark.parametrize("teachers", [3, 5])
+def test_bad_value_in_the_second_thread_range_is_caught(teachers):
+    probs = np.full((teachers, 40_000, 4), 0.25, dtype=np.float32)
+    probs[teachers - 1, 39_999, 2] = np.nan
+    with pytest.raises(DataError, match="NaN"):
+        concordance(probs, backend="numba", threads=2)
+
+
+def test_threads_must_be_positive():
+    with pytest.raises(ValueError, match="threads"):
+        concordance(np.full((1, 1, 2), 0.5, dtype=np.float32), threads=0)
+
+
 # ---------------------------------------------------------------------------- edge cases
 def test_single_teacher_is_plain_argmax_and_max():
     probs = np.array([[[0.2, 0.5, 0.3], [0.6, 0.3, 0.1]]], dtype=np.float32)
