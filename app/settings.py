@@ -42,6 +42,9 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = 8000
     api_key_header: str = "X-API-Key"
+    # uvicorn processes of `concord serve`: the API is CPU-bound under many reviewers (the
+    # service bench: 2 processes gave 1.6x the claims/s of 1 on the same database)
+    api_workers: int = Field(1, ge=1)
     max_upload_bytes: int = 2 * 1024**3
     # JSON request bodies (project settings, splits, job params); uploads have the above.
     max_json_bytes: int = Field(8 * 1024**2, ge=1024)

@@ -18,7 +18,9 @@ def register(cli: typer.Typer) -> None:
     def serve(
         host: str | None = typer.Option(None, help="Bind address (default CONCORD_HOST)"),
         port: int | None = typer.Option(None, help="Port (default CONCORD_PORT)"),
-        workers: int = typer.Option(1, min=1, help="uvicorn worker processes"),
+        workers: int | None = typer.Option(
+            None, min=1, help="uvicorn worker processes (default CONCORD_API_WORKERS)"
+        ),
         migrate: bool = typer.Option(True, help="Run database migrations first"),
     ) -> None:
         """Run the HTTP API with uvicorn; settings come from CONCORD_* environment variables."""
@@ -44,7 +46,7 @@ def register(cli: typer.Typer) -> None:
             factory=True,
             host=host or settings.host,
             port=port or settings.port,
-            workers=workers,
+            workers=workers or settings.api_workers,
             log_level=settings.log_level.lower(),
             access_log=False,
         )
