@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import delete, select, update
+from sqlalchemy import delete, or_, select, update
 from sqlalchemy.orm import Session
 
 from app.db.audit import record
@@ -240,6 +240,42 @@ def claim(db: Session, item: ReviewItem, key_id: int, lease_s: float) -> ReviewI
     item.lease_expires_at = now + dt.timedelta(seconds=lease_s)
     record(db, key_id, "review.claim", "review_item", item.id)
     db.flush()
+    return item
+
+
+def claim_if_free(
+    db: Session, item_id: int, key_id: int, lease_s: float, project_id: int | None
+) -> ReviewItem | None:
+    """:func:`claim` as one conditional ``UPDATE ... RETURNING`` (the hot path of many
+    reviewers): the claimed item when it is undecided and open, already ``key_id``'s or its
+    lease ran out (and in ``project_id`` when given); ``None`` otherwise, and the caller
+    finds out why through :func:`claim`."""
+    now = utcnow()
+    q = (
+        update(ReviewItem)
+        .where(ReviewItem.id == item_id, ReviewItem.status != ReviewItemStatus.DECIDED)
+        .where(
+            or_(
+                ReviewItem.status != ReviewItemStatus.CLAIMED,
+                ReviewItem.claimed_by.is_(None),
+                ReviewItem.claimed_by == key_id,
+                ReviewItem.lease_expires_at.is_(None),
+                ReviewItem.lease_expires_at <= now,
+            )
+        )
+        .values(
+            status=ReviewItemStatus.CLAIMED.value,
+            claimed_by=key_id,
+            lease_expires_at=now + dt.timedelta(seconds=lease_s),
+        )
+        .returning(ReviewItem)
+    )
+    if project_id is not None:
+        q = q.where(ReviewItem.project_id == project_id)
+    opts = {"synchronize_session": False, "populate_existing": True}
+    item = db.scalars(q, execution_options=opts).first()
+    if item is not None:
+        record(db, key_id, "review.claim", "review_item", item.id)
     return item
 
 

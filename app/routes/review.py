@@ -115,11 +115,15 @@ def review_queue(
 
 
 def _full(request: Request, session: SessionDep, item: ReviewItem) -> ReviewItemOut:
-    frame = session.get(FrameRow, item.frame_id)
-    lsf = session.get(LabelSetFrame, item.label_set_frame_id)
-    if frame is None or lsf is None:
+    # one query for both rows: this is every claim's and decision's response
+    row = session.execute(
+        select(FrameRow, LabelSetFrame)
+        .join(LabelSetFrame, LabelSetFrame.frame_id == FrameRow.id)
+        .where(FrameRow.id == item.frame_id, LabelSetFrame.id == item.label_set_frame_id)
+    ).first()
+    if row is None:
         raise not_found("frame of review item", item.id)
-    return _out(request, item, frame, lsf)
+    return _out(request, item, row[0], row[1])
 
 
 @router.get("/review-items/{item_id}", response_model=ReviewItemOut)
@@ -141,8 +145,11 @@ def claim(
 
     409 while another reviewer's lease is live, or when the item is already decided.
     """
-    item = visible_review_item(session, principal, item_id, lock=True)
-    review.claim(session, item, principal.key_id, settings.review_lease_s)
+    lease = settings.review_lease_s
+    item = review.claim_if_free(session, item_id, principal.key_id, lease, principal.project_id)
+    if item is None:  # not claimable by this key: the full check names why (404 or 409)
+        item = visible_review_item(session, principal, item_id, lock=True)
+        review.claim(session, item, principal.key_id, lease)
     return _full(request, session, item)
 
 

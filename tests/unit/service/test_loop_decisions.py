@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
@@ -20,6 +20,7 @@ from app.db.migrate import upgrade
 from app.db.session import dispose_all, session_scope
 from app.db.tables import (
     ApiKey,
+    AuditLog,
     FrameRow,
     Job,
     JobChunk,
@@ -270,6 +271,32 @@ def test_a_live_lease_of_another_reviewer_blocks_claims_and_decisions(
         review.claim(db, item, bob, lease_s=60)
         review.release(db, item, alice, is_admin=True)
         assert item.status == "open" and item.claimed_by is None
+
+
+def test_the_one_statement_claim_takes_only_what_claim_would(settings: Settings) -> None:
+    store = BlobStore(settings.blob_dir)
+    with session_scope(settings.database_url) as db:
+        p, other = _project(db), _project(db)
+        item = _review_item(db, store, p, _frames(db, store, p, 1)[0])
+        iid, alice, bob = item.id, _key(db), _key(db)
+        db.commit()
+        assert review.claim_if_free(db, iid, alice, 60, other.id) is None  # not its project
+        got = review.claim_if_free(db, iid, alice, 60, p.id)
+        assert got is not None and got.claimed_by == alice and got.status == "claimed"
+        assert review.claim_if_free(db, iid, bob, 60, None) is None  # alice's live lease
+        again = review.claim_if_free(db, iid, alice, 120, None)  # her own: extended
+        assert again is not None and again.lease_expires_at > utcnow() + dt.timedelta(seconds=90)
+        db.execute(
+            update(ReviewItem)
+            .where(ReviewItem.id == iid)
+            .values(lease_expires_at=utcnow() - dt.timedelta(seconds=1))
+        )
+        taken = review.claim_if_free(db, iid, bob, 60, None)  # the lease ran out
+        assert taken is not None and taken.claimed_by == bob
+        db.execute(update(ReviewItem).where(ReviewItem.id == iid).values(status="decided"))
+        assert review.claim_if_free(db, iid, bob, 60, None) is None  # decided
+        actions = db.scalars(select(AuditLog.action).where(AuditLog.target_id == str(iid))).all()
+        assert actions.count("review.claim") == 3
 
 
 # ---------------------------------------------------------------------------- jobs
