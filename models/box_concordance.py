@@ -158,25 +158,34 @@ def box_iou(one: Boxes, many: Boxes, kind: IoUKind = "bev") -> F64:
     """IoU of the single box ``one`` (length 1) with each of ``many`` -> ``(M,)`` float64."""
     if len(one) != 1:
         raise DataError("one", f"expected exactly one box, got {len(one)}")
-    m = len(many)
+    return paired_iou(_take(one, np.zeros(len(many), dtype=np.int64)), many, kind)
+
+
+def paired_iou(a: Boxes, b: Boxes, kind: IoUKind = "bev") -> F64:
+    """IoU of row ``i`` of ``a`` with row ``i`` of ``b`` (same length ``M``) -> ``(M,)`` float64.
+
+    A pairwise matrix is this applied to the repeated rows of both (see
+    :mod:`models.box_metrics`); class probabilities are not used."""
+    m = len(a)
+    if len(b) != m:
+        raise DataError("boxes", f"paired IoU needs equal lengths, got {m} and {len(b)}")
     if m == 0:
         return np.zeros(0, dtype=np.float64)
-    rep = _take(one, np.zeros(m, dtype=np.int64))
-    ca, cb = rep.corners_bev(), many.corners_bev()
+    ca, cb = a.corners_bev(), b.corners_bev()
     cross, cross_ok = _edge_crossings(ca, cb)
     pts = np.concatenate([ca, cb, cross], axis=1)
-    ok = np.concatenate([_inside(ca, many), _inside(cb, rep), cross_ok], axis=1)
+    ok = np.concatenate([_inside(ca, b), _inside(cb, a), cross_ok], axis=1)
     inter = _convex_area(pts, ok)
-    area_a = rep.size[:, 0] * rep.size[:, 1]
-    area_b = many.size[:, 0] * many.size[:, 1]
+    area_a = a.size[:, 0] * a.size[:, 1]
+    area_b = b.size[:, 0] * b.size[:, 1]
     if kind == "bev":
         return np.asarray(inter / np.maximum(area_a + area_b - inter, _EPS))
     if kind != "3d":
         raise DataError("iou_kind", f"must be 'bev' or '3d', got {kind!r}")
-    top = np.minimum(rep.center[:, 2] + rep.size[:, 2] / 2, many.center[:, 2] + many.size[:, 2] / 2)
-    bot = np.maximum(rep.center[:, 2] - rep.size[:, 2] / 2, many.center[:, 2] - many.size[:, 2] / 2)
+    top = np.minimum(a.center[:, 2] + a.size[:, 2] / 2, b.center[:, 2] + b.size[:, 2] / 2)
+    bot = np.maximum(a.center[:, 2] - a.size[:, 2] / 2, b.center[:, 2] - b.size[:, 2] / 2)
     vol = inter * np.clip(top - bot, 0.0, None)
-    union = area_a * rep.size[:, 2] + area_b * many.size[:, 2] - vol
+    union = area_a * a.size[:, 2] + area_b * b.size[:, 2] - vol
     return np.asarray(vol / np.maximum(union, _EPS))
 
 

@@ -136,7 +136,9 @@ def write_boxes(path: str | Path, boxes: list[Box3D]) -> None:
 @dataclass(frozen=True)
 class BoxArrays:
     """N boxes as arrays: ``center`` (N, 3) float64 m, ``size`` (N, 3) float64 length, w, h m,
-    ``yaw`` (N,) float64 rad, ``track_id`` (N,) int64, ``score`` (N,) float64, ``type`` list."""
+    ``yaw`` (N,) float64 rad, ``track_id`` (N,) int64, ``score`` (N,) float64, ``type`` list,
+    ``occluded`` (N,) int64 KITTI codes, ``truncated`` (N,) float64, ``bbox`` (N, 4) float64
+    image box in pixels (-1 when there is no camera)."""
 
     type: list[str]
     center: F64
@@ -144,6 +146,9 @@ class BoxArrays:
     yaw: F64
     track_id: npt.NDArray[np.int64]
     score: F64
+    occluded: npt.NDArray[np.int64]
+    truncated: F64
+    bbox: F64
 
 
 def boxes_to_arrays(boxes: list[Box3D]) -> BoxArrays:
@@ -155,6 +160,9 @@ def boxes_to_arrays(boxes: list[Box3D]) -> BoxArrays:
         yaw=np.array([b.yaw for b in boxes], dtype=np.float64),
         track_id=np.array([b.track_id for b in boxes], dtype=np.int64),
         score=np.array([b.score for b in boxes], dtype=np.float64),
+        occluded=np.array([b.occluded for b in boxes], dtype=np.int64),
+        truncated=np.array([b.truncated for b in boxes], dtype=np.float64),
+        bbox=np.array([b.bbox for b in boxes], dtype=np.float64).reshape(-1, 4),
     )
 
 
