@@ -143,8 +143,33 @@ class SegmentationEvaluator:
         return out
 
 
-def _label_files(folder: Path) -> dict[str, Path]:
-    return {p.stem: p for p in sorted(folder.glob("*.label"))}
+def paired_files(
+    gt_dir: Path,
+    pr_dir: Path,
+    pattern: str,
+    only_predicted: bool,
+    nouns: tuple[str, str] = ("prediction", "label"),
+) -> list[tuple[Path, Path]]:
+    """``(ground truth, prediction)`` files matching ``pattern`` paired by name, sorted.
+
+    Every prediction needs its ground truth; unless ``only_predicted`` every ground-truth
+    file needs a prediction (the official tool asserts equal counts). ``nouns`` name the two
+    kinds of file in the errors."""
+    for d in (gt_dir, pr_dir):
+        if not d.is_dir():
+            raise LayoutError(d, "folder not found")
+    gts = {p.stem: p for p in sorted(gt_dir.glob(pattern))}
+    prs = {p.stem: p for p in sorted(pr_dir.glob(pattern))}
+    missing = sorted(set(prs) - set(gts))
+    if missing:
+        raise LabelCountError(
+            pr_dir, f"{nouns[0]} files without ground truth: {', '.join(missing[:5])}"
+        )
+    if not only_predicted and len(gts) != len(prs):
+        raise FrameCountError(
+            pr_dir, f"{len(prs)} {nouns[0]} files but {len(gts)} {nouns[1]} files in {gt_dir}"
+        )
+    return [(gts[k], prs[k]) for k in sorted(prs)]
 
 
 def _sequence_pairs(
@@ -152,26 +177,15 @@ def _sequence_pairs(
 ) -> list[tuple[Path, Path]]:
     gt_dir = data_root / "sequences" / seq / "labels"
     pr_dir = pred_root / "sequences" / seq / "predictions"
-    for d in (gt_dir, pr_dir):
-        if not d.is_dir():
-            raise LayoutError(d, "folder not found")
-    gts, prs = _label_files(gt_dir), _label_files(pr_dir)
-    missing = sorted(set(prs) - set(gts))
-    if missing:
-        raise LabelCountError(pr_dir, f"predictions without ground truth: {', '.join(missing[:5])}")
-    if not only_predicted and len(gts) != len(prs):
-        raise FrameCountError(
-            pr_dir, f"{len(prs)} prediction files but {len(gts)} label files in {gt_dir}"
-        )
-    return [(gts[k], prs[k]) for k in sorted(prs)]
+    return paired_files(gt_dir, pr_dir, "*.label", only_predicted)
 
 
-def discover_sequences(pred_root: Path) -> list[str]:
-    """Sequences of ``pred_root/sequences`` that have a ``predictions`` folder, sorted."""
+def discover_sequences(pred_root: Path, folder: str = "predictions") -> list[str]:
+    """Sequences of ``pred_root/sequences`` that have a ``folder`` folder, sorted."""
     seq_dir = pred_root / "sequences"
     if not seq_dir.is_dir():
         raise LayoutError(seq_dir, "folder not found")
-    return sorted(p.name for p in seq_dir.iterdir() if (p / "predictions").is_dir())
+    return sorted(p.name for p in seq_dir.iterdir() if (p / folder).is_dir())
 
 
 def evaluate_folders(

@@ -1,12 +1,12 @@
 """Per-frame 3D boxes in KITTI-style text: ``sequences/SS/boxes/NNNNNN.txt``.
 
 One line per box, 17 whitespace-separated fields, the 15 of a KITTI object label plus
-``score`` and ``track_id``::
+``score`` and ``track_id``, and for pseudo-labels 3 more (20 fields)::
 
     type truncated occluded alpha bbox_left bbox_top bbox_right bbox_bottom
-    h w l x y z rotation_y score track_id
+    h w l x y z rotation_y score track_id [teachers center_spread yaw_spread]
 
-(shown on two lines here; one line in the file).
+(shown on two lines here; one line in the file). Readers accept both lengths.
 
 Unlike KITTI (camera frame, location = bottom centre), **location and rotation are in the
 LiDAR frame of that same frame (scan)** — x forward, y left, z up, metres:
@@ -22,7 +22,12 @@ LiDAR frame of that same frame (scan)** — x forward, y left, z up, metres:
   >= 80 % of the rays that would reach the object alone do reach it, 1 for >= 40 %, else 2);
 - ``bbox``: 2D image box in pixels, ``-1 -1 -1 -1`` when there is no camera;
 - ``score``: 1 for ground truth, a confidence for predictions;
-- ``track_id``: int, the object's instance id in the ``.label`` files (high 16 bits), -1 if none.
+- ``track_id``: int, the object's instance id in the ``.label`` files (high 16 bits), -1 if none;
+- ``teachers``: int, the number of teachers whose boxes support the pseudo-label (they are in
+  its cluster and vote its class, the strongest included); ``center_spread``: the largest
+  distance of their box centres from the written one, m; ``yaw_spread``: the largest
+  difference of their yaws from the written one modulo pi (a reversed heading has the same
+  footprint), rad in [0, pi/2].
 
 A file with no lines means a frame without boxes. Reading checks field count and numbers
 and raises :class:`~models.errors.DataError` naming the file and line.
@@ -42,11 +47,22 @@ from models.errors import DataError, UnreadableFileError
 
 F64 = npt.NDArray[np.float64]
 FIELDS = 17
+FIELDS_WITH_SUPPORT = 20
 
 
 def wrap_angle(a: float) -> float:
     """Angle in rad wrapped to [-pi, pi)."""
     return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class BoxSupport:
+    """How the teachers behind a pseudo-label agree (module docstring): ``teachers`` count,
+    ``center_spread`` m, ``yaw_spread`` rad."""
+
+    teachers: int
+    center_spread: float
+    yaw_spread: float
 
 
 @dataclass(frozen=True)
@@ -62,6 +78,7 @@ class Box3D:
     truncated: float = 0.0
     occluded: int = 3
     bbox: tuple[float, float, float, float] = field(default=(-1.0, -1.0, -1.0, -1.0))
+    support: BoxSupport | None = None
 
     @property
     def alpha(self) -> float:
@@ -84,26 +101,39 @@ class Box3D:
             f"{self.score:.6f}",
             str(int(self.track_id)),
         ]  # fmt: skip
+        if self.support is not None:
+            sp = self.support
+            vals += [str(int(sp.teachers)), f"{sp.center_spread:.6f}", f"{sp.yaw_spread:.6f}"]
         if not self.type or any(c.isspace() for c in self.type):
             raise ValueError(f"box type must be one word, got {self.type!r}")
         return " ".join(vals)
 
 
 def parse_line(line: str, path: str | Path = "<boxes>", lineno: int = 1) -> Box3D:
-    """Parse one 17-field line; raises :class:`DataError` naming ``path`` and ``lineno``."""
+    """Parse one 17- or 20-field line; raises :class:`DataError` naming ``path`` and ``lineno``."""
     parts = line.split()
-    if len(parts) != FIELDS:
-        raise DataError(path, f"line {lineno}: expected {FIELDS} fields, got {len(parts)}")
+    if len(parts) not in (FIELDS, FIELDS_WITH_SUPPORT):
+        raise DataError(
+            path,
+            f"line {lineno}: expected {FIELDS} or {FIELDS_WITH_SUPPORT} fields, got {len(parts)}",
+        )
     try:
         nums = [float(v) for v in parts[1:16]]
         occluded, track = int(parts[2]), int(parts[16])
+        extra = parts[17:]
+        support = (
+            BoxSupport(int(extra[0]), float(extra[1]), float(extra[2])) if extra else None
+        )
     except ValueError as exc:
         raise DataError(path, f"line {lineno}: not a number ({exc})") from exc
-    if not all(math.isfinite(v) for v in nums):
+    spreads = () if support is None else (support.center_spread, support.yaw_spread)
+    if not all(math.isfinite(v) for v in (*nums, *spreads)):
         raise DataError(path, f"line {lineno}: NaN or infinite value")
     h, w, length = nums[7:10]
     if min(h, w, length) < 0:
         raise DataError(path, f"line {lineno}: negative box size")
+    if support is not None and (support.teachers < 0 or min(spreads) < 0):
+        raise DataError(path, f"line {lineno}: negative teacher count or spread")
     return Box3D(
         type=parts[0],
         center=(nums[10], nums[11], nums[12]),
@@ -114,6 +144,7 @@ def parse_line(line: str, path: str | Path = "<boxes>", lineno: int = 1) -> Box3
         truncated=nums[0],
         occluded=occluded,
         bbox=(nums[3], nums[4], nums[5], nums[6]),
+        support=support,
     )
 
 

@@ -62,7 +62,7 @@ def test_empty_file_is_no_boxes(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("line", "reason"),
     [
-        ("Car 0 3 0 -1 -1 -1 -1 1.5 1.8 4.2 1 2 3 0.1 1.0", "expected 17 fields"),
+        ("Car 0 3 0 -1 -1 -1 -1 1.5 1.8 4.2 1 2 3 0.1 1.0", "expected 17 or 20 fields"),
         ("Car 0 3 0 -1 -1 -1 -1 1.5 1.8 x 1 2 3 0.1 1.0 4", "not a number"),
         ("Car 0 3.5 0 -1 -1 -1 -1 1.5 1.8 4 1 2 3 0.1 1.0 4", "not a number"),
         ("Car 0 3 0 -1 -1 -1 -1 1.5 1.8 nan 1 2 3 0.1 1.0 4", "NaN"),
@@ -111,3 +111,22 @@ def test_boxes_to_arrays() -> None:
     assert arr.type == ["Car", "Pedestrian", "Truck"]
     empty = boxes_to_arrays([])
     assert empty.center.shape == (0, 3) and empty.yaw.shape == (0,)
+
+
+def test_support_fields_round_trip_and_stay_optional(tmp_path: Path) -> None:
+    from models.formats.boxes import BoxSupport
+
+    pl = Box3D("Car", (5.0, 1.0, -0.8), (4.0, 1.8, 1.5), 0.2, score=0.8,
+               support=BoxSupport(3, 0.25, 0.05))
+    path = tmp_path / "b.txt"
+    write_boxes(path, [pl, BOXES[0]])
+    lines = path.read_text().splitlines()
+    assert [len(ln.split()) for ln in lines] == [20, 17]
+    assert lines[0].split()[17:] == ["3", "0.250000", "0.050000"]
+    back = read_boxes(path)
+    assert back[0].support == BoxSupport(3, 0.25, 0.05)
+    assert back[1].support is None
+    for bad, why in (("-1 0.1 0.1", "negative"), ("2 nan 0.1", "NaN"), ("2 0.1", "fields")):
+        path.write_text(" ".join(BOXES[0].to_line().split() + bad.split()) + "\n")
+        with pytest.raises(DataError, match=f"line 1: .*{why}"):
+            read_boxes(path)
