@@ -33,8 +33,18 @@ def _bev_unet(cfg: NetworkConfig, enc_channels: int) -> nn.Module:
     return BevUNetBackbone(cfg.backbone, enc_channels, cfg.num_classes)
 
 
+def _detector(cfg: NetworkConfig) -> nn.Module:
+    # lazy: detection_head imports this package (models.networks), which imports this module
+    from models.networks.detection_head import build_detector
+
+    return build_detector(cfg)
+
+
 BACKBONES: dict[str, Callable[[NetworkConfig, int], nn.Module]] = {"bev_unet": _bev_unet}
-NETWORKS: dict[str, Callable[[NetworkConfig], nn.Module]] = {"concord_seg": ConcordSegNet}
+NETWORKS: dict[str, Callable[[NetworkConfig], nn.Module]] = {
+    "concord_seg": ConcordSegNet,
+    "concord_det": _detector,
+}
 
 
 def register_network(name: str, builder: Callable[[NetworkConfig], nn.Module]) -> None:
