@@ -75,7 +75,10 @@ class Boxes:
         if s.shape[0] != n or y.shape[0] != n:
             raise DataError(name, f"center has {n} rows, size {s.shape[0]}, yaw {y.shape[0]}")
         checks: tuple[tuple[str, NDArray[np.floating[Any]]], ...] = (
-            ("center", c), ("size", s), ("yaw", y), ("probs", p)
+            ("center", c),
+            ("size", s),
+            ("yaw", y),
+            ("probs", p),
         )
         for field, arr in checks:
             if not np.isfinite(arr).all():
@@ -219,9 +222,17 @@ class BoxPseudoLabels:
         """Only the kept clusters (confidence >= theta)."""
         k = self.kept
         return BoxPseudoLabels(
-            self.center[k], self.size[k], self.yaw[k], self.label[k], self.confidence[k],
-            self.votes[k], self.agreement[k], self.strongest[k], self.source[k],
-            self.members[k], self.kept[k],
+            self.center[k],
+            self.size[k],
+            self.yaw[k],
+            self.label[k],
+            self.confidence[k],
+            self.votes[k],
+            self.agreement[k],
+            self.strongest[k],
+            self.source[k],
+            self.members[k],
+            self.kept[k],
         )
 
 
@@ -300,4 +311,30 @@ def box_concordance(
         source=local[seeds],
         members=np.where(has, local[np.where(has, best_pool, 0)], -1),
         kept=~below,
+    )
+
+
+def member_spread(teachers: Sequence[Boxes], pl: BoxPseudoLabels) -> tuple[F64, F64]:
+    """How far the boxes that vote a cluster's class lie from the cluster's box: the largest
+    centre distance (m) and the largest yaw difference modulo pi (rad, in [0, pi/2]: a
+    reversed heading has the same footprint) over those members, ``(M,)`` each (0 for a
+    cluster with a single voter)."""
+    M, T = pl.members.shape
+    center = np.zeros((M, T, 3))
+    yaw = np.zeros((M, T))
+    votes = np.zeros((M, T), dtype=bool)
+    for t, b in enumerate(teachers):  # loop over teachers (a handful), vectorised over clusters
+        idx = pl.members[:, t]
+        has = idx >= 0
+        safe = np.where(has, idx, 0)
+        if not len(b):
+            continue
+        center[:, t] = b.center[safe]
+        yaw[:, t] = b.yaw[safe]
+        votes[:, t] = has & (b.probs[safe].argmax(axis=1) == pl.label)
+    dist = np.linalg.norm(center - pl.center[:, None, :], axis=2)
+    turn = np.abs((yaw - pl.yaw[:, None] + np.pi / 2) % np.pi - np.pi / 2)
+    return (
+        np.where(votes, dist, 0.0).max(axis=1, initial=0.0),
+        np.where(votes, turn, 0.0).max(axis=1, initial=0.0),
     )

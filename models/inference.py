@@ -85,6 +85,8 @@ class Predictor:
     ) -> None:
         if views < 1:
             raise ValueError(f"views must be >= 1, got {views}")
+        if ckpt.network.name == "concord_det":  # its forward gives boxes, not point logits
+            raise DataError(path or "checkpoint", "is a detector: use it with --task detection")
         self.checkpoint = ckpt
         # test-time augmentation: probabilities averaged over this many rigid views
         self.views = views
@@ -142,10 +144,7 @@ class Predictor:
 
     def predict_scan(self, points: npt.NDArray[np.float32]) -> F32:
         """(N, K) float32 for a lone scan ``points`` (N, 4) with no temporal context."""
-        pts = np.ascontiguousarray(points, dtype=np.float32)
-        n = len(pts)
-        w = Window(0, pts, np.zeros(n, np.int16), np.zeros(n, np.int32), None, np.zeros(n, bool))
-        return self.predict_window(w)
+        return self.predict_window(Window.of_scan(points))
 
 
 def combine(

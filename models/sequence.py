@@ -78,6 +78,13 @@ class Window:
         """(M,) bool: points that belong to the reference scan ``X_0``."""
         return np.asarray(self.t == 0)
 
+    @classmethod
+    def of_scan(cls, points: npt.ArrayLike) -> Window:
+        """The window of a lone scan ``points`` (N, 4): no temporal context, no labels."""
+        pts = np.ascontiguousarray(points, dtype=np.float32)
+        n = len(pts)
+        return cls(0, pts, np.zeros(n, np.int16), np.zeros(n, np.int32), None, np.zeros(n, bool))
+
 
 class Sequence:
     """One sequence folder: ``velodyne/``, optional ``labels/``, ``poses.txt``, ``calib.txt``..."""

@@ -188,6 +188,22 @@ def _warm_start(net: torch.nn.Module, init: Checkpoint) -> None:
     net.load_state_dict(theirs)
 
 
+def optimizer_and_schedule(
+    config: TrainConfig, net: torch.nn.Module, total_steps: int
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
+    """Adam with ``config``'s rate and decay, and its schedule over ``total_steps`` steps
+    (cosine down to 2 % of the rate, or constant)."""
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched: torch.optim.lr_scheduler.LRScheduler = (
+        torch.optim.lr_scheduler.CosineAnnealingLR(
+            opt, T_max=total_steps, eta_min=config.lr * 0.02
+        )
+        if config.schedule == "cosine"
+        else torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    )
+    return opt, sched
+
+
 def train(
     config: TrainConfig,
     data: list[FrameRef],
@@ -219,14 +235,9 @@ def train(
     device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     net = build_network(config.network).to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     per_epoch = steps_per_epoch(config, data)
     total = per_epoch * config.epochs
-    sched: torch.optim.lr_scheduler.LRScheduler = (
-        torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=config.lr * 0.02)
-        if config.schedule == "cosine"
-        else torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
-    )
+    opt, sched = optimizer_and_schedule(config, net, total)
     metrics: dict[str, Any] = {"loss": [], "epoch_seconds": []}
     start_epoch = 0
     if init is not None and resume is None:  # a resumed run already holds the warm weights

@@ -43,7 +43,16 @@ ClassMapOpt = Annotated[
 ]
 ValOpt = Annotated[
     Path | None,
-    typer.Option("--val", help="Labeled validation dataset: records val mIoU in checkpoints."),
+    typer.Option(
+        "--val",
+        help="Labeled validation dataset: records val mIoU (detection: val mAP) in checkpoints.",
+    ),
+]
+TaskOpt = Annotated[
+    str,
+    typer.Option(
+        "--task", help="segmentation (point labels) or detection (3D boxes, docs/DETECTION.md)."
+    ),
 ]
 
 
@@ -222,12 +231,25 @@ def train_teachers_cmd(
     config: ConfigOpt = None,
     class_map: ClassMapOpt = None,
     val: ValOpt = None,
+    task: TaskOpt = "segmentation",
 ) -> None:
     """Train one teacher per temporal range on the labeled split of DATA."""
+    from app.cli import detection
     from models.classmap import ClassMap
     from models.sequence import find_sequences
     from models.splits import AbsentClassWarning, make_split, parse_frame_list
 
+    if detection.check_task(task):
+        if class_map is not None:
+            raise fail("--class-map: detection uses the box classes (Car, Truck, ...)")
+        _setup_torch()
+        over = {"epochs": epochs, "seed": seed, "device": _settings_device(device)}
+        fr = parse_frame_list(frames) if frames else None
+        ranges_ = parse_ranges(ranges)
+        detection.train_teachers(
+            data, out, ranges_, labeled_fraction, fr, past_only, over, config, val
+        )
+        return
     _setup_torch()
     cm = ClassMap.resolve(class_map)
     seqs = find_sequences(data)
@@ -333,12 +355,29 @@ def pseudo_label_cmd(
         typer.Option("--val", help="Labeled validation dataset for --target-precision (not D^l)."),
     ] = None,
     device: DeviceOpt = None,
+    task: TaskOpt = "segmentation",
 ) -> None:
     """Pseudo-label every unlabeled frame of DATA with the teachers of a run."""
+    from app.cli import detection
     from app.settings import get_settings
     from models.inference import METHODS, Predictor, pseudo_label_dataset
     from models.sequence import find_sequences
 
+    if detection.check_task(task):
+        if views != 1 or target_precision is not None or val is not None:
+            raise fail("--views, --target-precision and --val are not built for detection")
+        _setup_torch()
+        s = get_settings()
+        detection.pseudo_label(
+            data,
+            teachers,
+            out,
+            s.concordance_lambda if lam is None else lam,
+            s.concordance_theta if theta is None else theta,
+            method,
+            _settings_device(device),
+        )
+        return
     if method not in METHODS:
         raise fail(f"--method {method!r}: choose from {', '.join(METHODS)}")
     if target_precision is not None and theta is not None:
@@ -446,8 +485,10 @@ def train_student_cmd(
             "previous round's student.pt); same layer sizes, any window.",
         ),
     ] = None,
+    task: TaskOpt = "segmentation",
 ) -> None:
     """Train an online student on the labeled frames (c = 1) plus the pseudo-labels (c)."""
+    from app.cli import detection
     from models.dataset import FrameRef
     from models.inference import PseudoLabelPaths
     from models.sequence import find_sequences
@@ -457,6 +498,7 @@ def train_student_cmd(
         raise fail(f"--window {window!r}: a student sees no future frames (use -M:0)")
     if init is not None and not init.is_file():
         raise fail(f"--init {init}: no such checkpoint")
+    is_detection = detection.check_task(task)
     _setup_torch()
     mpath = pseudo_labels / "manifest.json"
     try:
@@ -465,6 +507,14 @@ def train_student_cmd(
         raise fail(f"{mpath}: not a pseudo-label folder (no manifest.json)") from None
     except (OSError, json.JSONDecodeError) as exc:
         raise fail(f"{mpath}: unreadable manifest: {exc}") from None
+    if is_detection:
+        if init is not None:
+            raise fail("--init is not built for detection")
+        over = {"epochs": epochs, "seed": seed, "device": _settings_device(device)}
+        detection.train_student(data, pseudo_labels, manifest, out, past, over, config, val)
+        return
+    if manifest.get("task") == "detection":
+        raise fail(f"{pseudo_labels}: box pseudo-labels: train the student with --task detection")
     from models.classmap import ClassMap
 
     cm = ClassMap.from_yaml_text(manifest["classmap_yaml"], path=str(mpath))
@@ -505,13 +555,20 @@ def predict_cmd(
     model: Annotated[Path, typer.Option("--model", help="Checkpoint (e.g. RUN/student.pt).")],
     out: Annotated[Path, typer.Option("--out", help="Output folder.")],
     device: DeviceOpt = None,
+    task: TaskOpt = "segmentation",
 ) -> None:
-    """Predict labels with a checkpoint; writes predictions/NNNNNN.label (raw ids)."""
+    """Predict labels with a checkpoint; writes predictions/NNNNNN.label (raw ids), or with
+    --task detection boxes/NNNNNN.txt (and label_2/ where the sequence has calib.txt)."""
+    from app.cli import detection
     from models.formats.pointfile import POINT_SUFFIXES, read_scan
     from models.formats.semantickitti import write_label
     from models.inference import Predictor
     from models.sequence import find_sequences
 
+    if detection.check_task(task):
+        _setup_torch()
+        detection.predict(source, model, out, _settings_device(device))
+        return
     _setup_torch()
     pred = Predictor.load(model, _settings_device(device))
     cm = pred.classmap

@@ -236,3 +236,20 @@ def test_bad_input():
         Boxes.from_arrays(np.zeros((1, 3)), np.ones((1, 3)), [0.0], [[2.0]])
     with pytest.raises(DataError, match="yaw 1"):
         Boxes.from_arrays(np.zeros((2, 3)), np.ones((2, 3)), [0.0], np.ones((2, 1)))
+
+
+def test_member_spread_covers_the_voting_members_only() -> None:
+    from models.box_concordance import member_spread
+
+    def b(x: float, yaw: float, cls: int) -> Boxes:
+        p = np.zeros((1, 3), np.float32)
+        p[0, cls] = 0.9 - 0.1 * x  # the first teacher's box is the strongest
+        return Boxes.from_arrays([[x, 0, 0]], [[4, 2, 1.5]], [yaw], p)
+
+    teachers = [b(0.0, 0.1, 1), b(0.4, 0.1 + math.pi - 0.05, 1), b(0.8, 0.1, 2), Boxes.from_arrays(
+        np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))]
+    pl = box_concordance(teachers, lam=0.1, iou_threshold=0.3)
+    assert len(pl) == 1 and pl.votes[0] == 2  # teachers 0 and 1 vote class 1, teacher 2 not
+    dist, turn = member_spread(teachers, pl)
+    assert dist[0] == pytest.approx(0.4)  # the class-2 box at 0.8 m does not count
+    assert turn[0] == pytest.approx(0.05)  # a reversed heading is 0.05 rad off, not pi - 0.05

@@ -1,0 +1,303 @@
+"""Training loop of the detector (``concord_det``), teachers and students alike.
+
+Frames are :class:`DetectionRef`: a scan of a sequence and the box file that supervises it,
+either the sequence's own ``boxes/NNNNNN.txt`` (human boxes, ``c = 1``) or a pseudo-label
+box file whose ``score`` is the concordance confidence ``c``; there, boxes with
+``c < theta`` are the clusters the concordance did not keep, and become don't-care regions
+(:mod:`models.detection_targets`). Only the reference frame's boxes are targets.
+
+The loop is the segmentation loop's shape (Adam, cosine decay, seeds, a checkpoint whose
+class map lists the box classes) without its augmentation: rotating, flipping and scaling
+would have to move the boxes with the points, which is not built. Validation reports
+KITTI's moderate 3D mAP and Argoverse's mAP (``models.box_metrics``) on human boxes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from models.box_metrics import CLASSES, evaluate_boxes
+from models.checkpoint import Checkpoint, save_checkpoint
+from models.classmap import ClassMap
+from models.dataset import Prepared, collate, prepare_window
+from models.detection_loss import detection_loss, stack_targets
+from models.detection_targets import BoxSet, Targets, box_targets
+from models.errors import DataError
+from models.formats.boxes import Box3D, BoxArrays, boxes_to_arrays, read_boxes
+from models.networks.config import NetworkConfig
+from models.networks.detection_head import ConcordDetNet, Detections, decode, rotated_nms
+from models.networks.device import resolve_device
+from models.networks.registry import build_network
+from models.sequence import Sequence as LidarSequence
+from models.training import (
+    Progress,
+    TrainConfig,
+    epoch_batches,
+    optimizer_and_schedule,
+    steps_per_epoch,
+)
+
+DETECTION_NETWORK = "concord_det"
+BOXES_DIR = "boxes"
+
+
+def detection_classmap(classes: Sequence[str] = CLASSES) -> ClassMap:
+    """A class map whose training ids ``1..K`` are the box classes (0 = ignore), so that a
+    detector checkpoint names its classes as a segmentation one does."""
+    names = {0: "unlabeled", **{i + 1: c for i, c in enumerate(classes)}}
+    doc = "\n".join(
+        ["labels:", *(f"  {k}: {v}" for k, v in names.items()),
+         "learning_map:", *(f"  {k}: {k}" for k in names),
+         "learning_map_inv:", *(f"  {k}: {k}" for k in names),
+         "learning_ignore:", "  0: true", *(f"  {k}: false" for k in names if k)]
+    )  # fmt: skip
+    return ClassMap.from_yaml_text(doc, name="boxes", path="<detection classes>")
+
+
+def detection_network(base: NetworkConfig, classes: Sequence[str] = CLASSES) -> NetworkConfig:
+    """``base`` as the detector: registry name ``concord_det``, ``K + 1`` classes."""
+    return base.model_copy(update={"name": DETECTION_NETWORK, "num_classes": len(classes) + 1})
+
+
+@dataclass(frozen=True)
+class DetectionRef:
+    """Frame ``index`` of the sequence at ``sequence``, supervised by the box file ``boxes``
+    (``None``: the sequence's own ``boxes/NNNNNN.txt``); ``theta``: for a pseudo-label file,
+    the threshold below which a box is don't care (``None``: every box is a human box)."""
+
+    sequence: Path
+    index: int
+    boxes: Path | None = None
+    theta: float | None = None
+
+    @property
+    def confidence(self) -> Path | None:
+        """The pseudo-label file, ``None`` for human boxes: what the segmentation loop's batch
+        mixing (``labeled_fraction_per_batch``) reads to tell the two kinds apart."""
+        return self.boxes if self.theta is not None else None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"sequence": str(self.sequence), "index": self.index}
+        if self.boxes is not None:
+            out.update(boxes=str(self.boxes), theta=self.theta)
+        return out
+
+
+def box_file(seq: LidarSequence, index: int) -> Path:
+    """The sequence's own box file of frame ``index``."""
+    return seq.root / BOXES_DIR / f"{seq.frame_names[index]}.txt"
+
+
+def box_split(
+    sequences: list[LidarSequence],
+    fraction: float | None = 0.2,
+    frames: dict[str, list[int]] | None = None,
+    classes: Sequence[str] = CLASSES,
+) -> tuple[list[DetectionRef], dict[str, Any], list[str]]:
+    """Labeled frames (``D^l``: the first ``ceil(fraction * F)`` of each sequence, or the
+    explicit ``frames`` per sequence name) as :class:`DetectionRef` with their own box
+    files, the split as JSON (``labeled`` / ``unlabeled``: sequence path -> indices, as the
+    segmentation split) and the ``classes`` with no box in ``D^l`` (a class absent there
+    can never be pseudo-labeled). Every labeled frame needs a box file."""
+    from models.splits import labeled_count
+
+    labeled: list[DetectionRef] = []
+    split: dict[str, Any] = {"labeled": {}, "unlabeled": {}}
+    seen: set[str] = set()
+    for seq in sequences:
+        if frames is not None:
+            chosen = set(frames.get(seq.name, []))
+        else:
+            chosen = set(range(labeled_count(len(seq), 0.2 if fraction is None else fraction)))
+        for i in range(len(seq)):
+            key = "labeled" if i in chosen else "unlabeled"
+            split[key].setdefault(str(seq.root), []).append(i)
+            if i in chosen:
+                path = box_file(seq, i)
+                if not path.is_file():
+                    raise DataError(path, "frame is in the labeled set but has no box file")
+                seen |= {b.type.lower() for b in read_boxes(path)}
+                labeled.append(DetectionRef(seq.root, i))
+    absent = [c for c in classes if c.lower() not in seen]
+    split["absent_classes"] = absent
+    return labeled, split, absent
+
+
+def box_set(boxes: list[Box3D], classes: Sequence[str], path: Path | str) -> BoxSet:
+    """Boxes of the known ``classes`` as a :class:`BoxSet` (weight = score); boxes of
+    other types are left out; class ids ``0..K-1`` in the order of ``classes``."""
+    lookup = {c.lower(): i for i, c in enumerate(classes)}
+    known = [b for b in boxes if b.type.lower() in lookup]
+    if any(not 0 <= b.score <= 1 for b in known):
+        raise DataError(path, "box scores must lie in [0, 1]")
+    a = boxes_to_arrays(known)
+    return BoxSet(
+        a.center, a.size, a.yaw,
+        np.array([lookup[t.lower()] for t in a.type], dtype=np.int64),
+        a.score.astype(np.float32),
+    )  # fmt: skip
+
+
+class DetectionDataset:
+    """Prepared windows plus box targets for a list of :class:`DetectionRef` (cached)."""
+
+    def __init__(
+        self,
+        refs: list[DetectionRef],
+        cfg: NetworkConfig,
+        classes: Sequence[str] = CLASSES,
+        workers: int = 1,
+    ) -> None:
+        self.refs, self.cfg, self.classes, self.workers = refs, cfg, tuple(classes), workers
+        self._sequences: dict[Path, LidarSequence] = {}
+        self._cache: dict[int, tuple[Prepared, Targets]] = {}
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def sequence(self, path: Path) -> LidarSequence:
+        if path not in self._sequences:
+            self._sequences[path] = LidarSequence(path)
+        return self._sequences[path]
+
+    def boxes(self, i: int) -> list[Box3D]:
+        ref = self.refs[i]
+        return read_boxes(ref.boxes or box_file(self.sequence(ref.sequence), ref.index))
+
+    def __getitem__(self, i: int) -> tuple[Prepared, Targets]:
+        if i in self._cache:
+            return self._cache[i]
+        ref = self.refs[i]
+        seq = self.sequence(ref.sequence)
+        prep = prepare_window(
+            seq.window(ref.index, self.cfg.past, self.cfg.future), self.cfg, self.workers
+        )
+        path = ref.boxes or box_file(seq, ref.index)
+        b = box_set(self.boxes(i), self.classes, path)
+        if ref.theta is None:  # human boxes
+            b = BoxSet(b.center, b.size, b.yaw, b.label, np.ones(len(b), np.float32))
+            dont_care = None
+        else:
+            kept = b.weight >= ref.theta
+            b, dont_care = b.take(kept), b.take(~kept)
+        t = box_targets(b, prep.points, self.cfg.backbone, len(self.classes), dont_care)
+        self._cache[i] = (prep, t)
+        return prep, t
+
+
+def _val_frames(
+    net: torch.nn.Module, ds: DetectionDataset, device: torch.device
+) -> tuple[list[BoxArrays], list[BoxArrays]]:
+    gts, preds = [], []
+    for i in range(len(ds)):
+        prep, _ = ds[i]
+        dets = detect(net, prep, device)
+        gts.append(boxes_to_arrays(ds.boxes(i)))
+        preds.append(boxes_to_arrays(detections_to_boxes(dets, ds.classes)))
+    return gts, preds
+
+
+@torch.no_grad()
+def detect(
+    net: torch.nn.Module,
+    prep: Prepared,
+    device: torch.device,
+    score_threshold: float = 0.1,
+    nms_iou: float = 0.2,
+) -> Detections:
+    """Decoded, NMS-filtered boxes of one prepared window (eval mode)."""
+    if not isinstance(net, ConcordDetNet):
+        raise TypeError(f"not a detector: {type(net).__name__}")
+    net.eval()
+    out = net(collate([prep]).inp.to(device))
+    dets = decode(out, net.cfg.backbone, score_threshold=score_threshold)[0]
+    return rotated_nms(dets, nms_iou)
+
+
+def detections_to_boxes(dets: Detections, classes: Sequence[str]) -> list[Box3D]:
+    """Detections as LiDAR-frame :class:`Box3D` (type from ``classes``, score)."""
+    return [
+        Box3D(
+            type=classes[int(dets.label[m])],
+            center=(float(dets.center[m, 0]), float(dets.center[m, 1]), float(dets.center[m, 2])),
+            size=(float(dets.size[m, 0]), float(dets.size[m, 1]), float(dets.size[m, 2])),
+            yaw=float(np.arctan2(np.sin(dets.yaw[m]), np.cos(dets.yaw[m]))),
+            score=float(dets.score[m]),
+        )
+        for m in range(len(dets))
+    ]
+
+
+def train_detector(
+    config: TrainConfig,
+    data: list[DetectionRef],
+    *,
+    classes: Sequence[str] = CLASSES,
+    val: list[DetectionRef] | None = None,
+    split: dict[str, Any] | None = None,
+    progress: Progress | None = None,
+    checkpoint_path: str | Path | None = None,
+) -> Checkpoint:
+    """Train ``config.network`` (made a ``concord_det`` of ``classes``) on ``data``.
+
+    Returns its checkpoint; ``metrics`` holds the loss per epoch and, with ``val`` (frames
+    with human boxes), ``val_map_3d_moderate`` (KITTI) and ``val_map_av2``."""
+    if not data:
+        raise ValueError("no training frames")
+    net_cfg = detection_network(config.network, classes)
+    config = config.model_copy(update={"network": net_cfg})
+    cmap = detection_classmap(classes)
+    device = resolve_device(config.device)
+    torch.manual_seed(config.seed)
+    net = build_network(net_cfg).to(device)
+    # the batching only reads ``confidence`` of each frame, which DetectionRef has
+    total = steps_per_epoch(config, data) * config.epochs  # type: ignore[arg-type]
+    opt, sched = optimizer_and_schedule(config, net, total)
+    ds = DetectionDataset(data, net_cfg, classes, workers=config.search_workers)
+    metrics: dict[str, Any] = {"task": "detection", "loss": [], "epoch_seconds": []}
+    step = 0
+    ckpt = Checkpoint(net_cfg, cmap.to_yaml(), {}, config.model_dump(mode="json"))
+    for epoch in range(config.epochs):
+        t0 = time.perf_counter()
+        net.train()
+        losses = []
+        for idx in epoch_batches(config, data, epoch):  # type: ignore[arg-type]
+            items = [ds[int(i)] for i in idx]
+            inp = collate([p for p, _ in items]).inp.to(device)
+            loss, _ = detection_loss(net(inp), stack_targets([t for _, t in items], device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            sched.step()
+            step += 1
+            losses.append(float(loss.detach()))
+            if progress is not None:
+                progress(epoch, step, total, losses[-1])
+        metrics["loss"].append(float(np.mean(losses)))
+        metrics["epoch_seconds"].append(time.perf_counter() - t0)
+        ckpt = Checkpoint(
+            network=net_cfg,
+            classmap_yaml=cmap.to_yaml(),
+            state_dict={k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+            train_config=config.model_dump(mode="json"),
+            metrics=dict(metrics),
+            split=split or {"train": [r.to_json() for r in data]},
+            epoch=epoch + 1,
+        )
+        if checkpoint_path is not None and epoch + 1 < config.epochs:
+            save_checkpoint(checkpoint_path, ckpt)
+    if val:
+        gts, preds = _val_frames(net, DetectionDataset(val, net_cfg, classes), device)
+        res = evaluate_boxes(gts, preds, classes)
+        ckpt.metrics["val_map_3d_moderate"] = res["kitti"]["map"]["3d"]["moderate"]
+        ckpt.metrics["val_map_av2"] = res["argoverse"]["map"]
+    if checkpoint_path is not None:
+        save_checkpoint(checkpoint_path, ckpt)
+    return ckpt

@@ -1,0 +1,246 @@
+"""``--task detection`` through the real commands: teachers, box pseudo-labels (LiDAR and
+KITTI files), a past-only student, prediction and evaluate-boxes on a tiny boxed street."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from app.cli import cli
+from models.formats.boxes import Box3D, read_boxes, write_boxes
+from models.formats.kitti_labels import read_kitti_labels
+from models.formats.semantickitti import read_tr
+from models.sequence import write_sequence
+from models.synth.generate import TR_LIDAR_TO_CAMERA
+
+RUNNER = CliRunner()
+FRAMES = 6
+# static objects in the world: x, y, z, length, width, height, yaw, type
+OBJECTS = [
+    (8.0, 3.0, -0.95, 4.2, 1.8, 1.5, 0.3, "Car"),
+    (4.0, -4.0, -0.85, 0.6, 0.6, 1.7, 0.0, "Pedestrian"),
+    (-6.0, 2.0, -0.95, 4.0, 1.8, 1.5, -1.2, "Car"),
+]
+CONFIG = """
+batch_size: 1
+lr: 0.003
+network:
+  encoder: {channels: [16], k: 4, voxel_size: 0.4}
+  backbone: {extent: 16.0, cell_size: 0.5, channels: [16, 16], point_channels: 16,
+             head_channels: 8}
+"""
+
+
+def _scan(rng: np.random.Generator, ego_x: float) -> tuple[np.ndarray, list[Box3D]]:
+    """Points filling each object plus a ground plane, and the boxes, in the LiDAR frame of
+    an ego at (ego_x, 0) heading +x."""
+    pts, boxes = [], []
+    for x, y, z, ln, w, h, yaw, kind in OBJECTS:
+        u = rng.uniform(-0.5, 0.5, (250, 3)) * (ln, w, h)
+        c, s = math.cos(yaw), math.sin(yaw)
+        pts.append(
+            np.c_[c * u[:, 0] - s * u[:, 1] + x - ego_x, s * u[:, 0] + c * u[:, 1] + y, u[:, 2] + z]
+        )
+        boxes.append(Box3D(kind, (x - ego_x, y, z), (ln, w, h), yaw, occluded=0))
+    ground = np.c_[rng.uniform(-15, 15, (1500, 2)), np.full(1500, -1.7)]
+    xyz = np.concatenate([*pts, ground])
+    return np.c_[xyz, np.full(len(xyz), 0.4)].astype(np.float32), boxes
+
+
+def _dataset(root: Path) -> Path:
+    rng = np.random.default_rng(0)
+    seq = root / "sequences" / "00"
+    scans, all_boxes, poses = [], [], []
+    for i in range(FRAMES):
+        pts, boxes = _scan(rng, 0.5 * i)
+        scans.append(pts)
+        all_boxes.append(boxes)
+        pose = np.eye(4)
+        pose[0, 3] = 0.5 * i
+        poses.append(pose)
+    write_sequence(seq, scans, None, np.stack(poses), TR_LIDAR_TO_CAMERA, np.arange(FRAMES) * 0.1)
+    for i, boxes in enumerate(all_boxes):
+        write_boxes(seq / "boxes" / f"{i:06d}.txt", boxes)
+    return root
+
+
+def _ok(args: list[str]) -> str:
+    res = RUNNER.invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    return res.stdout
+
+
+def test_detection_chain(tmp_path: Path) -> None:
+    data = _dataset(tmp_path / "data")
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(CONFIG)
+    run, pl, st, pr = (tmp_path / n for n in ("run", "pl", "student", "pred"))
+    _ok(
+        [
+            "train-teachers",
+            str(data),
+            "--task",
+            "detection",
+            "--out",
+            str(run),
+            "--ranges",
+            "0,1",
+            "--labeled-fraction",
+            "0.5",
+            "--epochs",
+            "15",
+            "--config",
+            str(cfg),
+            "--device",
+            "cpu",
+            "--val",
+            str(data),
+        ]
+    )
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["task"] == "detection" and [t["window"] for t in meta["teachers"]] == [
+        "-0:0",
+        "-1:1",
+    ]
+    assert meta["split"]["labeled"] == {str(data / "sequences" / "00"): [0, 1, 2]}
+    assert all(t["val_map_3d_moderate"] is not None for t in meta["teachers"])
+
+    _ok(
+        [
+            "pseudo-label",
+            str(data),
+            "--task",
+            "detection",
+            "--teachers",
+            str(run),
+            "--out",
+            str(pl),
+            "--theta",
+            "0.1",
+            "--device",
+            "cpu",
+        ]
+    )
+    manifest = json.loads((pl / "manifest.json").read_text())
+    assert manifest["task"] == "detection" and manifest["frames"] == {"00": [3, 4, 5]}
+    seq_pl = pl / "sequences" / "00"
+    boxes = read_boxes(seq_pl / "boxes" / "000004.txt")
+    assert all(b.support is not None and 1 <= b.support.teachers <= 2 for b in boxes)
+    kept = [b for b in boxes if b.score >= 0.1]
+    kitti = read_kitti_labels(
+        seq_pl / "label_2" / "000004.txt", read_tr(data / "sequences" / "00" / "calib.txt")
+    )
+    assert len(kitti) == len(kept) > 0
+    for a, b in zip(kept, kitti, strict=True):
+        np.testing.assert_allclose(a.center, b.center, atol=1e-4)
+
+    _ok(
+        [
+            "train-student",
+            str(data),
+            "--task",
+            "detection",
+            "--pseudo-labels",
+            str(pl),
+            "--out",
+            str(st),
+            "--window",
+            "-1:0",
+            "--epochs",
+            "5",
+            "--config",
+            str(cfg),
+            "--device",
+            "cpu",
+        ]
+    )
+    _ok(
+        [
+            "predict",
+            str(data),
+            "--task",
+            "detection",
+            "--model",
+            str(st / "student.pt"),
+            "--out",
+            str(pr),
+            "--device",
+            "cpu",
+        ]
+    )
+    assert len(list((pr / "sequences" / "00" / "boxes").glob("*.txt"))) == FRAMES
+    assert len(list((pr / "sequences" / "00" / "label_2").glob("*.txt"))) == FRAMES
+    out = json.loads(_ok(["evaluate-boxes", str(data), str(pr), "--json"]))
+    assert out["frames"] == FRAMES and out["argoverse"]["num_gt"]["Car"] == 2 * FRAMES
+
+
+def test_detection_errors_are_one_line(tmp_path: Path) -> None:
+    data = _dataset(tmp_path / "data")
+    (data / "sequences" / "00" / "boxes" / "000001.txt").unlink()
+    cases = [
+        (
+            ["train-teachers", str(data), "--task", "boxes", "--out", str(tmp_path / "r")],
+            "--task 'boxes': choose from segmentation, detection",
+        ),
+        (
+            ["train-teachers", str(data), "--task", "detection", "--out", str(tmp_path / "r")],
+            "000001.txt: frame is in the labeled set but has no box file",
+        ),
+        (
+            [
+                "train-teachers",
+                str(data),
+                "--task",
+                "detection",
+                "--class-map",
+                "semantic-kitti",
+                "--out",
+                str(tmp_path / "r"),
+            ],
+            "--class-map: detection uses the box classes",
+        ),
+    ]
+    for args, message in cases:
+        res = RUNNER.invoke(cli, args)
+        assert res.exit_code == 2, res.output
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], lines
+
+
+@pytest.mark.parametrize("command", ["pseudo-label", "predict"])
+def test_segmentation_commands_refuse_a_detector(tmp_path: Path, command: str) -> None:
+    from models.checkpoint import save_checkpoint
+    from models.detection_training import detection_classmap, detection_network
+    from models.networks import NetworkConfig, build_network
+
+    net = detection_network(NetworkConfig())
+    ckpt_path = tmp_path / "run" / "teacher-p0-f0.pt"
+    from models.checkpoint import Checkpoint
+
+    save_checkpoint(
+        ckpt_path, Checkpoint(net, detection_classmap().to_yaml(), build_network(net).state_dict())
+    )
+    (tmp_path / "run" / "run.json").write_text(
+        json.dumps({"teachers": [{"file": ckpt_path.name, "window": "-0:0"}], "split": {}})
+    )
+    data = _dataset(tmp_path / "data")
+    args = (
+        [
+            "pseudo-label",
+            str(data),
+            "--teachers",
+            str(tmp_path / "run"),
+            "--out",
+            str(tmp_path / "pl"),
+        ]
+        if command == "pseudo-label"
+        else ["predict", str(data), "--model", str(ckpt_path), "--out", str(tmp_path / "o")]
+    )
+    res = RUNNER.invoke(cli, [*args, "--device", "cpu"])
+    assert res.exit_code == 2, res.output
+    assert "is a detector: use it with --task detection" in res.stderr
