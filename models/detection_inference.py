@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -23,6 +24,7 @@ import numpy.typing as npt
 from models.atomic import atomic_write_text
 from models.box_concordance import Boxes, BoxPseudoLabels, box_concordance, member_spread
 from models.checkpoint import Checkpoint, load_checkpoint
+from models.concordance import below_threshold
 from models.dataset import Prepared, prepare_window, select_offsets
 from models.detection_training import detect, detections_to_boxes
 from models.errors import DataError
@@ -36,8 +38,8 @@ from models.networks.registry import build_network
 from models.sequence import Sequence as LidarSequence
 from models.sequence import Window
 
-BoxMethod = Literal["concordance", "ct"]
-BOX_METHODS: tuple[str, ...] = ("concordance", "ct")
+BoxMethod = Literal["concordance", "ct", "ensemble"]
+BOX_METHODS: tuple[str, ...] = ("concordance", "ct", "ensemble")
 
 
 class DetectionPredictor:
@@ -112,14 +114,32 @@ def fuse(
     """Box pseudo-labels of one frame and the teachers' boxes they were made from.
 
     ``concordance``: all teachers through box concordance; ``ct``: teacher ``ct_teacher``
-    alone (each of its boxes its own cluster after NMS, confidence = its score)."""
-    if method == "concordance":
-        boxes = [_as_boxes(d) for d in dets]
-    elif method == "ct":
+    alone (each of its boxes its own cluster after NMS, confidence = its score);
+    ``ensemble``: the same clusters, but class = argmax and confidence = max of the class
+    probabilities averaged over *all* teachers (one without a box there adds zeros), as the
+    segmentation ensemble averages per point; geometry of the strongest box either way."""
+    if method == "ct":
         boxes = [_as_boxes(dets[ct_teacher])]
+    elif method in ("concordance", "ensemble"):
+        boxes = [_as_boxes(d) for d in dets]
     else:
         raise ValueError(f"unknown box pseudo-label method {method!r}; choose from {BOX_METHODS}")
-    return box_concordance(boxes, lam=lam, theta=theta, iou_threshold=iou_threshold), boxes
+    pl = box_concordance(boxes, lam=lam, theta=theta, iou_threshold=iou_threshold)
+    if method != "ensemble" or not len(pl):
+        return pl, boxes
+    K = next(b.probs.shape[1] for b in boxes if len(b))
+    probs = np.zeros((len(boxes), len(pl), K), np.float32)  # (T, M, K), zeros where no box
+    for t, b in enumerate(boxes):  # loop over teachers, vectorised over clusters
+        idx = pl.members[:, t]
+        if len(b):
+            probs[t] = np.where((idx >= 0)[:, None], b.probs[np.maximum(idx, 0)], 0.0)
+    mean = probs.mean(axis=0)
+    label = mean.argmax(axis=1).astype(np.int64)
+    conf = mean.max(axis=1).astype(np.float32)
+    has = (pl.members >= 0).T  # (T, M)
+    votes = (has & (probs.argmax(axis=2) == label[None])).sum(axis=0).astype(np.uint8)
+    below = np.zeros(len(pl), bool) if theta is None else below_threshold(conf, label, theta, K)
+    return replace(pl, label=label, confidence=conf, votes=votes, kept=~below), boxes
 
 
 def pseudo_boxes(

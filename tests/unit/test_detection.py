@@ -238,3 +238,37 @@ def test_a_tiny_detector_learns_one_scene() -> None:
         ious = box_iou(one, found)
         best = int(np.argmax(ious))
         assert ious[best] > 0.5 and dets.label[best] == SCENE.label[m]
+
+
+def test_box_fusion_methods() -> None:
+    from models.detection_inference import fuse
+
+    def dets(x: float, probs: list[float]) -> Detections:
+        p = np.array([probs], np.float32)
+        return Detections(
+            np.array([[x, 0.0, 0.0]]),
+            np.array([[4.0, 1.8, 1.5]]),
+            np.zeros(1),
+            p.max(axis=1),
+            p.argmax(axis=1).astype(np.int64),
+            p,
+        )
+
+    none = Detections(
+        np.zeros((0, 3)),
+        np.zeros((0, 3)),
+        np.zeros(0),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.int64),
+        np.zeros((0, 2), np.float32),
+    )
+    a, b = dets(0.0, [0.9, 0.1]), dets(0.2, [0.2, 0.8])
+    pl, _ = fuse([a, b], "concordance", lam=0.1, theta=0.5)
+    assert (pl.label.tolist(), pl.confidence.tolist()) == ([0], [pytest.approx(0.9)])
+    pl, _ = fuse([a, b], "ensemble", theta=0.5)
+    assert pl.label.tolist() == [0] and pl.confidence.tolist() == [pytest.approx(0.55)]
+    assert pl.votes.tolist() == [1] and pl.kept.tolist() == [True]
+    pl, _ = fuse([a, none], "ensemble", theta=0.5)  # the missing teacher adds zeros
+    assert pl.confidence.tolist() == [pytest.approx(0.45)] and pl.kept.tolist() == [False]
+    pl, _ = fuse([a, b], "ct", theta=0.5, ct_teacher=1)
+    assert (pl.label.tolist(), pl.confidence.tolist()) == ([1], [pytest.approx(0.8)])
