@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: install demo test test-fast lint bench bench-quick services clean
+.PHONY: install demo test test-fast lint bench bench-quick bench-detection bench-detection-quick services clean
 
 # torch first: the pinned CPU wheel, so nothing pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml
@@ -39,6 +39,14 @@ bench-quick: install
 
 bench: install
 	$(BIN)/python -m bench.run
+
+# The detection protocol (docs/DETECTION.md); WORLD_SEED=N reruns it on another world.
+WORLD_SEED ?= 7
+bench-detection: install
+	$(BIN)/python -m bench.detection --world-seed $(WORLD_SEED)
+
+bench-detection-quick: install
+	$(BIN)/python -m bench.detection --quick --world-seed $(WORLD_SEED)
 
 clean:
 	rm -rf $(VENV) concord-data demo-data demo-report.json

@@ -1,0 +1,52 @@
+"""The detection benchmark's pseudo-label quality and floors on hand-built cases."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.detection import THETAS, floors, pl_quality
+from models.formats.boxes import Box3D, write_boxes
+from models.sequence import write_sequence
+
+
+def test_pseudo_label_precision_and_recall(tmp_path: Path) -> None:
+    seq = tmp_path / "data" / "sequences" / "00"
+    write_sequence(seq, [np.zeros((4, 4), np.float32)], None, np.eye(4)[None], np.eye(4),
+                   np.zeros(1))
+    car = Box3D("Car", (5.0, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0)
+    far = Box3D("Car", (-5.0, 3.0, -0.9), (4.0, 1.8, 1.5), 0.0)
+    beyond = Box3D("Car", (50.0, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0)  # outside the extent
+    write_boxes(seq / "boxes" / "000000.txt", [car, far, beyond])
+    pl = tmp_path / "pl" / "sequences" / "00" / "boxes" / "000000.txt"
+    write_boxes(pl, [
+        Box3D("Car", (5.1, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.9),  # right
+        Box3D("Car", (5.0, 0.1, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.8),  # a duplicate
+        Box3D("Truck", (-5.0, 3.0, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.6),  # wrong class
+    ])  # fmt: skip
+    q = pl_quality(tmp_path / "pl", tmp_path / "data", {seq: [0]}, extent=32.0)
+    at = {float(t): i for i, t in enumerate(THETAS)}
+    assert q["precision"][at[0.5]] == pytest.approx(1 / 3)
+    assert q["recall"][at[0.5]] == pytest.approx(1 / 2)
+    assert q["precision"][at[0.85]] == 1.0 and q["recall"][at[0.85]] == pytest.approx(1 / 2)
+    assert np.isnan(q["precision"][at[0.95]]) and q["recall"][at[0.95]] == 0.0
+
+
+def test_floors_read_the_measurements() -> None:
+    pl = {"recall": [0.6, 0.4], "precision": [0.7, 0.9]}
+    doc = {
+        "ap": {"student_concordance": {"av2_map": 0.5}, "student_ensemble": {"av2_map": 0.4},
+               "supervised": {"av2_map": 0.3}},
+        "gap_closure": 0.61,
+        "pseudo_labels": {"concordance": pl,
+                          "ct": {"recall": [0.5, 0.3], "precision": [0.6, 0.8]}},
+        "throughput": {"scans_per_second": 0.4},
+    }  # fmt: skip
+    f = floors(doc)
+    assert f["concordance_beats_ensemble_beats_supervised"] is True
+    assert f["gap_closure_at_least_0.60"] is True
+    eq = f["concordance_more_precise_than_ct_at_equal_recall"]
+    assert eq["recall"] == 0.5 and eq["concordance"] == 0.7 and eq["ct"] == 0.6 and eq["met"]
+    assert f["throughput_at_least_0.5_scans_per_second"] is False
