@@ -218,13 +218,21 @@ class WindowDataset:
 
 def augment(p: Prepared, aug: AugmentConfig, rng: np.random.Generator) -> Prepared:
     """Same random similarity transform for window, reference points and scan; jitter per point."""
+    return augment_with_transform(p, aug, rng)[0]
+
+
+def augment_with_transform(
+    p: Prepared, aug: AugmentConfig, rng: np.random.Generator
+) -> tuple[Prepared, F32]:
+    """:func:`augment` and the (3, 3) similarity it applied to the xyz (``x' = R x``), so
+    that boxes can be moved with the points."""
     angle = rng.uniform(0, 2 * np.pi) if aug.rotate else 0.0
     mirror = bool(aug.flip and rng.random() < 0.5)
     rot = (_z_rotation(angle, mirror) * rng.uniform(*aug.scale)).astype(np.float32)
     jitter = None
     if aug.jitter > 0:
         jitter = rng.normal(0, aug.jitter, p.window_xyz.shape).astype(np.float32)
-    return _transformed(p, rot, jitter)
+    return _transformed(p, rot, jitter), rot
 
 
 def _z_rotation(angle: float, mirror: bool) -> npt.NDArray[np.float64]:

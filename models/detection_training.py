@@ -7,9 +7,10 @@ box file whose ``score`` is the concordance confidence ``c``; there, boxes with
 (:mod:`models.detection_targets`). Only the reference frame's boxes are targets.
 
 The loop is the segmentation loop's shape (Adam, cosine decay, seeds, a checkpoint whose
-class map lists the box classes) without its augmentation: rotating, flipping and scaling
-would have to move the boxes with the points, which is not built. Validation reports
-KITTI's moderate 3D mAP and Argoverse's mAP (``models.box_metrics``) on human boxes.
+class map lists the box classes) with its augmentation (``TrainConfig.augment``: rotation
+about z, mirror, scale, jitter), the boxes moved with the points before the targets are
+drawn. Validation reports KITTI's moderate 3D mAP and Argoverse's mAP
+(``models.box_metrics``) on human boxes.
 """
 
 from __future__ import annotations
@@ -21,12 +22,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from models.box_metrics import CLASSES, evaluate_boxes
 from models.checkpoint import Checkpoint, save_checkpoint
 from models.classmap import ClassMap
-from models.dataset import Prepared, collate, prepare_window
+from models.dataset import AugmentConfig, Prepared, augment_with_transform, collate, prepare_window
 from models.detection_loss import detection_loss, stack_targets
 from models.detection_targets import BoxSet, Targets, box_targets
 from models.errors import DataError
@@ -157,7 +159,7 @@ class DetectionDataset:
     ) -> None:
         self.refs, self.cfg, self.classes, self.workers = refs, cfg, tuple(classes), workers
         self._sequences: dict[Path, LidarSequence] = {}
-        self._cache: dict[int, tuple[Prepared, Targets]] = {}
+        self._cache: dict[int, tuple[Prepared, BoxSet, BoxSet | None]] = {}
 
     def __len__(self) -> int:
         return len(self.refs)
@@ -171,7 +173,8 @@ class DetectionDataset:
         ref = self.refs[i]
         return read_boxes(ref.boxes or box_file(self.sequence(ref.sequence), ref.index))
 
-    def __getitem__(self, i: int) -> tuple[Prepared, Targets]:
+    def scene(self, i: int) -> tuple[Prepared, BoxSet, BoxSet | None]:
+        """Frame ``i``'s prepared window, its target boxes and its don't-care boxes (cached)."""
         if i in self._cache:
             return self._cache[i]
         ref = self.refs[i]
@@ -181,15 +184,42 @@ class DetectionDataset:
         )
         path = ref.boxes or box_file(seq, ref.index)
         b = box_set(self.boxes(i), self.classes, path)
+        dont_care: BoxSet | None = None
         if ref.theta is None:  # human boxes
             b = BoxSet(b.center, b.size, b.yaw, b.label, np.ones(len(b), np.float32))
-            dont_care = None
         else:
             kept = b.weight >= ref.theta
             b, dont_care = b.take(kept), b.take(~kept)
-        t = box_targets(b, prep.points, self.cfg.backbone, len(self.classes), dont_care)
-        self._cache[i] = (prep, t)
-        return prep, t
+        self._cache[i] = (prep, b, dont_care)
+        return self._cache[i]
+
+    def __getitem__(self, i: int) -> tuple[Prepared, Targets]:
+        """Frame ``i`` as it is (no augmentation) and its targets."""
+        prep, b, dc = self.scene(i)
+        return prep, self.targets(prep, b, dc)
+
+    def augmented(
+        self, i: int, aug: AugmentConfig, rng: np.random.Generator
+    ) -> tuple[Prepared, Targets]:
+        """Frame ``i`` under a random similarity (``models.dataset.augment``), its boxes
+        moved with the points, and the targets of the moved scene."""
+        prep, b, dc = self.scene(i)
+        prep, rot = augment_with_transform(prep, aug, rng)
+        return prep, self.targets(prep, moved(b, rot), None if dc is None else moved(dc, rot))
+
+    def targets(self, prep: Prepared, b: BoxSet, dont_care: BoxSet | None) -> Targets:
+        return box_targets(b, prep.points, self.cfg.backbone, len(self.classes), dont_care)
+
+
+def moved(b: BoxSet, rot: npt.NDArray[np.float32]) -> BoxSet:
+    """Boxes under the similarity ``x' = rot @ x`` (a z-rotation, maybe after y -> -y, times
+    a scale): centres moved, sizes scaled, headings turned (a mirrored box is the same box
+    with the mirrored heading: boxes are symmetric)."""
+    r = rot.astype(np.float64)
+    scale = float(np.linalg.norm(r[:, 0]))
+    heading = np.stack([np.cos(b.yaw), np.sin(b.yaw), np.zeros(len(b))], axis=1) @ r.T
+    yaw = np.arctan2(heading[:, 1], heading[:, 0])
+    return BoxSet(b.center @ r.T, b.size * scale, yaw, b.label, b.weight)
 
 
 def _val_frames(
@@ -267,9 +297,10 @@ def train_detector(
     for epoch in range(config.epochs):
         t0 = time.perf_counter()
         net.train()
+        rng = np.random.default_rng([config.seed, epoch, 1])
         losses = []
         for idx in epoch_batches(config, data, epoch):  # type: ignore[arg-type]
-            items = [ds[int(i)] for i in idx]
+            items = [ds.augmented(int(i), config.augment, rng) for i in idx]
             inp = collate([p for p, _ in items]).inp.to(device)
             loss, _ = detection_loss(net(inp), stack_targets([t for _, t in items], device))
             opt.zero_grad(set_to_none=True)

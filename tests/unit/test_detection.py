@@ -272,3 +272,27 @@ def test_box_fusion_methods() -> None:
     assert pl.confidence.tolist() == [pytest.approx(0.45)] and pl.kept.tolist() == [False]
     pl, _ = fuse([a, b], "ct", theta=0.5, ct_teacher=1)
     assert (pl.label.tolist(), pl.confidence.tolist()) == ([1], [pytest.approx(0.8)])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_augmentation_moves_the_boxes_with_the_points(seed: int) -> None:
+    from models.dataset import AugmentConfig, augment_with_transform
+    from models.detection_training import moved
+
+    pts = surface_points(SCENE, 200, np.random.default_rng(9))
+    n = len(pts)
+    w = Window(0, pts, np.zeros(n, np.int16), np.zeros(n, np.int32), None, np.zeros(n, bool))
+    prep = prepare_window(w, CFG)
+    aug = AugmentConfig(jitter=0.0, scale=(0.9, 1.1))
+    out, rot = augment_with_transform(prep, aug, np.random.default_rng(seed))
+    b = moved(SCENE, rot)
+    # the boxes grow a hair so that points on a face stay inside after float32 round-off
+    tight = BoxSet(b.center, b.size * (1 + 1e-5), b.yaw, b.label, b.weight)
+    assert (
+        points_in_boxes(out.points, tight).tolist() == points_in_boxes(prep.points, SCENE).tolist()
+    )
+    # rot = s Rz(angle) [diag(1, -1, 1) if mirrored]: its first column is s (cos, sin, 0)
+    mirror = np.linalg.det(rot) < 0
+    angle = math.atan2(rot[1, 0], rot[0, 0])
+    want = (-SCENE.yaw if mirror else SCENE.yaw) + angle
+    np.testing.assert_allclose(np.cos(b.yaw - want), 1.0, atol=1e-6)
