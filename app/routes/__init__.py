@@ -22,11 +22,14 @@ ROUTER_MODULES: tuple[str, ...] = (
     "admin",
     "jobs",
     "review",
+    "viewer",
+    "ui",
 )
 
 
-# Served at the root, not under /api/v1: probes and scrapers expect /healthz, /metrics.
-ROOT_LEVEL = frozenset({"health"})
+# Served at the root, not under /api/v1: probes and scrapers expect /healthz, /metrics;
+# the review page lives at /ui.
+ROOT_LEVEL = frozenset({"health", "ui"})
 
 
 def routers(api_prefix: str) -> list[tuple[APIRouter, str]]:

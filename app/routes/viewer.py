@@ -1,0 +1,206 @@
+"""Endpoints of the review page (``/ui``): one binary payload per frame, the class legend,
+and the project summary.
+
+* ``GET /review-items/{id}/viewer-frame``: points, pseudo-label, confidence, votes, human
+  label and the neighbouring scans moved into this frame, in one response
+  (``application/x-concord-frame``; layout in :mod:`app.viewer_payload`).
+* ``GET /projects/{id}/classes``: class names and the official colours (RGB) of the map.
+* ``GET /projects/{id}/summary``: queue counts, labeled-set growth, model metrics over
+  time, the retraining policy's state.
+
+Claims, lease renewals (a repeated claim), releases and decisions stay with the review
+queue's own endpoints.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import numpy as np
+import numpy.typing as npt
+from fastapi import APIRouter, Path, Query, Response
+from sqlalchemy import select
+
+from app.db.tables import FrameRow, LabelSet, LabelSetFrame, Project, ReviewItem, utcnow
+from app.deps import (
+    MAX_ID,
+    Annotator,
+    ProjectId,
+    SessionDep,
+    SettingsDep,
+    StoreDep,
+    visible_project,
+)
+from app.problems import not_found
+from app.project_summary import labeled_growth, model_history, policy_state, queue_counts
+from app.storage import BlobStore
+from app.viewer_payload import move_into, pack, stride_for
+from models.classmap import ClassMap
+
+router = APIRouter(tags=["review page"])
+
+FRAME_MEDIA = "application/x-concord-frame"
+ItemId = Annotated[int, Path(ge=1, le=MAX_ID, description="Review item id")]
+
+
+def _scan_xyz(store: BlobStore, blob: str) -> npt.NDArray[np.float32]:
+    """(N, 3) float32 x, y, z (m, LiDAR frame) of a stored ``.bin`` scan."""
+    return np.ascontiguousarray(store.get_raw(blob, "<f4").reshape(-1, 4)[:, :3])
+
+
+def _neighbours(
+    session: SessionDep, store: BlobStore, frame: FrameRow, k: int, budget: int
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int8], list[int]]:
+    """Scans ``frame.index - k .. + k`` (not itself) moved into ``frame``'s sensor frame by
+    the poses, each thinned by one stride so that all fit in ``budget`` points.
+
+    Returns ``(M, 3)`` float32 points, ``(M,)`` int8 frame offsets, the offsets present."""
+    if k == 0 or budget == 0:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int8), []
+    rows = session.scalars(
+        select(FrameRow)
+        .where(
+            FrameRow.sequence_id == frame.sequence_id,
+            FrameRow.index >= frame.index - k,
+            FrameRow.index <= frame.index + k,
+            FrameRow.index != frame.index,
+        )
+        .order_by(FrameRow.index)
+    ).all()
+    if not rows:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int8), []
+    stride = stride_for(sum(r.point_count for r in rows), budget)
+    parts = [move_into(_scan_xyz(store, r.scan_blob)[::stride], r.pose, frame.pose) for r in rows]
+    offsets = [r.index - frame.index for r in rows]
+    which = np.repeat(np.asarray(offsets, np.int8), [len(p) for p in parts])
+    return np.concatenate(parts), which, offsets
+
+
+@router.get(
+    "/review-items/{item_id}/viewer-frame",
+    response_class=Response,
+    responses={200: {"content": {FRAME_MEDIA: {}}, "description": "The frame payload"}},
+)
+def viewer_frame(
+    item_id: ItemId,
+    session: SessionDep,
+    store: StoreDep,
+    settings: SettingsDep,
+    principal: Annotator,
+    neighbours: Annotated[
+        int, Query(ge=0, le=8, description="Neighbouring scans on each side")
+    ] = 2,
+    neighbour_points: Annotated[
+        int, Query(ge=0, le=2_000_000, description="At most this many neighbour points")
+    ] = 200_000,
+) -> Response:
+    """The frame of a review item for the viewer, in one binary response.
+
+    Arrays: ``xyz`` (N, 3) float32 m; ``label`` (N,) uint32 raw pseudo-label ids (0 = don't
+    care); ``confidence`` (N,) float32; ``votes`` (N,) uint8 agreement counts (1..T);
+    ``human`` (N,) uint32 raw ids when the frame has a human label; ``neighbours`` (M, 3)
+    float32 in this frame's sensor coordinates with ``neighbour_offset`` (M,) int8.
+    The header carries the item, the frame, ``theta``, ``n_teachers``, ``point_count`` and
+    ``lease_s`` (a claim's length: the page renews its lease at a third of it).
+    """
+    item = session.get(ReviewItem, item_id)
+    if item is None or not principal.can_see(item.project_id):
+        raise not_found("review item", item_id)
+    frame = session.get(FrameRow, item.frame_id)
+    lsf = session.get(LabelSetFrame, item.label_set_frame_id)
+    project = session.get(Project, item.project_id)
+    assert frame is not None and lsf is not None and project is not None  # foreign keys
+    ls = session.get(LabelSet, lsf.label_set_id)
+    params: dict[str, Any] = dict(ls.params or {}) if ls is not None else {}
+    n = frame.point_count
+    arrays: dict[str, npt.NDArray[Any]] = {
+        "xyz": _scan_xyz(store, frame.scan_blob),
+        "label": store.get_raw(lsf.label_blob, "<u4"),
+    }
+    if lsf.confidence_blob:
+        arrays["confidence"] = store.get_array(lsf.confidence_blob).astype("<f4")
+    if lsf.votes_blob:
+        arrays["votes"] = store.get_array(lsf.votes_blob).astype(np.uint8)
+    if frame.label_blob:
+        arrays["human"] = store.get_raw(frame.label_blob, "<u4")
+    near, which, offsets = _neighbours(session, store, frame, neighbours, neighbour_points)
+    arrays["neighbours"], arrays["neighbour_offset"] = near, which
+    header = {
+        "item": {
+            "id": item.id,
+            "project_id": item.project_id,
+            "status": item.status,
+            "decision": item.decision,
+            "priority": item.priority,
+            "stats": dict(item.stats or {}),
+            "label_set_id": lsf.label_set_id,
+        },
+        "frame": {
+            "id": frame.id,
+            "sequence_id": frame.sequence_id,
+            "index": frame.index,
+            "name": frame.name,
+            "split": frame.split,
+            "review_status": frame.review_status,
+        },
+        "point_count": n,
+        "theta": float(params.get("theta", project.theta)),
+        "n_teachers": int(params.get("n_teachers") or (item.stats or {}).get("teachers") or 1),
+        "neighbour_offsets": offsets,
+        "lease_s": settings.review_lease_s,
+        "server_time": utcnow().isoformat(),
+    }
+    return Response(pack(header, arrays), media_type=FRAME_MEDIA)
+
+
+def class_legend(cmap: ClassMap) -> dict[str, Any]:
+    """The map's classes for the page: training classes in order (the legend and the
+    classes a correction may assign), and name + RGB of every raw id (the colour table).
+
+    The SemanticKITTI YAML stores ``color_map`` as BGR (OpenCV order); we return RGB."""
+    colours = {raw: [int(r), int(g), int(b)] for raw, (b, g, r) in cmap.color_map.items()}
+    grey = [128, 128, 128]
+    classes = [
+        {
+            "train_id": t,
+            "raw_id": raw,
+            "name": cmap.labels.get(raw, f"class-{t}"),
+            "color": colours.get(raw, grey),
+            "ignored": t in cmap.ignore,
+        }
+        for t, raw in sorted(cmap.learning_map_inv.items())
+    ]
+    raw_ids = sorted(set(cmap.labels) | set(cmap.color_map))
+    table = [
+        {
+            "raw_id": r,
+            "name": cmap.labels.get(r, f"unknown-{r}"),
+            "color": colours.get(r, grey),
+            "train_id": cmap.learning_map.get(r),
+        }
+        for r in raw_ids
+    ]
+    return {"name": cmap.name, "classes": classes, "raw": table}
+
+
+@router.get("/projects/{project_id}/classes")
+def project_classes(project_id: ProjectId, session: SessionDep, principal: Annotator) -> Any:
+    """The project's classes (legend order = training ids) and the colour of every raw id."""
+    p = visible_project(session, principal, project_id)
+    return class_legend(ClassMap.from_yaml_text(p.class_map_yaml, name=p.class_map_name))
+
+
+@router.get("/projects/{project_id}/summary")
+def project_summary(project_id: ProjectId, session: SessionDep, principal: Annotator) -> Any:
+    """Queue counts, labeled-set growth, model versions with validation metrics over time,
+    and the retraining policy (count left, next cron run, the active retraining job)."""
+    p = visible_project(session, principal, project_id)
+    now = utcnow()
+    return {
+        "project": {"id": p.id, "name": p.name, "theta": p.theta},
+        "queue": queue_counts(session, p.id, now),
+        "labeled": labeled_growth(session, p.id),
+        "models": model_history(session, p.id),
+        "policy": policy_state(session, p, now),
+        "server_time": now.isoformat(),
+    }
