@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: install demo test test-fast lint bench bench-quick services clean
+.PHONY: install demo test test-fast lint bench bench-quick services browser clean
 
 # torch first: the pinned CPU wheel, so nothing pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml
@@ -23,7 +23,11 @@ demo: install
 services:
 	bash scripts/services.sh
 
-test: install services
+# Debian's chromium for the review-page tests (apt, only when missing).
+browser:
+	bash scripts/browser.sh
+
+test: install services browser
 	$(BIN)/python -m pytest -q
 
 test-fast: install services
