@@ -1,9 +1,10 @@
 """Endpoints of the review page (``/ui``): one binary payload per frame, the class legend,
 and the project summary.
 
-* ``GET /review-items/{id}/viewer-frame``: points, pseudo-label, confidence, votes, human
-  label and the neighbouring scans moved into this frame, in one response
-  (``application/x-concord-frame``; layout in :mod:`app.viewer_payload`).
+* ``GET /review-items/{id}/viewer-frame``: points, pseudo-label, confidence, votes and
+  human label in one response (``application/x-concord-frame``; layout in
+  :mod:`app.viewer_payload`); ``.../viewer-neighbours``: the neighbouring scans moved into
+  this frame by the poses, fetched after the frame is drawn.
 * ``GET /projects/{id}/classes``: class names and the official colours (RGB) of the map.
 * ``GET /projects/{id}/summary``: queue counts, labeled-set growth, model metrics over
   time, the retraining policy's state.
@@ -54,7 +55,8 @@ def _neighbours(
     """Scans ``frame.index - k .. + k`` (not itself) moved into ``frame``'s sensor frame by
     the poses, each thinned by one stride so that all fit in ``budget`` points.
 
-    Returns ``(M, 3)`` float32 points, ``(M,)`` int8 frame offsets, the offsets present."""
+    Returns ``(M, 3)`` float32 points in random order, ``(M,)`` int8 frame offsets, the
+    offsets present."""
     if k == 0 or budget == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int8), []
     rows = session.scalars(
@@ -73,7 +75,17 @@ def _neighbours(
     parts = [move_into(_scan_xyz(store, r.scan_blob)[::stride], r.pose, frame.pose) for r in rows]
     offsets = [r.index - frame.index for r in rows]
     which = np.repeat(np.asarray(offsets, np.int8), [len(p) for p in parts])
-    return np.concatenate(parts), which, offsets
+    # shuffled (seeded by the frame): any prefix is a uniform subsample, so the page can
+    # draw fewer of them while the camera moves
+    order = np.random.default_rng(frame.id).permutation(len(which))
+    return np.concatenate(parts)[order], which[order], offsets
+
+
+def _visible_item(session: SessionDep, principal: Annotator, item_id: int) -> ReviewItem:
+    item = session.get(ReviewItem, item_id)
+    if item is None or not principal.can_see(item.project_id):
+        raise not_found("review item", item_id)
+    return item
 
 
 @router.get(
@@ -87,32 +99,22 @@ def viewer_frame(
     store: StoreDep,
     settings: SettingsDep,
     principal: Annotator,
-    neighbours: Annotated[
-        int, Query(ge=0, le=8, description="Neighbouring scans on each side")
-    ] = 2,
-    neighbour_points: Annotated[
-        int, Query(ge=0, le=2_000_000, description="At most this many neighbour points")
-    ] = 200_000,
 ) -> Response:
     """The frame of a review item for the viewer, in one binary response.
 
     Arrays: ``xyz`` (N, 3) float32 m; ``label`` (N,) uint32 raw pseudo-label ids (0 = don't
     care); ``confidence`` (N,) float32; ``votes`` (N,) uint8 agreement counts (1..T);
-    ``human`` (N,) uint32 raw ids when the frame has a human label; ``neighbours`` (M, 3)
-    float32 in this frame's sensor coordinates with ``neighbour_offset`` (M,) int8.
-    The header carries the item, the frame, ``theta``, ``n_teachers``, ``point_count`` and
-    ``lease_s`` (a claim's length: the page renews its lease at a third of it).
+    ``human`` (N,) uint32 raw ids when the frame has a human label. The header carries the
+    item, the frame, ``theta``, ``n_teachers``, ``point_count`` and ``lease_s`` (a claim's
+    length: the page renews its lease at a third of it).
     """
-    item = session.get(ReviewItem, item_id)
-    if item is None or not principal.can_see(item.project_id):
-        raise not_found("review item", item_id)
+    item = _visible_item(session, principal, item_id)
     frame = session.get(FrameRow, item.frame_id)
     lsf = session.get(LabelSetFrame, item.label_set_frame_id)
     project = session.get(Project, item.project_id)
     assert frame is not None and lsf is not None and project is not None  # foreign keys
     ls = session.get(LabelSet, lsf.label_set_id)
     params: dict[str, Any] = dict(ls.params or {}) if ls is not None else {}
-    n = frame.point_count
     arrays: dict[str, npt.NDArray[Any]] = {
         "xyz": _scan_xyz(store, frame.scan_blob),
         "label": store.get_raw(lsf.label_blob, "<u4"),
@@ -123,8 +125,6 @@ def viewer_frame(
         arrays["votes"] = store.get_array(lsf.votes_blob).astype(np.uint8)
     if frame.label_blob:
         arrays["human"] = store.get_raw(frame.label_blob, "<u4")
-    near, which, offsets = _neighbours(session, store, frame, neighbours, neighbour_points)
-    arrays["neighbours"], arrays["neighbour_offset"] = near, which
     header = {
         "item": {
             "id": item.id,
@@ -143,14 +143,44 @@ def viewer_frame(
             "split": frame.split,
             "review_status": frame.review_status,
         },
-        "point_count": n,
+        "point_count": frame.point_count,
         "theta": float(params.get("theta", project.theta)),
         "n_teachers": int(params.get("n_teachers") or (item.stats or {}).get("teachers") or 1),
-        "neighbour_offsets": offsets,
         "lease_s": settings.review_lease_s,
         "server_time": utcnow().isoformat(),
     }
     return Response(pack(header, arrays), media_type=FRAME_MEDIA)
+
+
+@router.get(
+    "/review-items/{item_id}/viewer-neighbours",
+    response_class=Response,
+    responses={200: {"content": {FRAME_MEDIA: {}}, "description": "The neighbour payload"}},
+)
+def viewer_neighbours(
+    item_id: ItemId,
+    session: SessionDep,
+    store: StoreDep,
+    principal: Annotator,
+    k: Annotated[int, Query(ge=0, le=8, description="Neighbouring scans on each side")] = 2,
+    points: Annotated[
+        int, Query(ge=0, le=2_000_000, description="At most this many points in all")
+    ] = 200_000,
+) -> Response:
+    """The scans around a review item's frame, moved into its sensor frame by the poses
+    (what the temporal teachers saw), thinned to ``points``; a separate request so the
+    frame itself shows first.
+
+    Arrays: ``neighbours`` (M, 3) float32 m in random order, ``neighbour_offset`` (M,) int8
+    (frame index minus this frame's). Header: ``neighbour_offsets`` present."""
+    item = _visible_item(session, principal, item_id)
+    frame = session.get(FrameRow, item.frame_id)
+    assert frame is not None
+    near, which, offsets = _neighbours(session, store, frame, k, points)
+    header = {"item": {"id": item.id}, "neighbour_offsets": offsets}
+    return Response(
+        pack(header, {"neighbours": near, "neighbour_offset": which}), media_type=FRAME_MEDIA
+    )
 
 
 def class_legend(cmap: ClassMap) -> dict[str, Any]:

@@ -1,6 +1,13 @@
 // A small WebGL2 point renderer with an orbit camera: one draw call for the frame's points
 // (per-point colours), one for the neighbouring scans (one faint colour). Renders on demand.
+// While the camera moves it draws a random subset sized so a draw takes about MOTION_MS
+// (all points on a GPU; a fraction on software GL), at half resolution when full draws are
+// slow (software GL: presenting a large canvas is a fixed cost per frame), and everything
+// at full resolution once it stops.
 // LiDAR frame: x forward, y left, z up (m).
+
+const MOTION_MS = 25;      // draw-time budget while the camera moves
+const SETTLE_MS = 180;     // full-quality redraw this long after the last movement
 
 const VS = `#version 300 es
 in vec3 pos;
@@ -87,7 +94,7 @@ export class Camera {
 export class PointRenderer {
   constructor(canvas) {
     this.canvas = canvas;
-    const gl = canvas.getContext("webgl2", { antialias: false, preserveDrawingBuffer: true });
+    const gl = canvas.getContext("webgl2", { antialias: false, preserveDrawingBuffer: false });
     if (!gl) throw new Error("WebGL2 is not available in this browser");
     this.gl = gl;
     this.camera = new Camera();
@@ -97,7 +104,10 @@ export class PointRenderer {
     this.onFrame = null;      // (ms) after each draw
     this._pending = false;
     this._prog = this._program();
-    this._main = { pos: gl.createBuffer(), col: gl.createBuffer(), n: 0, vao: gl.createVertexArray() };
+    this._main = { pos: gl.createBuffer(), col: gl.createBuffer(), order: gl.createBuffer(), n: 0, vao: gl.createVertexArray() };
+    this.moving = false;
+    this.lastFullMs = 0;      // cost of the last full draw (forced to finish), for the LOD
+    this._settle = null;
     this._near = { pos: gl.createBuffer(), n: 0, vao: gl.createVertexArray() };
     this._setupVao(this._main, true);
     this._setupVao(this._near, false);
@@ -128,20 +138,33 @@ export class PointRenderer {
       gl.bindBuffer(gl.ARRAY_BUFFER, set.col);
       gl.enableVertexAttribArray(1);
       gl.vertexAttribPointer(1, 4, gl.UNSIGNED_BYTE, true, 0, 0);
+      gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, set.order); // random order: any prefix is uniform
     }
     gl.bindVertexArray(null);
   }
-  /** xyz: Float32Array (N*3); neighbours: Float32Array (M*3). */
-  setPoints(xyz, neighbours) {
-    const gl = this.gl;
+  /** xyz: Float32Array (N*3), the frame's points. */
+  setPoints(xyz) {
+    const gl = this.gl, n = xyz.length / 3;
     this.xyz = xyz;
     gl.bindBuffer(gl.ARRAY_BUFFER, this._main.pos);
     gl.bufferData(gl.ARRAY_BUFFER, xyz, gl.STATIC_DRAW);
-    this._main.n = xyz.length / 3;
-    gl.bindBuffer(gl.ARRAY_BUFFER, this._near.pos);
-    gl.bufferData(gl.ARRAY_BUFFER, neighbours, gl.STATIC_DRAW);
-    this._near.n = neighbours.length / 3;
+    const order = new Uint32Array(n);
+    for (let i = 0; i < n; i++) order[i] = i;
+    for (let i = n - 1; i > 0; i--) { const j = (Math.random() * (i + 1)) | 0; const t = order[i]; order[i] = order[j]; order[j] = t; }
+    gl.bindVertexArray(this._main.vao);
+    gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, order, gl.STATIC_DRAW);
+    gl.bindVertexArray(null);
+    this._main.n = n;
+    this.setNeighbours(new Float32Array(0));
     this.version++;
+    this.requestRender();
+  }
+  /** Neighbouring scans, Float32Array (M*3) in random order (the server shuffles them). */
+  setNeighbours(xyz) {
+    const gl = this.gl;
+    gl.bindBuffer(gl.ARRAY_BUFFER, this._near.pos);
+    gl.bufferData(gl.ARRAY_BUFFER, xyz, gl.STATIC_DRAW);
+    this._near.n = xyz.length / 3;
     this.requestRender();
   }
   /** rgba: Uint8Array (N*4). */
@@ -151,12 +174,26 @@ export class PointRenderer {
     gl.bufferData(gl.ARRAY_BUFFER, rgba, gl.DYNAMIC_DRAW);
     this.requestRender();
   }
-  resize() {
-    const c = this.canvas, dpr = window.devicePixelRatio || 1;
+  resize(scale = 1) {
+    const c = this.canvas, dpr = (window.devicePixelRatio || 1) * scale;
     const w = Math.max(1, Math.round(c.clientWidth * dpr)), h = Math.max(1, Math.round(c.clientHeight * dpr));
-    if (c.width !== w || c.height !== h) { c.width = w; c.height = h; this.version++; }
+    if (c.width !== w || c.height !== h) { c.width = w; c.height = h; }
   }
-  viewChanged() { this.version++; this.requestRender(); }
+  /** The camera moved; ``moving``: part of an interaction (draw a subset until it settles). */
+  viewChanged(moving = false) {
+    this.version++;
+    if (moving) {
+      this.moving = true;
+      clearTimeout(this._settle);
+      this._settle = setTimeout(() => { this.moving = false; this.requestRender(); }, SETTLE_MS);
+    }
+    this.requestRender();
+  }
+  /** Share of the points drawn now: 1 at rest; in motion what fits in MOTION_MS. */
+  fraction() {
+    if (!this.moving || this.lastFullMs <= MOTION_MS) return 1;
+    return Math.max(0.05, MOTION_MS / this.lastFullMs);
+  }
   requestRender() {
     if (this._pending) return;
     this._pending = true;
@@ -165,45 +202,54 @@ export class PointRenderer {
   mvp() {
     return this.camera.matrix(this.canvas.clientWidth / Math.max(1, this.canvas.clientHeight));
   }
+  /** Draw now. Full draws at rest are forced to finish (a one-pixel read) so their cost is
+   *  known; ``sync`` forces that for motion draws too. Returns the time in ms. */
   draw(sync = false) {
     const t0 = performance.now();
+    const f = this.fraction();
+    const scale = this.moving && this.lastFullMs > 2 * MOTION_MS ? 0.5 : 1;
     const gl = this.gl;
-    this.resize();
+    this.resize(scale);
     gl.viewport(0, 0, this.canvas.width, this.canvas.height);
     gl.clearColor(0.07, 0.07, 0.08, 1);
     gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
     gl.enable(gl.DEPTH_TEST);
     gl.useProgram(this._prog);
     gl.uniformMatrix4fv(this._u.mvp, false, this.mvp());
-    gl.uniform1f(this._u.size, this.pointSize);
+    gl.uniform1f(this._u.size, this.pointSize * scale);
     gl.uniform1i(this._u.use_flat, 0);
     gl.bindVertexArray(this._main.vao);
-    gl.drawArrays(gl.POINTS, 0, this._main.n);
+    if (f < 1) gl.drawElements(gl.POINTS, Math.round(this._main.n * f), gl.UNSIGNED_INT, 0);
+    else gl.drawArrays(gl.POINTS, 0, this._main.n);
     if (this.showNeighbours && this._near.n) {
       gl.enable(gl.BLEND);
       gl.blendFunc(gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA);
       gl.depthMask(false);
       gl.uniform1i(this._u.use_flat, 1);
       gl.uniform4f(this._u.flat_col, 0.55, 0.6, 0.7, 0.22);
-      gl.uniform1f(this._u.size, this.pointSize * 0.7);
+      gl.uniform1f(this._u.size, this.pointSize * 0.7 * scale);
       gl.bindVertexArray(this._near.vao);
-      gl.drawArrays(gl.POINTS, 0, this._near.n);
+      gl.drawArrays(gl.POINTS, 0, Math.round(this._near.n * f));
       gl.depthMask(true);
       gl.disable(gl.BLEND);
     }
     gl.bindVertexArray(null);
-    if (sync) gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));
+    const full = f === 1 && scale === 1;
+    if (sync || full) gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));
     const ms = performance.now() - t0;
+    if (full) this.lastFullMs = ms;
+    this.lastScale = scale;
+    this.lastFraction = f;
     if (this.onFrame) this.onFrame(ms);
     return ms;
   }
   /** Screen positions (CSS px) and view depth of every point, cached per view version.
    *  Returns {sx, sy, depth} Float32Arrays; points behind the camera get depth = Infinity. */
   project() {
-    if (this._proj && this._proj.version === this.version && this._proj.n === this._main.n)
-      return this._proj;
-    const m = this.mvp(), p = this.xyz, n = this._main.n;
     const w = this.canvas.clientWidth, h = this.canvas.clientHeight;
+    const c = this._proj;
+    if (c && c.version === this.version && c.n === this._main.n && c.w === w && c.h === h) return c;
+    const m = this.mvp(), p = this.xyz, n = this._main.n;
     const sx = new Float32Array(n), sy = new Float32Array(n), depth = new Float32Array(n);
     for (let i = 0; i < n; i++) {
       const x = p[3 * i], y = p[3 * i + 1], z = p[3 * i + 2];

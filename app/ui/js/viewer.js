@@ -82,7 +82,7 @@ export class FrameView {
 
   // ---------------------------------------------------------------- open / close
   async open(item) {
-    const t0 = performance.now();
+    const t0 = (this._t0 = performance.now());
     this.close();
     this.item = item;
     this.decided = false;
@@ -107,7 +107,7 @@ export class FrameView {
     this.rgba = new Uint8Array(this.n * 4);
     this.theta.value = String(header.theta);
     this.thetaLabel.textContent = fmt(header.theta, 2);
-    this.renderer.setPoints(arrays.xyz, arrays.neighbours);
+    this.renderer.setPoints(arrays.xyz);
     if (!arrays.human && this.mode === "human") this.mode = "class";
     this.recolour();
     const t2 = performance.now();
@@ -118,11 +118,29 @@ export class FrameView {
     this.wrap.setAttribute("data-ready", String(item.id));
     this._renderInfo();
     this._renderTools();
+    const near = this._loadNeighbours(item.id);
     if (await claim) {
       const every = Math.max(1000, (header.lease_s * 1000) / 3);
       this.timer = setInterval(() => this._renew(), every);
     }
-    this.status.textContent = `${this.n.toLocaleString()} points, ${arrays.neighbours.length / 3 | 0} neighbour points · shown in ${this.timing.total_ms.toFixed(0)} ms`;
+    this.status.textContent = `${this.n.toLocaleString()} points · shown in ${this.timing.total_ms.toFixed(0)} ms`;
+    await near;
+  }
+
+  /** The neighbouring scans, after the frame is on screen (faint; toggled with n). */
+  async _loadNeighbours(id) {
+    try {
+      const { header, arrays } = parseFrame(await api(`/review-items/${id}/viewer-neighbours`));
+      if (this.item?.id !== id) return;
+      this.near = arrays.neighbours;
+      this.renderer.setNeighbours(arrays.neighbours);
+      const m = arrays.neighbours.length / 3;
+      this.status.textContent += ` · ${m.toLocaleString()} neighbour points from frames ${header.neighbour_offsets.map((o) => (o > 0 ? `+${o}` : o)).join(" ")}`;
+      this.timing.neighbours_ms = performance.now() - this._t0;
+      this.wrap.setAttribute("data-neighbours", String(m));
+    } catch (e) {
+      this.ctx.toast(`neighbouring scans: ${e.message}`);
+    }
   }
 
   async _claim(id) {
@@ -415,7 +433,7 @@ export class FrameView {
         drag.last = p;
         if (drag.kind === "orbit") this.renderer.camera.orbit(dx, dy);
         else this.renderer.camera.pan(dx, dy, c.clientHeight);
-        this.renderer.viewChanged();
+        this.renderer.viewChanged(true);
       } else if (drag.kind === "box") {
         drag.end = p; this._drawBox(drag.start, p);
       } else if (drag.kind === "lasso") {
@@ -438,7 +456,7 @@ export class FrameView {
     c.addEventListener("wheel", (e) => {
       e.preventDefault();
       this.renderer.camera.zoom(Math.exp(e.deltaY * 0.001));
-      this.renderer.viewChanged();
+      this.renderer.viewChanged(true);
     }, { passive: false });
   }
 
@@ -487,21 +505,25 @@ export class FrameView {
   }
 
   // ---------------------------------------------------------------- benchmark hook
-  /** Orbit a full turn in ``frames`` steps, one per animation frame, timing each draw
-   *  (forced to finish with a 1-pixel read) and the intervals between animation frames. */
-  benchOrbit(frames = 120) {
+  /** Orbit a full turn in ``frames`` steps, one per animation frame, as a mouse drag does
+   *  (``lod``: as the page draws while moving; else every point at full resolution, each
+   *  draw forced to finish), timing each draw and the intervals between animation frames. */
+  benchOrbit(frames = 120, lod = true) {
+    const r = this.renderer;
     return new Promise((resolve) => {
-      const draws = [], intervals = [];
+      const draws = [], intervals = [], fractions = [];
       let last = performance.now(), k = 0;
       const step = () => {
         const now = performance.now();
         if (k > 0) intervals.push(now - last);
         last = now;
-        this.renderer.camera.orbit((2 * Math.PI / frames) / 0.008, 0);
-        this.renderer.version++;
-        draws.push(this.renderer.draw(true));
+        r.camera.orbit((2 * Math.PI / frames) / 0.008, 0);
+        r.version++;
+        r.moving = lod;
+        draws.push(r.draw(!lod));
+        fractions.push(r.lastFraction);
         if (++k < frames) requestAnimationFrame(step);
-        else resolve({ draws, intervals });
+        else { r.moving = false; r.requestRender(); resolve({ draws, intervals, fractions }); }
       };
       requestAnimationFrame(step);
     });

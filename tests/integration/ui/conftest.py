@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from playwright.sync_api import Browser, Page, sync_playwright
+from playwright.sync_api import Browser, Page, ViewportSize, sync_playwright
 
 from bench.client import Api
 from tests.integration.worker.conftest import Stack, make_dataset, stack
@@ -23,7 +23,7 @@ from tests.support.servers import create_key, sqlite_url
 CHROMIUM = os.environ.get("CONCORD_CHROMIUM", "/usr/bin/chromium")
 # Software WebGL (no GPU on CI): ANGLE on SwiftShader.
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
-VIEWPORT = {"width": 1400, "height": 860}
+VIEWPORT: ViewportSize = {"width": 1400, "height": 860}
 LEASE_S = 6  # short leases, so the expired-lease test waits seconds, not minutes
 SHOTS_ENV = "CONCORD_SCREENSHOT_DIR"  # set to docs/images to refresh the committed pictures
 

@@ -13,10 +13,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 from playwright.sync_api import Browser, Page
 
+from app.viewer_payload import unpack
 from tests.integration.ui.conftest import LEASE_S, Review, new_page, sign_in
 
 pytestmark = pytest.mark.slow
@@ -296,3 +298,56 @@ def test_expired_lease(review: Review, browser: Browser) -> None:
     bob.post(f"/api/v1/review-items/{item_id}/release")
     assert page.errors == []  # type: ignore[attr-defined]
     page.context.close()
+
+
+def test_viewer_payloads_match_the_downloads(review: Review) -> None:
+    """The page's one-request frame equals the per-file downloads; the neighbouring scans
+    are moved into the frame by the poses; the legend has the official colours in RGB."""
+    ann = review.api("ann")
+    item = review.queue()[0]
+    seq, idx = item["sequence_id"], item["frame_index"]
+    raw = ann.http.get(f"/api/v1/review-items/{item['id']}/viewer-frame")
+    assert raw.status_code == 200 and raw.headers["content-type"] == "application/x-concord-frame"
+    header, arrays = unpack(raw.content)
+    scan = np.frombuffer(ann.get(f"/api/v1/sequences/{seq}/frames/{idx}/scan"), "<f4")
+    assert np.array_equal(arrays["xyz"], scan.reshape(-1, 4)[:, :3])
+    base = f"/api/v1/review-items/{item['id']}"
+    assert np.array_equal(arrays["label"], np.frombuffer(ann.get(f"{base}/pseudo-labels"), "<u4"))
+    assert np.array_equal(arrays["confidence"], np.load(io.BytesIO(ann.get(f"{base}/confidence"))))
+    assert np.array_equal(arrays["votes"], np.load(io.BytesIO(ann.get(f"{base}/votes"))))
+    human = np.frombuffer(ann.get(f"/api/v1/sequences/{seq}/frames/{idx}/label"), "<u4")
+    assert np.array_equal(arrays["human"], human)
+    assert header["point_count"] == len(human) and header["n_teachers"] == 2
+    assert header["theta"] == pytest.approx(0.3) and header["lease_s"] == LEASE_S
+
+    frames = {f["index"]: f for f in ann.get(f"/api/v1/sequences/{seq}/frames")["items"]}
+    nh, near = unpack(ann.get(f"{base}/viewer-neighbours", k=1, points=2_000_000))
+    assert sorted(nh["neighbour_offsets"]) == [o for o in (-1, 1) if idx + o in frames]
+    for off in nh["neighbour_offsets"]:
+        other = np.frombuffer(ann.get(f"/api/v1/sequences/{seq}/frames/{idx + off}/scan"), "<f4")
+        xyz1 = np.c_[other.reshape(-1, 4)[:, :3], np.ones(len(other) // 4)]
+        rel = np.linalg.inv(np.array(frames[idx]["pose"])) @ np.array(frames[idx + off]["pose"])
+        want = (xyz1 @ rel.T)[:, :3]
+        got = near["neighbours"][near["neighbour_offset"] == off].astype(np.float64)
+        assert got.shape == want.shape
+        order = lambda a: a[np.lexsort(np.round(a, 3).T[::-1])]  # noqa: E731 (shuffled rows)
+        assert np.allclose(order(got), order(want), atol=1e-3)
+    _, thin = unpack(ann.get(f"{base}/viewer-neighbours", k=2, points=1000))
+    assert 0 < len(thin["neighbours"]) <= 1000
+
+    legend = ann.get(f"/api/v1/projects/{review.project_id}/classes")
+    car = next(c for c in legend["classes"] if c["name"] == "car")
+    assert car["raw_id"] == 10 and car["color"] == [100, 150, 245]  # YAML holds BGR
+    assert [c["train_id"] for c in legend["classes"]] == list(range(20))
+
+    r = ann.http.get("/api/v1/review-items/999999/viewer-frame")
+    assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+    assert ann.http.get("/api/v1/projects/999/summary").status_code == 404
+    root = review.stack.base_url
+    assert httpx.get(f"{root}{base}/viewer-frame").status_code == 401
+    page = httpx.get(review.url)
+    assert page.status_code == 200
+    assert "default-src 'self'" in page.headers["content-security-policy"]
+    assert httpx.get(f"{root}/", follow_redirects=False).headers["location"] == "/ui/"
+    for path in ("/ui/__init__.py", "/ui/%2e%2e/main.py", "/ui/js/%2E%2E/%2E%2E/routes/ui.py"):
+        assert httpx.get(f"{root}{path}").status_code == 404, path
