@@ -351,3 +351,63 @@ def test_viewer_payloads_match_the_downloads(review: Review) -> None:
     assert httpx.get(f"{root}/", follow_redirects=False).headers["location"] == "/ui/"
     for path in ("/ui/__init__.py", "/ui/%2e%2e/main.py", "/ui/js/%2E%2E/%2E%2E/routes/ui.py"):
         assert httpx.get(f"{root}{path}").status_code == 404, path
+
+
+def test_lasso_brush_and_nearest_surface(review: Review, browser: Browser) -> None:
+    """Lasso and brush select what they enclose; nearest-surface keeps a subset of the box
+    (the points not hidden behind others); Esc clears; nothing is decided."""
+    from matplotlib.path import Path as Polygon
+
+    page = new_page(browser)
+    sign_in(page, review.url, review.keys["ann"])
+    item_id = open_first(page, review)
+    proj = frame_view(page, "(() => { const p = fv.renderer.project();"
+                      " return {sx: Array.from(p.sx), sy: Array.from(p.sy), w: p.w, h: p.h}; })()")
+    sx, sy = np.array(proj["sx"]), np.array(proj["sy"])
+    box = page.locator("#cloud").bounding_box()
+    assert box is not None
+
+    def drag(points: list[tuple[float, float]]) -> list[int]:
+        page.mouse.move(box["x"] + points[0][0], box["y"] + points[0][1])
+        page.mouse.down()
+        for x, y in points[1:]:
+            page.mouse.move(box["x"] + x, box["y"] + y, steps=4)
+        page.mouse.up()
+        page.wait_for_timeout(100)
+        out: list[int] = frame_view(page, "Array.from(fv.selectedIndices())")
+        return out
+
+    x0, y0, x1, y1, inside = box_around_centre(sx, sy, proj["w"], proj["h"], 400)
+    page.keyboard.press("b")
+    assert "nearest surface" in page.inner_text("#depth-mode")  # the default
+    surface = drag([(x0, y0), (x1, y1)])
+    page.keyboard.press("x")
+    through = drag([(x0, y0), (x1, y1)])
+    assert through == inside.tolist()
+    assert 0 < len(surface) <= len(through) and set(surface) <= set(through)
+
+    page.keyboard.press("l")  # lasso, through the depth: a triangle
+    tri = [(x0, y0), (x1, y0), ((x0 + x1) / 2, y1)]
+    lasso = set(drag([*tri, tri[0]]))
+    want = set(np.flatnonzero(Polygon(tri).contains_points(np.c_[sx, sy])).tolist())
+    assert len(want) > 50 and len(lasso ^ want) <= 0.05 * len(want)  # pixel-edge rounding
+
+    page.keyboard.press("Escape")
+    page.wait_for_selector('#canvas-wrap[data-selected="0"]')
+    page.keyboard.press("p")  # brush (radius 18 px) along a short stroke
+    page.keyboard.press("x")  # back to nearest surface
+    stroke = [(x0, y0), ((x0 + x1) / 2, (y0 + y1) / 2), (x1, y1)]
+    brushed = drag(stroke)
+    assert brushed
+    px, py = sx[brushed], sy[brushed]
+    line = np.linspace(stroke[0], stroke[-1], 200)
+    dist = np.hypot(px[:, None] - line[None, :, 0], py[:, None] - line[None, :, 1]).min(1)
+    assert dist.max() <= 18 + 1
+    page.keyboard.press("Escape")
+    page.wait_for_selector('#canvas-wrap[data-selected="0"]')
+    assert page.get_attribute("#canvas-wrap", "data-edits") == "0"
+    page.keyboard.press("q")
+    page.wait_for_selector("#queue")
+    assert item_state(review, item_id)["decision"] is None
+    assert page.errors == []  # type: ignore[attr-defined]
+    page.context.close()
