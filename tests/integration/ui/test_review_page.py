@@ -103,6 +103,8 @@ def test_review_flow(review: Review, browser: Browser, shots: Path) -> None:
     assert item_state(review, item_id)["lease_expires_at"] > held["lease_expires_at"]
 
     # --- every colour mode draws something different; theta greys exactly c < theta
+    page.wait_for_selector("#canvas-wrap[data-neighbours]")  # the faint neighbouring scans
+    assert int(page.get_attribute("#canvas-wrap", "data-neighbours") or 0) > 1000
     hashes = {}
     for key, mode in (("1", "class"), ("2", "confidence"), ("3", "votes"), ("4", "human")):
         page.keyboard.press(key)
