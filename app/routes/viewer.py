@@ -15,11 +15,13 @@ queue's own endpoints.
 
 from __future__ import annotations
 
+import datetime as dt
 from typing import Annotated, Any
 
 import numpy as np
 import numpy.typing as npt
 from fastapi import APIRouter, Path, Query, Response
+from pydantic import Field
 from sqlalchemy import select
 
 from app.db.tables import FrameRow, LabelSet, LabelSetFrame, Project, ReviewItem, utcnow
@@ -34,11 +36,94 @@ from app.deps import (
 )
 from app.problems import not_found
 from app.project_summary import labeled_growth, model_history, policy_state, queue_counts
+from app.schemas import BaseModel
 from app.storage import BlobStore
 from app.viewer_payload import move_into, pack, stride_for
 from models.classmap import ClassMap
 
 router = APIRouter(tags=["review page"])
+
+
+class ClassOut(BaseModel):
+    train_id: int
+    raw_id: int
+    name: str
+    color: list[int] = Field(description="RGB, 0-255 (the YAML's BGR turned around)")
+    ignored: bool
+
+
+class RawClassOut(BaseModel):
+    raw_id: int
+    name: str
+    color: list[int]
+    train_id: int | None
+
+
+class ClassLegend(BaseModel):
+    name: str
+    classes: list[ClassOut] = Field(description="Training classes in id order: the legend")
+    raw: list[RawClassOut] = Field(description="Every raw id of the map: the colour table")
+
+
+class QueueCounts(BaseModel):
+    open: int
+    claimed: int = Field(description="Under a live lease")
+    decided: int
+
+
+class GrowthStep(BaseModel):
+    at: dt.datetime
+    labeled: int
+    decision: str
+
+
+class LabeledGrowth(BaseModel):
+    labeled: int = Field(description="Frames in D^l now")
+    initial: int = Field(description="Labeled without a review (uploads, splits)")
+    series: list[GrowthStep]
+
+
+class ModelPoint(BaseModel):
+    id: int
+    role: str
+    window: list[int]
+    promoted: bool
+    job_id: int | None
+    created_at: dt.datetime
+    val_miou: float | None
+    eval_miou: float | None
+
+
+class ActiveRetrain(BaseModel):
+    id: int
+    status: str
+    progress: dict[str, Any]
+
+
+class PolicyState(BaseModel):
+    retrain_after_n_accepted: int | None
+    reviewed_since_last_retrain: int
+    left_until_retrain: int | None
+    last_retrain_at: dt.datetime | None
+    retrain_cron: str | None
+    next_cron_run: dt.datetime | None
+    cron_error: str | None
+    active_retrain_job: ActiveRetrain | None
+
+
+class SummaryProject(BaseModel):
+    id: int
+    name: str
+    theta: float
+
+
+class ProjectSummary(BaseModel):
+    project: SummaryProject
+    queue: QueueCounts
+    labeled: LabeledGrowth
+    models: list[ModelPoint]
+    policy: PolicyState
+    server_time: dt.datetime
 
 FRAME_MEDIA = "application/x-concord-frame"
 ItemId = Annotated[int, Path(ge=1, le=MAX_ID, description="Review item id")]
@@ -213,14 +298,14 @@ def class_legend(cmap: ClassMap) -> dict[str, Any]:
     return {"name": cmap.name, "classes": classes, "raw": table}
 
 
-@router.get("/projects/{project_id}/classes")
+@router.get("/projects/{project_id}/classes", response_model=ClassLegend)
 def project_classes(project_id: ProjectId, session: SessionDep, principal: Annotator) -> Any:
     """The project's classes (legend order = training ids) and the colour of every raw id."""
     p = visible_project(session, principal, project_id)
     return class_legend(ClassMap.from_yaml_text(p.class_map_yaml, name=p.class_map_name))
 
 
-@router.get("/projects/{project_id}/summary")
+@router.get("/projects/{project_id}/summary", response_model=ProjectSummary)
 def project_summary(project_id: ProjectId, session: SessionDep, principal: Annotator) -> Any:
     """Queue counts, labeled-set growth, model versions with validation metrics over time,
     and the retraining policy (count left, next cron run, the active retraining job)."""
