@@ -408,6 +408,31 @@ def test_lasso_brush_and_nearest_surface(review: Review, browser: Browser) -> No
     page.keyboard.press("Escape")
     page.wait_for_selector('#canvas-wrap[data-selected="0"]')
     assert page.get_attribute("#canvas-wrap", "data-edits") == "0"
+
+    # --- the camera: orbit (drag), pan (shift-drag), zoom (wheel), top-down and reset keys
+    cam = "(() => { const c = fv.renderer.camera; return [c.yaw, c.pitch, c.dist, ...c.target] })()"
+    page.keyboard.press("o")
+    yaw, pitch, dist, *target = frame_view(page, cam)
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx + 120, cy + 40, steps=6)
+    page.mouse.up()
+    yaw2, pitch2, *_ = frame_view(page, cam)
+    assert yaw2 != pytest.approx(yaw) and pitch2 > pitch
+    page.keyboard.down("Shift")
+    page.mouse.down()
+    page.mouse.move(cx + 200, cy + 40, steps=6)
+    page.mouse.up()
+    page.keyboard.up("Shift")
+    assert frame_view(page, cam)[3:] != pytest.approx(target)  # panned
+    page.mouse.wheel(0, 400)
+    page.wait_for_timeout(100)
+    assert frame_view(page, cam)[2] > dist  # zoomed out
+    page.keyboard.press("t")
+    assert frame_view(page, cam)[1] == pytest.approx(np.pi / 2, abs=0.01)  # top-down
+    page.keyboard.press("v")
+    assert frame_view(page, cam) == pytest.approx([yaw, pitch, dist, *target])
     page.keyboard.press("q")
     page.wait_for_selector("#queue")
     assert item_state(review, item_id)["decision"] is None
