@@ -1,0 +1,1 @@
+"""The review page: static HTML, CSS and JavaScript modules served at ``/ui`` (package data)."""

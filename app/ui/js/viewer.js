@@ -109,7 +109,7 @@ export class FrameView {
     this.thetaLabel.textContent = fmt(header.theta, 2);
     this.renderer.setPoints(arrays.xyz);
     if (!arrays.human && this.mode === "human") this.mode = "class";
-    this.recolour();
+    this.recolour(true);
     const t2 = performance.now();
     this.renderer.draw(true);
     const t3 = performance.now();
@@ -258,7 +258,9 @@ export class FrameView {
   }
 
   // ---------------------------------------------------------------- colours
-  recolour() {
+  /** Colour every point for the mode, the selection on top; ``labelsChanged``: the working
+   *  labels changed too (recount the legend). */
+  recolour(labelsChanged = false) {
     const n = this.n, rgba = this.rgba, { lut } = this.ctx;
     const a = this.arrays;
     if (this.mode === "class" || this.mode === "human") {
@@ -288,10 +290,14 @@ export class FrameView {
       if (sel[i]) { rgba[4 * i] = SELECTED[0]; rgba[4 * i + 1] = SELECTED[1]; rgba[4 * i + 2] = SELECTED[2]; }
     }
     this.renderer.setColours(rgba);
-    const counts = new Map();
-    const lab = this.edits.labels;
-    for (let i = 0; i < n; i++) { const s = lab[i] & 0xffff; counts.set(s, (counts.get(s) || 0) + 1); }
-    this._renderLegend(counts);
+    if (labelsChanged || !this._counts) {
+      const counts = new Map();
+      const lab = this.edits.labels;
+      for (let i = 0; i < n; i++) { const s = lab[i] & 0xffff; counts.set(s, (counts.get(s) || 0) + 1); }
+      this._counts = counts;
+    }
+    if (labelsChanged || this._legendMode !== this.mode) this._renderLegend(this._counts);
+    this._legendMode = this.mode;
     this._renderTools();
   }
 
@@ -332,10 +338,10 @@ export class FrameView {
     this.ctx.toast(`${changed.toLocaleString()} points → ${name}`);
     this.sel.fill(0); this.selCount = 0;
     this.acceptArmed = false;
-    this.recolour();
+    this.recolour(true);
   }
-  undo() { if (this.edits.undo()) this.recolour(); }
-  redo() { if (this.edits.redo()) this.recolour(); }
+  undo() { if (this.edits.undo()) this.recolour(true); }
+  redo() { if (this.edits.redo()) this.recolour(true); }
 
   // ---------------------------------------------------------------- decisions
   async decide(kind) {
