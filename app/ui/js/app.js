@@ -85,7 +85,17 @@ async function projects() {
   const rows = items.map((p) => el("li", {}, el("a", { href: `#/p/${p.id}/queue`, class: "project", "data-project": String(p.id) },
     `${p.name}`), el("span", { class: "hint" }, ` · ${p.class_map_name} · θ ${p.theta}`)));
   $("#view").replaceChildren(el("div", { class: "panel", id: "projects" }, el("h2", {}, "Projects"),
-    items.length ? el("ul", {}, ...rows) : el("p", {}, "This key sees no projects.")));
+    el("p", { class: "hint" }, "1–9 open a project"),
+    items.length ? el("ol", {}, ...rows) : el("p", {}, "This key sees no projects.")));
+  state.view = {
+    close() {},
+    onKey(e) {
+      const i = Number(e.key) - 1;
+      if (!(i >= 0 && i < Math.min(9, items.length))) return false;
+      go(`#/p/${items[i].id}/queue`);
+      return true;
+    },
+  };
 }
 
 async function ensureProject(pid) {

@@ -218,6 +218,8 @@ def test_review_flow(review: Review, browser: Browser, shots: Path) -> None:
 
 
 def test_wrong_and_revoked_key(review: Review, browser: Browser) -> None:
+    """A wrong key is refused at sign-in; a key revoked mid-session sends the reviewer back
+    to sign in, and the page forgets it. A good key opens a project from the keyboard."""
     page = new_page(browser)
     page.goto(review.url)
     page.fill("#api-key", "ck_000000000000_not-a-key")
@@ -229,6 +231,10 @@ def test_wrong_and_revoked_key(review: Review, browser: Browser) -> None:
         "/api/v1/admin/keys", {"role": "annotator", "project_id": review.project_id}
     )
     sign_in(page, review.url, made["key"])
+    page.keyboard.press("1")  # the first (only) project
+    page.wait_for_selector("#queue")
+    page.click("#nav a[href='#/projects']")
+    page.wait_for_selector("#projects")
     assert review.admin.http.delete(f"/api/v1/admin/keys/{made['id']}").status_code == 200
     page.click(f'a.project[data-project="{review.project_id}"]')  # the next call is a 401
     page.wait_for_selector("#signin")
