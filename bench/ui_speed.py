@@ -19,7 +19,8 @@ is measured here), then drives Debian's Chromium with Playwright:
   neighbouring scans shown: the interval between animation frames (1000 / fps), once as
   the page orbits (a random subset of the points sized to a ~25 ms draw, at half
   resolution on slow GL, while moving; everything when it stops) and once drawing every
-  point at full resolution in every frame (each draw forced to finish and timed).
+  point at full resolution in every frame (each draw forced to finish and timed); and the
+  floor: animation frames that only clear the canvas, drawing no points.
 
 Writes ``bench/results/ui-speed.json`` and ``.md``. The machine's load average is recorded
 before and after: the numbers are wall-clock on shared cores.
@@ -56,6 +57,18 @@ CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no
 VIEWPORT: ViewportSize = {"width": 1400, "height": 860}
 THETA = 0.5
 TEACHERS = 3
+CLEAR_ONLY = """() => new Promise((done) => {
+  const gl = window.concord.state.frameView.renderer.gl, gaps = [];
+  let last = performance.now(), k = 0;
+  const step = () => {
+    const now = performance.now();
+    if (k) gaps.push(now - last);
+    last = now;
+    gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+    if (++k < 60) requestAnimationFrame(step); else done(gaps);
+  };
+  requestAnimationFrame(step);
+})"""
 
 
 def seed_review(db_url: str, store: BlobStore, project_id: int, sequence_id: int) -> int:
@@ -154,6 +167,8 @@ def drive(
             out[f"{label}_fps_median"] = round(1000 / float(np.median(res["intervals"])), 1)
             out[f"{label}_share_drawn_median"] = round(float(np.median(res["fractions"])), 3)
         out.pop("orbit_motion_subset_draw_ms")  # JS submit time only: not forced to finish
+        # The floor: animation frames that only clear the page's canvas (no points at all).
+        out["clear_only_frame_interval_ms"] = stats(page.evaluate(CLEAR_ONLY))
         page.keyboard.press("v")
         if shot is not None:
             page.wait_for_timeout(1500)  # the full-resolution redraw after the orbit settles
@@ -222,7 +237,8 @@ def main() -> None:
         f"`{doc['command']}`\n\n| measure | value |\n|---|---|\n{rows}\n\n"
         "Goal: a ~120k-point frame drawn within ~1 s of opening it (`open_warm_total_ms`, "
         "`open_first_ms.total_ms` includes compiling the shaders); orbiting smooth "
-        "(`orbit_*_frame_interval_ms`, 16.7 ms = 60 fps). Wall-clock on a shared machine: "
+        "(`orbit_*_frame_interval_ms`, 16.7 ms = 60 fps); `clear_only_frame_interval_ms` is "
+        "the floor of presenting a frame with no points. Wall-clock on a shared machine: "
         "see the load averages.\n"
     )
     atomic_write_text(RESULTS / "ui-speed.md", md)
