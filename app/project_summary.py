@@ -2,8 +2,7 @@
 metrics over time, and where the retraining policy stands.
 
 Read-only queries (annotator-visible; no checkpoints, no keys). The retraining count is
-the one the policy checks (``worker.schedule.retrain_due``): accepted + corrected decisions
-since the newest retraining job was created.
+the one the policy checks (:func:`app.loop.retrain.reviewed_since_last_retrain`).
 """
 
 from __future__ import annotations
@@ -15,10 +14,11 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.db.tables import FrameRow, Job, ModelVersion, Project, ReviewItem, SequenceRow
-from app.retrain_policy import parse_cron
+from app.enums import ACTIVE_JOB, Decision, JobType, ReviewItemStatus
+from app.loop.cron import parse_cron
+from app.loop.retrain import reviewed_since_last_retrain
 
-ACTIVE = ("queued", "running")
-REVIEWED_IN = ("accept", "correct")
+REVIEWED_IN = (Decision.ACCEPT, Decision.CORRECT)
 
 
 def queue_counts(session: Session, project_id: int, now: dt.datetime) -> dict[str, int]:
@@ -28,11 +28,11 @@ def queue_counts(session: Session, project_id: int, now: dt.datetime) -> dict[st
             ReviewItem.project_id == project_id
         )
     ).all()
-    out = {"open": 0, "claimed": 0, "decided": 0}
+    out = {str(s): 0 for s in ReviewItemStatus}
     for status, lease in rows:
-        if status == "claimed" and (lease is None or lease <= now):
-            status = "open"  # an expired lease is back in the queue
-        out[status] = out.get(status, 0) + 1
+        if status == ReviewItemStatus.CLAIMED and (lease is None or lease <= now):
+            status = ReviewItemStatus.OPEN  # an expired lease is back in the queue
+        out[str(status)] += 1
     return out
 
 
@@ -105,21 +105,15 @@ def next_cron_run(expr: str, after: dt.datetime, horizon_days: int = 400) -> dt.
 def policy_state(session: Session, project: Project, now: dt.datetime) -> dict[str, Any]:
     """The retraining policy: the count trigger's progress, the cron's next run, and the
     retraining job that is queued or running, if any."""
-    last = session.scalar(
-        select(func.max(Job.created_at)).where(
-            Job.project_id == project.id, Job.type == "retrain"
-        )
-    )
-    q = select(func.count(ReviewItem.id)).where(
-        ReviewItem.project_id == project.id, ReviewItem.decision.in_(REVIEWED_IN)
-    )
-    if last is not None:
-        q = q.where(ReviewItem.decided_at > last)
-    reviewed = int(session.scalar(q) or 0)
+    reviewed, last = reviewed_since_last_retrain(session, project.id)
     n = project.retrain_after_n_accepted
     active = session.scalar(
         select(Job)
-        .where(Job.project_id == project.id, Job.type == "retrain", Job.status.in_(ACTIVE))
+        .where(
+            Job.project_id == project.id,
+            Job.type == JobType.RETRAIN,
+            Job.status.in_(ACTIVE_JOB),
+        )
         .order_by(Job.id.desc())
         .limit(1)
     )

@@ -43,12 +43,14 @@ import numpy as np
 from playwright.sync_api import ViewportSize, sync_playwright
 from sqlalchemy import select
 
-from app.db.labelsets import create_label_set, frame_stats, write_label_set_frame
+from app.db.labelsets import create_label_set, write_label_set_frame
 from app.db.session import dispose_all, session_scope
-from app.db.tables import FrameRow, ReviewItem
+from app.db.tables import FrameRow
+from app.loop.review import PriorityWeights, review_stats, upsert_review_item
 from app.storage import BlobStore
 from bench.client import tar_sequence
 from models.atomic import atomic_write_text
+from models.classmap import ClassMap
 from tests.support.servers import CONCORD, create_key, sqlite_url, start_server
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -72,8 +74,10 @@ CLEAR_ONLY = """() => new Promise((done) => {
 
 
 def seed_review(db_url: str, store: BlobStore, project_id: int, sequence_id: int) -> int:
-    """A pseudo label set and one review item per frame; returns the item count."""
+    """A pseudo label set and one review item per frame (through the domain layer, as the
+    pseudo_label job writes them); returns the item count."""
     rng = np.random.default_rng(0)
+    cmap = ClassMap.builtin()
     with session_scope(db_url) as s:
         ls = create_label_set(
             s, project_id, "pseudo", params={"theta": THETA, "n_teachers": TEACHERS}
@@ -91,15 +95,10 @@ def seed_review(db_url: str, store: BlobStore, project_id: int, sequence_id: int
             lsf = write_label_set_frame(
                 s, store, ls.id, f.id, labels, conf, votes, THETA, n_teachers=TEACHERS
             )
-            st = frame_stats(labels, conf, votes, THETA, TEACHERS)
-            s.add(
-                ReviewItem(
-                    project_id=project_id, frame_id=f.id, label_set_frame_id=lsf.id,
-                    priority=1.0 - float(st["mean_confidence"]),
-                    stats={k: st[k] for k in ("mean_confidence", "coverage", "disagreement")}
-                    | {"teachers": TEACHERS},
-                )
-            )  # fmt: skip
+            st = review_stats(
+                cmap.to_train(labels), conf, votes, TEACHERS, THETA, np.zeros(cmap.num_classes)
+            )
+            upsert_review_item(s, project_id, f.id, lsf.id, st, PriorityWeights(), TEACHERS)
         n = len(frames)
     dispose_all()
     return n

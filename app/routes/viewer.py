@@ -24,19 +24,11 @@ from fastapi import APIRouter, Path, Query, Response
 from pydantic import Field
 from sqlalchemy import select
 
-from app.db.tables import FrameRow, LabelSet, LabelSetFrame, Project, ReviewItem, utcnow
-from app.deps import (
-    MAX_ID,
-    Annotator,
-    ProjectId,
-    SessionDep,
-    SettingsDep,
-    StoreDep,
-    visible_project,
-)
-from app.problems import not_found
+from app.db.tables import FrameRow, LabelSet, LabelSetFrame, Project, utcnow
+from app.deps import Annotator, ProjectId, SessionDep, SettingsDep, StoreDep
 from app.project_summary import labeled_growth, model_history, policy_state, queue_counts
-from app.schemas import BaseModel
+from app.schemas import MAX_ID, BaseModel
+from app.scoping import project_class_map, visible_project, visible_review_item
 from app.storage import BlobStore
 from app.viewer_payload import move_into, pack, stride_for
 from models.classmap import ClassMap
@@ -166,13 +158,6 @@ def _neighbours(
     return np.concatenate(parts)[order], which[order], offsets
 
 
-def _visible_item(session: SessionDep, principal: Annotator, item_id: int) -> ReviewItem:
-    item = session.get(ReviewItem, item_id)
-    if item is None or not principal.can_see(item.project_id):
-        raise not_found("review item", item_id)
-    return item
-
-
 @router.get(
     "/review-items/{item_id}/viewer-frame",
     response_class=Response,
@@ -193,7 +178,7 @@ def viewer_frame(
     item, the frame, ``theta``, ``n_teachers``, ``point_count`` and ``lease_s`` (a claim's
     length: the page renews its lease at a third of it).
     """
-    item = _visible_item(session, principal, item_id)
+    item = visible_review_item(session, principal, item_id)
     frame = session.get(FrameRow, item.frame_id)
     lsf = session.get(LabelSetFrame, item.label_set_frame_id)
     project = session.get(Project, item.project_id)
@@ -258,7 +243,7 @@ def viewer_neighbours(
 
     Arrays: ``neighbours`` (M, 3) float32 m in random order, ``neighbour_offset`` (M,) int8
     (frame index minus this frame's). Header: ``neighbour_offsets`` present."""
-    item = _visible_item(session, principal, item_id)
+    item = visible_review_item(session, principal, item_id)
     frame = session.get(FrameRow, item.frame_id)
     assert frame is not None
     near, which, offsets = _neighbours(session, store, frame, k, points)
@@ -302,7 +287,7 @@ def class_legend(cmap: ClassMap) -> dict[str, Any]:
 def project_classes(project_id: ProjectId, session: SessionDep, principal: Annotator) -> Any:
     """The project's classes (legend order = training ids) and the colour of every raw id."""
     p = visible_project(session, principal, project_id)
-    return class_legend(ClassMap.from_yaml_text(p.class_map_yaml, name=p.class_map_name))
+    return class_legend(project_class_map(p))
 
 
 @router.get("/projects/{project_id}/summary", response_model=ProjectSummary)
