@@ -24,6 +24,7 @@ from fastapi import APIRouter, Path, Query, Response
 from pydantic import Field
 from sqlalchemy import select
 
+from app.class_legend import class_legend
 from app.db.tables import FrameRow, LabelSet, LabelSetFrame, Project, utcnow
 from app.deps import Annotator, ProjectId, SessionDep, SettingsDep, StoreDep
 from app.project_summary import labeled_growth, model_history, policy_state, queue_counts
@@ -31,7 +32,6 @@ from app.schemas import MAX_ID, BaseModel
 from app.scoping import project_class_map, visible_project, visible_review_item
 from app.storage import BlobStore
 from app.viewer_payload import move_into, pack, stride_for
-from models.classmap import ClassMap
 
 router = APIRouter(tags=["review page"])
 
@@ -251,36 +251,6 @@ def viewer_neighbours(
     return Response(
         pack(header, {"neighbours": near, "neighbour_offset": which}), media_type=FRAME_MEDIA
     )
-
-
-def class_legend(cmap: ClassMap) -> dict[str, Any]:
-    """The map's classes for the page: training classes in order (the legend and the
-    classes a correction may assign), and name + RGB of every raw id (the colour table).
-
-    The SemanticKITTI YAML stores ``color_map`` as BGR (OpenCV order); we return RGB."""
-    colours = {raw: [int(r), int(g), int(b)] for raw, (b, g, r) in cmap.color_map.items()}
-    grey = [128, 128, 128]
-    classes = [
-        {
-            "train_id": t,
-            "raw_id": raw,
-            "name": cmap.labels.get(raw, f"class-{t}"),
-            "color": colours.get(raw, grey),
-            "ignored": t in cmap.ignore,
-        }
-        for t, raw in sorted(cmap.learning_map_inv.items())
-    ]
-    raw_ids = sorted(set(cmap.labels) | set(cmap.color_map))
-    table = [
-        {
-            "raw_id": r,
-            "name": cmap.labels.get(r, f"unknown-{r}"),
-            "color": colours.get(r, grey),
-            "train_id": cmap.learning_map.get(r),
-        }
-        for r in raw_ids
-    ]
-    return {"name": cmap.name, "classes": classes, "raw": table}
 
 
 @router.get("/projects/{project_id}/classes", response_model=ClassLegend)

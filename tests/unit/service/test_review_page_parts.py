@@ -8,8 +8,8 @@ import datetime as dt
 import numpy as np
 import pytest
 
+from app.class_legend import class_legend
 from app.project_summary import next_cron_run
-from app.routes.viewer import class_legend
 from app.viewer_payload import move_into, pack, stride_for, unpack
 from models.classmap import ClassMap
 
