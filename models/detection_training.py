@@ -43,6 +43,7 @@ from models.training import (
     TrainConfig,
     epoch_batches,
     optimizer_and_schedule,
+    planned_epochs,
     steps_per_epoch,
 )
 
@@ -288,13 +289,14 @@ def train_detector(
     torch.manual_seed(config.seed)
     net = build_network(net_cfg).to(device)
     # the batching only reads ``confidence`` of each frame, which DetectionRef has
-    total = steps_per_epoch(config, data) * config.epochs  # type: ignore[arg-type]
+    epochs = planned_epochs(config, data)  # type: ignore[arg-type]
+    total = steps_per_epoch(config, data) * epochs  # type: ignore[arg-type]
     opt, sched = optimizer_and_schedule(config, net, total)
     ds = DetectionDataset(data, net_cfg, classes, workers=config.search_workers)
     metrics: dict[str, Any] = {"task": "detection", "loss": [], "epoch_seconds": []}
     step = 0
     ckpt = Checkpoint(net_cfg, cmap.to_yaml(), {}, config.model_dump(mode="json"))
-    for epoch in range(config.epochs):
+    for epoch in range(epochs):
         t0 = time.perf_counter()
         net.train()
         rng = np.random.default_rng([config.seed, epoch, 1])
@@ -322,7 +324,7 @@ def train_detector(
             split=split or {"train": [r.to_json() for r in data]},
             epoch=epoch + 1,
         )
-        if checkpoint_path is not None and epoch + 1 < config.epochs:
+        if checkpoint_path is not None and epoch + 1 < epochs:
             save_checkpoint(checkpoint_path, ckpt)
     if val:
         gts, preds = _val_frames(net, DetectionDataset(val, net_cfg, classes), device)

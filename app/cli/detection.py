@@ -67,13 +67,14 @@ def train_teachers(
     config: Path | None, val: Path | None,
 ) -> None:  # fmt: skip
     """One detector teacher per temporal range on the labeled frames' boxes."""
-    from app.cli.engine import RUN_FILE, base_config, with_window
+    from app.cli.engine import RUN_FILE, _explicit_epochs
     from models.atomic import atomic_write_text
     from models.detection_training import box_split, detection_classmap
     from models.sequence import find_sequences
+    from models.training import load_train_config, with_window
 
     seqs = find_sequences(data)
-    base = base_config(config, detection_classmap())
+    base = load_train_config(config, detection_classmap().num_classes)
     labeled, split, absent = box_split(seqs, labeled_fraction, frames)
     if absent:
         typer.echo(f"warning: no labeled box of: {', '.join(absent)}", err=True)
@@ -83,7 +84,7 @@ def train_teachers(
     out.mkdir(parents=True, exist_ok=True)
     teachers = []
     for n in ranges:
-        cfg = with_window(base, n, 0 if past_only else n, **over)
+        cfg = _explicit_epochs(with_window(base, n, 0 if past_only else n, **over), over["epochs"])
         path = out / f"teacher-p{cfg.network.past}-f{cfg.network.future}.pt"
         metrics = _train(cfg, labeled, path, val_refs, split, f"teacher {cfg.network.window_name}")
         teachers.append({
@@ -148,9 +149,10 @@ def train_student(
     over: dict[str, Any], config: Path | None, val: Path | None,
 ) -> None:  # fmt: skip
     """A past-only detector on the labeled frames' boxes plus the box pseudo-labels."""
-    from app.cli.engine import STUDENT_FILE, _labeled_by_name, base_config, with_window
+    from app.cli.engine import STUDENT_FILE, _explicit_epochs, _labeled_by_name
     from models.detection_training import DetectionRef, detection_classmap
     from models.sequence import find_sequences
+    from models.training import load_train_config, with_window
 
     if manifest.get("task") != "detection":
         raise fail(f"{pl_dir}: not a box pseudo-label folder (pseudo-label --task detection)")
@@ -167,7 +169,8 @@ def train_student(
                 refs.append(DetectionRef(seq.root, i, path, 0.0 if theta is None else theta))
     if not refs:
         raise fail(f"{data}: no frame is labeled or pseudo-labeled by {pl_dir}")
-    cfg = with_window(base_config(config, detection_classmap()), past, 0, **over)
+    base = load_train_config(config, detection_classmap().num_classes)
+    cfg = _explicit_epochs(with_window(base, past, 0, **over), over["epochs"])
     out.mkdir(parents=True, exist_ok=True)
     split = {
         "labeled": manifest.get("labeled", {}),
