@@ -4,11 +4,17 @@ Ownership: a job is claimed by moving it ``queued -> running`` and bumping ``att
 one transaction; that attempt number is the owner's token. Every later write (heartbeat,
 progress, result) is conditional on ``status = 'running' AND attempts = token``, so a
 cancelled job, or one the reconciler handed to another worker, stops its old owner at the
-next progress report instead of letting two runs interleave. A duplicate message (Redis
-redelivery, reconciler re-enqueue) finds the job not ``queued`` and does nothing.
+next progress report instead of letting two runs interleave.
 
 ``heartbeat_at`` is the last sign of life: set when the job is created and refreshed by a
 background thread while it runs; the reconciler re-enqueues jobs whose heartbeat is stale.
+
+A message for a job that is already ``running`` is either a duplicate (its owner is alive)
+or the redelivery of a message whose owner died (Celery gives a killed pool child's message
+back at once). The claim tells them apart by the heartbeat: it takes the job over as soon
+as the owner has missed :data:`TAKEOVER_HEARTBEATS` beats (waiting that long at most, and
+dropping the message as soon as a new beat shows the owner alive), so a killed pool child's
+job restarts within a few heartbeats instead of waiting for the reconciler.
 
 Nothing here knows Celery: :func:`run_job` takes the body and a ``retry_later`` callback,
 and the worker's task class (``worker/base.py``) passes its own.
@@ -17,6 +23,7 @@ and the worker's task class (``worker/base.py``) passes its own.
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import logging
 import threading
 import time
@@ -25,7 +32,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import InterfaceError, OperationalError
 from sqlalchemy.orm import Session
 
@@ -45,6 +52,9 @@ TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (
 )
 # Seconds between progress writes (the last one of a stage is always written).
 PROGRESS_MIN_INTERVAL_S = 0.5
+# Missed heartbeats after which a message for a running job takes it over: the heartbeat
+# thread writes every interval, so three silent intervals mean its process is gone.
+TAKEOVER_HEARTBEATS = 3.0
 
 
 class JobStoppedError(Exception):
@@ -170,18 +180,63 @@ def cancel_job(db: Session, job: Job) -> bool:
 
 
 def claim(job_id: int, settings: Settings) -> JobInfo | None:
-    """Move a queued job to running and return its info, or ``None`` if it is not queued."""
-    with session_scope(settings.database_url) as s:
-        job = s.get(Job, job_id, with_for_update=True)
-        if job is None or job.status != JobStatus.QUEUED:
-            return None
-        job.status = JobStatus.RUNNING.value
-        job.attempts += 1
-        now = utcnow()
-        job.started_at = job.started_at or now
-        job.heartbeat_at = now
-        job.error = None
-        return JobInfo(job.id, job.project_id, job.type, dict(job.params or {}), job.attempts)
+    """Move a queued job to running, or take over a running job whose owner stopped beating;
+    its info, or ``None`` (finished, cancelled, or its owner is alive).
+
+    For a running job this waits until the owner has been silent for
+    :data:`TAKEOVER_HEARTBEATS` heartbeat intervals (at most that long), and gives up as soon
+    as a newer heartbeat appears. The take-over is one conditional UPDATE on the status and
+    the heartbeat age, so of two claimers (a redelivery, the reconciler's message) one wins.
+    """
+    silence = TAKEOVER_HEARTBEATS * settings.heartbeat_interval_s
+    first_beat: dt.datetime | None = None
+    while True:
+        with session_scope(settings.database_url) as s:
+            row = s.execute(
+                select(Job.status, Job.heartbeat_at, Job.created_at).where(Job.id == job_id)
+            ).first()
+            if row is None or row.status not in (JobStatus.QUEUED, JobStatus.RUNNING):
+                return None
+            now = utcnow()
+            cutoff = now - dt.timedelta(seconds=silence)
+            last_seen = func.coalesce(Job.heartbeat_at, Job.created_at)
+            res = s.execute(
+                update(Job)
+                .where(Job.id == job_id)
+                .where(
+                    or_(
+                        Job.status == JobStatus.QUEUED,
+                        and_(Job.status == JobStatus.RUNNING, last_seen < cutoff),
+                    )
+                )
+                .values(
+                    status=JobStatus.RUNNING.value,
+                    attempts=Job.attempts + 1,
+                    heartbeat_at=now,
+                    error=None,
+                )
+            )
+            if getattr(res, "rowcount", 0):
+                job = s.get(Job, job_id)
+                assert job is not None
+                job.started_at = job.started_at or now
+                if row.status == JobStatus.RUNNING:
+                    log.warning(
+                        "job %s: no heartbeat for %.1fs; attempt %s takes it over",
+                        job_id, silence, job.attempts,
+                    )  # fmt: skip
+                return JobInfo(
+                    job.id, job.project_id, job.type, dict(job.params or {}), job.attempts
+                )
+            beat = row.heartbeat_at or row.created_at
+        if row.status != JobStatus.RUNNING:
+            continue  # claimed or re-queued between the read and the update: look again
+        if first_beat is None:
+            first_beat = beat
+        elif beat != first_beat:
+            return None  # the owner beat since this message arrived: it is alive
+        age = (utcnow() - beat).total_seconds()
+        time.sleep(min(max(silence - age, 0.0) + 0.05, silence))
 
 
 def _heartbeat(ctx: JobContext, stop: threading.Event) -> None:

@@ -7,6 +7,9 @@ the training budget and the export plan."""
 from __future__ import annotations
 
 import datetime as dt
+import logging
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -34,7 +37,16 @@ from app.loop import review
 from app.loop.enqueue import JOB_TASKS, job_queue
 from app.loop.errors import ConflictError, InvalidError
 from app.loop.export import plan_export, project_sequences
-from app.loop.jobs import JobInfo, cancel_job, create_job_row, run_job
+from app.loop.jobs import (
+    TAKEOVER_HEARTBEATS,
+    JobContext,
+    JobInfo,
+    _heartbeat,
+    cancel_job,
+    claim,
+    create_job_row,
+    run_job,
+)
 from app.loop.retrain import create_retrain_job, maybe_schedule_retrain, promote, retrain_due
 from app.loop.training import job_train_config
 from app.settings import DEFAULT_THETA, Settings
@@ -329,6 +341,42 @@ def test_a_cancelled_job_stops_at_its_next_progress_report(settings: Settings) -
     assert run_job(jid, body, settings, lambda j, d: None).kind == "stopped"
     job = _job(settings, jid)
     assert job.status == JobStatus.CANCELLED and job.result == {}
+
+
+def test_a_redelivered_message_takes_over_a_job_whose_owner_died(settings: Settings) -> None:
+    """The owner (attempt 1) was SIGKILLed just after a heartbeat; Celery redelivers its
+    message at once. The claim waits until the owner missed TAKEOVER_HEARTBEATS beats,
+    then takes the job over; the dead attempt's late writes no longer match."""
+    settings = settings.model_copy(update={"heartbeat_interval_s": 0.2})
+    jid = _queued(settings)
+    first = claim(jid, settings)
+    assert first is not None and first.attempt == 1
+    t0 = time.monotonic()
+    out = run_job(jid, lambda ctx: {"attempt": ctx.job.attempt}, settings, lambda j, d: None)
+    waited = time.monotonic() - t0
+    job = _job(settings, jid)
+    assert out.kind == "succeeded" and job.attempts == 2 and job.result == {"attempt": 2}
+    assert TAKEOVER_HEARTBEATS * 0.2 <= waited < 5.0
+    dead = JobContext(job=first, settings=settings, log=logging.LoggerAdapter(logging.getLogger()))
+    assert not dead._owned({"progress": {"stage": "late"}})
+
+
+def test_a_duplicate_message_of_a_live_job_is_dropped(settings: Settings) -> None:
+    settings = settings.model_copy(update={"heartbeat_interval_s": 0.2})
+    jid = _queued(settings)
+    owner = claim(jid, settings)
+    assert owner is not None
+    ctx = JobContext(job=owner, settings=settings, log=logging.LoggerAdapter(logging.getLogger()))
+    stop = threading.Event()
+    beating = threading.Thread(target=_heartbeat, args=(ctx, stop), daemon=True)
+    beating.start()
+    try:
+        out = run_job(jid, lambda c: {"twice": True}, settings, lambda j, d: None)
+    finally:
+        stop.set()
+        beating.join()
+    job = _job(settings, jid)
+    assert out.kind == "skipped" and job.attempts == 1 and job.status == JobStatus.RUNNING
 
 
 def test_job_queues_follow_the_job_type(settings: Settings) -> None:
