@@ -57,9 +57,16 @@ class LabelSetKind(StrEnum):
 
 
 class ReviewItemStatus(StrEnum):
+    """``open`` and ``claimed`` items are live (at most one per frame); ``superseded``: a
+    newer pseudo-label of the frame replaced it before anyone decided."""
+
     OPEN = "open"
     CLAIMED = "claimed"
     DECIDED = "decided"
+    SUPERSEDED = "superseded"
+
+
+LIVE_REVIEW_ITEM = (ReviewItemStatus.OPEN, ReviewItemStatus.CLAIMED)
 
 
 class Decision(StrEnum):

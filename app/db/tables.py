@@ -53,6 +53,7 @@ LABEL_SET_KINDS = values(LabelSetKind)
 JOB_STATUSES = values(JobStatus)
 MODEL_ROLES = values(ModelRole)
 REVIEW_ITEM_STATUSES = values(ReviewItemStatus)
+LIVE_ITEM_SQL = "status IN ('open', 'claimed')"
 REVIEW_DECISIONS = values(Decision)
 ROLES = values(KeyRole)
 TASK_TYPES = values(TaskType)
@@ -297,6 +298,14 @@ class ReviewItem(Base):
     __table_args__ = (
         UniqueConstraint("label_set_frame_id"),
         Index("ix_review_items_queue", "project_id", "status", "priority"),
+        # at most one live (open or claimed) item per frame, on both databases
+        Index(
+            "uq_review_items_live_frame",
+            "frame_id",
+            unique=True,
+            postgresql_where=text(LIVE_ITEM_SQL),
+            sqlite_where=text(LIVE_ITEM_SQL),
+        ),
     )
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"))

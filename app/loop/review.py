@@ -29,6 +29,9 @@ one is a :class:`~app.loop.errors.ConflictError`):
 
 Claims are leases: an item claimed by another reviewer whose lease is live cannot be
 claimed or decided. Every claim, release and decision is written to the audit log.
+
+One live item per frame: pseudo-labeling a frame again supersedes its undecided item of the
+older label set (``superseded``; claiming or deciding it is a 409 naming the new item).
 """
 
 from __future__ import annotations
@@ -40,12 +43,13 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import delete, select, update
+from sqlalchemy import select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.db.audit import record
 from app.db.tables import FrameRow, LabelSetFrame, Project, ReviewItem, utcnow
-from app.enums import Decision, ReviewItemStatus, ReviewStatus, Split
+from app.enums import LIVE_REVIEW_ITEM, Decision, ReviewItemStatus, ReviewStatus, Split
 from app.loop.errors import ConflictError, InvalidError, NotFoundError
 from app.storage import BlobStore
 from models.classmap import ClassMap
@@ -179,18 +183,53 @@ def upsert_review_item(
     stats: FrameStats,
     weights: PriorityWeights,
     n_teachers: int,
-) -> ReviewItem:
-    """The frame's open review item for this label set frame, with its priority; unclaimed
-    items of older label sets of the frame are dropped (one open item per frame), and the
-    frame becomes ``pending``."""
+) -> ReviewItem | None:
+    """The frame's live review item for this label set frame, with its priority; ``None``
+    when a reviewer moved the frame out of ``D^u`` meanwhile (nothing left to review).
+
+    A newer pseudo-label supersedes the frame's undecided items of older label sets (open,
+    or claimed: their reviewer's decision then gets a 409 ``superseded``), so a frame has
+    at most one live item; the partial unique index ``uq_review_items_live_frame`` holds it.
+    The items are locked before the frame, as a decision locks them, and a concurrent
+    upsert of the same frame (two label sets at once) that wins the index makes this one
+    supersede it in turn. The frame becomes ``pending``. Does not commit.
+    """
+    for _ in range(3):
+        try:
+            with db.begin_nested():
+                return _upsert_live_item(
+                    db, project_id, frame_id, label_set_frame_id, stats, weights, n_teachers
+                )
+        except IntegrityError:  # another label set's item of the frame went live first
+            continue
+    raise ConflictError(f"frame {frame_id}: review item kept changing", frame_id=frame_id)
+
+
+def _upsert_live_item(
+    db: Session,
+    project_id: int,
+    frame_id: int,
+    label_set_frame_id: int,
+    stats: FrameStats,
+    weights: PriorityWeights,
+    n_teachers: int,
+) -> ReviewItem | None:
+    item = db.scalar(select(ReviewItem).where(ReviewItem.label_set_frame_id == label_set_frame_id))
+    if item is not None and item.status not in LIVE_REVIEW_ITEM:
+        return item  # decided or superseded already (a re-run of an older job): history
     db.execute(
-        delete(ReviewItem).where(
+        update(ReviewItem)
+        .where(
             ReviewItem.frame_id == frame_id,
-            ReviewItem.status == ReviewItemStatus.OPEN,
+            ReviewItem.status.in_(LIVE_REVIEW_ITEM),
             ReviewItem.label_set_frame_id != label_set_frame_id,
         )
+        .values(status=ReviewItemStatus.SUPERSEDED.value, claimed_by=None, lease_expires_at=None)
+        .execution_options(synchronize_session=False)
     )
-    item = db.scalar(select(ReviewItem).where(ReviewItem.label_set_frame_id == label_set_frame_id))
+    split = db.scalar(select(FrameRow.split).where(FrameRow.id == frame_id))
+    if split != Split.UNLABELED:
+        return None  # accepted or corrected while this frame was being labeled
     if item is None:
         item = ReviewItem(
             project_id=project_id, frame_id=frame_id, label_set_frame_id=label_set_frame_id
@@ -203,6 +242,7 @@ def upsert_review_item(
         .where(FrameRow.id == frame_id)
         .values(review_status=ReviewStatus.PENDING.value)
     )
+    db.flush()
     return item
 
 
@@ -225,9 +265,27 @@ def held_by_other(item: ReviewItem, key_id: int, now: dt.datetime) -> bool:
     )
 
 
+def refuse_superseded(db: Session, item: ReviewItem) -> None:
+    """A :class:`ConflictError` (``superseded``, naming the frame's live item) for an item
+    that a newer pseudo-label of its frame replaced."""
+    if item.status != ReviewItemStatus.SUPERSEDED:
+        return
+    live = db.scalar(
+        select(ReviewItem.id).where(
+            ReviewItem.frame_id == item.frame_id, ReviewItem.status.in_(LIVE_REVIEW_ITEM)
+        )
+    )
+    raise ConflictError(
+        f"review item {item.id} was superseded by a newer pseudo-label of its frame",
+        code="superseded",
+        superseded_by=live,
+    )
+
+
 def claim(db: Session, item: ReviewItem, key_id: int, lease_s: float) -> ReviewItem:
     """Take (or extend) a lease of ``lease_s`` seconds on ``item`` for reviewer ``key_id``."""
     now = utcnow()
+    refuse_superseded(db, item)
     if item.status == ReviewItemStatus.DECIDED:
         raise ConflictError(f"review item {item.id} is already decided", decision=item.decision)
     if held_by_other(item, key_id, now):
@@ -297,6 +355,7 @@ def decide(
     ``label``: the corrected ``.label`` bytes, required for ``correct``. Does not commit.
     """
     now = utcnow()
+    refuse_superseded(db, item)
     if item.status == ReviewItemStatus.DECIDED:
         if item.decision == decision and (decision != Decision.CORRECT or _same_label(item, label)):
             return item  # idempotent repeat

@@ -19,7 +19,7 @@ from sqlalchemy import and_, or_, select
 
 from app.db.tables import FrameRow, LabelSetFrame, ReviewItem, utcnow
 from app.deps import Annotator, ProjectId, SessionDep, SettingsDep, StoreDep
-from app.enums import Decision, ReviewItemStatus
+from app.enums import LIVE_REVIEW_ITEM, Decision, ReviewItemStatus
 from app.loop import review
 from app.loop.retrain import maybe_schedule_retrain
 from app.problems import invalid, not_found
@@ -91,7 +91,7 @@ def review_queue(
         select(ReviewItem, FrameRow, LabelSetFrame)
         .join(FrameRow, ReviewItem.frame_id == FrameRow.id)
         .join(LabelSetFrame, ReviewItem.label_set_frame_id == LabelSetFrame.id)
-        .where(ReviewItem.project_id == project_id, ReviewItem.status != ReviewItemStatus.DECIDED)
+        .where(ReviewItem.project_id == project_id, ReviewItem.status.in_(LIVE_REVIEW_ITEM))
         .where(
             or_(
                 ReviewItem.status == ReviewItemStatus.OPEN,
