@@ -15,7 +15,7 @@ import sys
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_process_init
+from celery.signals import worker_init, worker_process_init
 from kombu.entity import Queue
 
 from app.loop.enqueue import (
@@ -27,6 +27,7 @@ from app.loop.enqueue import (
     queue_name,
 )
 from app.settings import Settings, get_settings
+from worker.tempdirs import claim_temp_dir, remove_stale_temp_dirs
 
 
 def beat_schedule(settings: Settings) -> dict[str, dict[str, Any]]:
@@ -105,6 +106,14 @@ celery_app = make_celery()
 def sender(app: Celery | None = None) -> CelerySender:
     """A sender over the worker's own app (its broker connection pool)."""
     return CelerySender(app or celery_app)
+
+
+@worker_init.connect
+def _init_worker(**_: Any) -> None:
+    """In the worker's main process, before its pool starts: claim this worker's
+    multiprocessing temp folder, then remove those of killed workers (``worker.tempdirs``)."""
+    claim_temp_dir()
+    remove_stale_temp_dirs()
 
 
 @worker_process_init.connect

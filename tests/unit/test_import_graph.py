@@ -147,7 +147,8 @@ def test_routes_do_not_import_routes() -> None:
 
 
 def test_worker_is_thin() -> None:
-    """worker/ holds the Celery app, task registrations, beat's ticks and the reconciler."""
+    """worker/ holds the Celery app, task registrations, beat's ticks, the reconciler and
+    the clean-up of killed workers' temp folders."""
     mods = {m for m in import_graph() if m.startswith("worker.")}
     assert mods == {
         "worker.base",
@@ -156,4 +157,5 @@ def test_worker_is_thin() -> None:
         "worker.reconciler",
         "worker.schedule",
         "worker.tasks",
+        "worker.tempdirs",
     }
