@@ -22,7 +22,8 @@ REVIEWED_IN = (Decision.ACCEPT, Decision.CORRECT)
 
 
 def queue_counts(session: Session, project_id: int, now: dt.datetime) -> dict[str, int]:
-    """Review items by state: ``open``, ``claimed`` (a live lease), ``decided``."""
+    """Review items by state: ``open``, ``claimed`` (a live lease), ``decided``,
+    ``superseded``."""
     rows = session.execute(
         select(ReviewItem.status, ReviewItem.lease_expires_at).where(
             ReviewItem.project_id == project_id

@@ -61,6 +61,7 @@ class QueueCounts(BaseModel):
     open: int
     claimed: int = Field(description="Under a live lease")
     decided: int
+    superseded: int = Field(0, description="Replaced by a newer pseudo-label, undecided")
 
 
 class GrowthStep(BaseModel):
