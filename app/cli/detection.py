@@ -21,6 +21,14 @@ from typing import Any
 import typer
 
 from app.cli.errors import fail
+from app.cli.runs import (
+    RUN_FILE,
+    STUDENT_FILE,
+    ProgressBar,
+    explicit_epochs,
+    labeled_by_name,
+    load_run,
+)
 
 TASKS = ("segmentation", "detection")
 
@@ -52,11 +60,11 @@ def _boxed_refs(root: Path | None) -> list[Any] | None:
 def _train(
     cfg: Any, refs: list[Any], out: Path, val: list[Any] | None, split: dict[str, Any], desc: str
 ) -> dict[str, Any]:
-    from app.cli.engine import _Bar
     from models.checkpoint import save_checkpoint
     from models.detection_training import train_detector
 
-    ckpt = train_detector(cfg, refs, val=val, split=split, progress=_Bar(desc), checkpoint_path=out)
+    bar = ProgressBar(desc)
+    ckpt = train_detector(cfg, refs, val=val, split=split, progress=bar, checkpoint_path=out)
     save_checkpoint(out, ckpt)
     return ckpt.metrics
 
@@ -67,7 +75,6 @@ def train_teachers(
     config: Path | None, val: Path | None,
 ) -> None:  # fmt: skip
     """One detector teacher per temporal range on the labeled frames' boxes."""
-    from app.cli.engine import RUN_FILE, _explicit_epochs
     from models.atomic import atomic_write_text
     from models.detection_training import box_split, detection_classmap
     from models.sequence import find_sequences
@@ -84,7 +91,7 @@ def train_teachers(
     out.mkdir(parents=True, exist_ok=True)
     teachers = []
     for n in ranges:
-        cfg = _explicit_epochs(with_window(base, n, 0 if past_only else n, **over), over["epochs"])
+        cfg = explicit_epochs(with_window(base, n, 0 if past_only else n, **over), over["epochs"])
         path = out / f"teacher-p{cfg.network.past}-f{cfg.network.future}.pt"
         metrics = _train(cfg, labeled, path, val_refs, split, f"teacher {cfg.network.window_name}")
         teachers.append({
@@ -102,7 +109,6 @@ def pseudo_label(
     device: str,
 ) -> None:  # fmt: skip
     """Box pseudo-labels of every unlabeled frame of DATA from a detection run's teachers."""
-    from app.cli.engine import _labeled_by_name, _load_run
     from models.detection_inference import (
         BOX_METHODS,
         DetectionPredictor,
@@ -112,11 +118,11 @@ def pseudo_label(
 
     if method not in BOX_METHODS:
         raise fail(f"--method {method!r}: for detection choose from {', '.join(BOX_METHODS)}")
-    run = _load_run(run_dir)
+    run = load_run(run_dir)
     if run.get("task") != "detection":
         raise fail(f"{run_dir}: not a detection run (train it with --task detection)")
     preds = [DetectionPredictor.load(run_dir / t["file"], device) for t in run["teachers"]]
-    labeled = _labeled_by_name(run.get("split", {}))
+    labeled = labeled_by_name(run.get("split", {}))
     frames = {
         seq.root: [i for i in range(len(seq)) if i not in labeled.get(seq.name, set())]
         for seq in find_sequences(data)
@@ -149,7 +155,6 @@ def train_student(
     over: dict[str, Any], config: Path | None, val: Path | None,
 ) -> None:  # fmt: skip
     """A past-only detector on the labeled frames' boxes plus the box pseudo-labels."""
-    from app.cli.engine import STUDENT_FILE, _explicit_epochs, _labeled_by_name
     from models.detection_training import DetectionRef, detection_classmap
     from models.sequence import find_sequences
     from models.training import load_train_config, with_window
@@ -157,7 +162,7 @@ def train_student(
     if manifest.get("task") != "detection":
         raise fail(f"{pl_dir}: not a box pseudo-label folder (pseudo-label --task detection)")
     theta = manifest.get("theta")
-    labeled = _labeled_by_name({"labeled": manifest.get("labeled", {})})
+    labeled = labeled_by_name({"labeled": manifest.get("labeled", {})})
     pl_frames = {k: set(v) for k, v in manifest.get("frames", {}).items()}
     refs: list[DetectionRef] = []
     for seq in find_sequences(data):
@@ -170,7 +175,7 @@ def train_student(
     if not refs:
         raise fail(f"{data}: no frame is labeled or pseudo-labeled by {pl_dir}")
     base = load_train_config(config, detection_classmap().num_classes)
-    cfg = _explicit_epochs(with_window(base, past, 0, **over), over["epochs"])
+    cfg = explicit_epochs(with_window(base, past, 0, **over), over["epochs"])
     out.mkdir(parents=True, exist_ok=True)
     split = {
         "labeled": manifest.get("labeled", {}),

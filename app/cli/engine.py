@@ -18,6 +18,14 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from app.cli.errors import fail, one_line_errors
+from app.cli.runs import (
+    RUN_FILE,
+    STUDENT_FILE,
+    ProgressBar,
+    explicit_epochs,
+    labeled_by_name,
+    load_run,
+)
 
 if TYPE_CHECKING:
     from models.classmap import ClassMap
@@ -25,9 +33,6 @@ if TYPE_CHECKING:
     from models.inference import Predictor
     from models.theta_choice import ThetaChoice
     from models.training import Progress, TrainConfig
-
-RUN_FILE = "run.json"
-STUDENT_FILE = "student.pt"
 
 DeviceOpt = Annotated[
     str | None, typer.Option("--device", help="auto, cpu or cuda (default: CONCORD_DEVICE).")
@@ -105,30 +110,6 @@ def _setup_torch() -> None:
     from app.settings import get_settings
 
     torch.set_num_threads(max(1, get_settings().torch_threads))
-
-
-def _explicit_epochs(cfg: TrainConfig, epochs: int | None) -> TrainConfig:
-    """``--epochs`` wins over a step budget of the config file (``steps:``)."""
-    return cfg if epochs is None else cfg.model_copy(update={"steps": None})
-
-
-class _Bar:
-    """tqdm bar fed by the training progress callback."""
-
-    def __init__(self, desc: str) -> None:
-        self.desc = desc
-        self.bar: Any = None
-
-    def __call__(self, epoch: int, step: int, total: int, loss: float) -> None:
-        from tqdm import tqdm
-
-        if self.bar is None:
-            self.bar = tqdm(total=total, desc=self.desc, unit="step", leave=True)
-            self.bar.update(step - 1)
-        self.bar.update(1)
-        self.bar.set_postfix(epoch=epoch + 1, loss=f"{loss:.3f}")
-        if step >= total:
-            self.bar.close()
 
 
 def _folder_val_refs(val: Path | None) -> list[FrameRef] | None:
@@ -239,7 +220,7 @@ def train_teachers_cmd(
             seed=seed,
             device=_settings_device(device),
         )
-        cfg = _explicit_epochs(cfg, epochs)
+        cfg = explicit_epochs(cfg, epochs)
         path = out / f"teacher-p{cfg.network.past}-f{cfg.network.future}.pt"
         metrics = _fit(
             cfg,
@@ -248,7 +229,7 @@ def train_teachers_cmd(
             path,
             val_refs,
             split.to_json(),
-            _Bar(f"teacher {cfg.network.window_name}"),
+            ProgressBar(f"teacher {cfg.network.window_name}"),
         )
         teachers.append(
             {
@@ -262,23 +243,6 @@ def train_teachers_cmd(
     run = {"teachers": teachers, "split": split.to_json(), "data": str(data)}
     atomic_write_text(out / RUN_FILE, json.dumps(run, indent=2))
     typer.echo(f"wrote {len(teachers)} teachers to {out}")
-
-
-def _load_run(run_dir: Path) -> dict[str, Any]:
-    p = run_dir / RUN_FILE
-    try:
-        run: dict[str, Any] = json.loads(p.read_text("utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"{p}: not a teacher run folder (no {RUN_FILE})") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{p}: unreadable run file: {exc}") from exc
-    if not run.get("teachers"):
-        raise ValueError(f"{p}: lists no teachers")
-    return run
-
-
-def _labeled_by_name(split: dict[str, Any]) -> dict[str, set[int]]:
-    return {Path(k).name: set(v) for k, v in (split.get("labeled") or {}).items()}
 
 
 @one_line_errors
@@ -348,7 +312,7 @@ def pseudo_label_cmd(
         raise fail("--target-precision and --val go together (theta is chosen on --val)")
     _setup_torch()
     s = get_settings()
-    run = _load_run(teachers)
+    run = load_run(teachers)
     dev = _settings_device(device)
     preds = [Predictor.load(teachers / t["file"], dev, views) for t in run["teachers"]]
     lam = s.concordance_lambda if lam is None else lam
@@ -362,7 +326,7 @@ def pseudo_label_cmd(
             f"theta {choice.theta:g} chosen on {choice.frames} validation frames: precision "
             f"{choice.precision:.3f} at coverage {choice.coverage:.3f}{met}"
         )
-    labeled = _labeled_by_name(run.get("split", {}))
+    labeled = labeled_by_name(run.get("split", {}))
     frames = {
         seq.root: [i for i in range(len(seq)) if i not in labeled.get(seq.name, set())]
         for seq in find_sequences(data)
@@ -480,7 +444,7 @@ def train_student_cmd(
     from models.classmap import ClassMap
 
     cm = ClassMap.from_yaml_text(manifest["classmap_yaml"], path=str(mpath))
-    labeled = _labeled_by_name({"labeled": manifest.get("labeled", {})})
+    labeled = labeled_by_name({"labeled": manifest.get("labeled", {})})
     pl_frames = {k: set(v) for k, v in manifest.get("frames", {}).items()}
     refs: list[FrameRef] = []
     for seq in find_sequences(data):
@@ -502,7 +466,7 @@ def train_student_cmd(
         seed=seed,
         device=_settings_device(device),
     )
-    cfg = _explicit_epochs(cfg, epochs)
+    cfg = explicit_epochs(cfg, epochs)
     out.mkdir(parents=True, exist_ok=True)
     split = {
         "labeled": manifest.get("labeled", {}),
@@ -511,7 +475,7 @@ def train_student_cmd(
         **({"init": str(init)} if init is not None else {}),
     }
     path = out / STUDENT_FILE
-    bar = _Bar(f"student {cfg.network.window_name}")
+    bar = ProgressBar(f"student {cfg.network.window_name}")
     metrics = _fit(cfg, refs, cm, path, _folder_val_refs(val), split, bar, init)
     extra = f", val mIoU {metrics['val_miou']:.3f}" if metrics.get("val_miou") is not None else ""
     typer.echo(f"wrote {path} ({len(refs)} frames{extra})")
