@@ -207,6 +207,7 @@ def claim_chunk(chunk_id: int, settings: Settings, worker: str) -> tuple[JobInfo
         ch.status = JobStatus.RUNNING.value
         ch.attempts += 1
         ch.worker = worker
+        ch.done = 0  # a re-run counts its frames again
         ch.started_at = ch.started_at or now
         ch.heartbeat_at = now
         ch.error = None
@@ -243,7 +244,7 @@ def finalise(job_id: int, settings: Settings, finaliser: Finaliser) -> bool:
         result = finaliser(s, info, [dict(r or {}) for r in results])
         prog = {**job_progress(s, job_id, "done", utcnow()), "eta_s": 0.0}
         s.execute(update(Job).where(Job.id == job_id).values(result=result, progress=prog))
-    log.info("job %s finalised", job_id)
+    log.info("job %s finalised: job %s succeeded", job_id, job_id)
     return True
 
 
