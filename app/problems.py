@@ -7,7 +7,10 @@ Raise :class:`Problem` (or a helper below) anywhere in a request; the handlers i
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import unicodedata
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -82,6 +85,32 @@ class Problem(Exception):  # noqa: N818 (RFC 9457 name)
         self.extra = extra
 
 
+SHOWN_CHARS = 160  # longest name an error shows in full; longer ones keep both ends
+
+
+def printable(text: str, limit: int = SHOWN_CHARS) -> str:
+    """``text`` as printable, JSON-encodable characters, at most about ``limit`` long.
+
+    Bytes that were not valid UTF-8 (Python's surrogate escapes, as in tar member names)
+    show as ``\\xNN``, other control or unassigned characters as ``\\uNNNN``; a longer
+    name keeps its start and end around ``...``.
+    """
+    out = []
+    for ch in text:
+        code = ord(ch)
+        if 0xDC80 <= code <= 0xDCFF:
+            out.append(f"\\x{code - 0xDC00:02x}")
+        elif ch.isprintable() and unicodedata.category(ch) != "Cs":
+            out.append(ch)
+        else:
+            out.append(f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}")
+    shown = "".join(out)
+    if len(shown) > limit:
+        head = limit * 2 // 3
+        shown = f"{shown[:head]}...{shown[-(limit - head - 3) :]}"
+    return shown
+
+
 def not_found(what: str, ident: object) -> Problem:
     return Problem(404, "not-found", f"{what} {ident} not found")
 
@@ -92,6 +121,35 @@ def conflict(detail: str, **extra: Any) -> Problem:
 
 def invalid(detail: str, **extra: Any) -> Problem:
     return Problem(422, "invalid", detail, **extra)
+
+
+def _scrub(value: Any, hidden: tuple[str, ...]) -> Any:
+    """``value`` with server paths in ``hidden`` replaced and every string encodable."""
+    if isinstance(value, str):
+        for path in hidden:
+            value = value.replace(path, "<storage>")
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    if isinstance(value, dict):
+        return {_scrub(k, hidden): _scrub(v, hidden) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_scrub(v, hidden) for v in value]
+    return value
+
+
+def _server_paths(request: Request) -> tuple[str, ...]:
+    """Folders of this server that no error may show (a last line of defence: the
+    messages themselves name archive members and fields, never paths)."""
+    settings = getattr(request.app.state, "settings", None)
+    paths: set[str] = set()
+    for attr in ("storage_dir", "data_dir", "blob_dir"):
+        value = getattr(settings, attr, None) if settings is not None else None
+        if value:
+            if Path(value).is_absolute():
+                paths.add(str(value))
+            with contextlib.suppress(OSError):
+                paths.add(str(Path(value).resolve()))
+    # Longest first, so a folder inside another is replaced whole.
+    return tuple(sorted((p for p in paths if len(p) > 1), key=len, reverse=True))
 
 
 def problem_response(request: Request, problem: Problem) -> JSONResponse:
@@ -105,6 +163,7 @@ def problem_response(request: Request, problem: Problem) -> JSONResponse:
         "code": problem.code,
     }
     body.update(problem.extra)
+    body = _scrub(body, _server_paths(request))
     return JSONResponse(
         body, status_code=problem.status, media_type=PROBLEM_JSON, headers=problem.headers
     )

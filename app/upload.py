@@ -17,6 +17,8 @@ Order of work, so that nothing becomes visible (or is stored) unless all of it i
 
 from __future__ import annotations
 
+import contextlib
+import gzip
 import hashlib
 import re
 import stat
@@ -37,10 +39,10 @@ from starlette.requests import Request
 
 from app.db.audit import record
 from app.db.tables import FrameRow, SequenceRow
-from app.problems import Problem
+from app.problems import Problem, printable
 from app.storage import CHUNK, BlobStore, sha256_file
 from models.classmap import ClassMap
-from models.errors import DataError
+from models.errors import DataError, EmptyScanError
 from models.validation import SequenceReport, examine_sequence
 
 ArchiveKind = Literal["tar", "zip"]
@@ -61,6 +63,10 @@ CONTENT_TYPES: dict[str, ArchiveKind | None] = {
 SEQUENCE_FILES = ("poses.txt", "calib.txt", "times.txt")
 IDEMPOTENCY_KEY_RE = re.compile(r"^[\x21-\x7e]{1,200}$")
 MAX_REPORTED = 20
+# Longest member path (characters) and path component (bytes, the usual NAME_MAX) read from
+# an archive: longer ones cannot be unpacked on common filesystems.
+MAX_MEMBER_PATH = 1024
+MAX_NAME_BYTES = 255
 
 
 @dataclass(frozen=True)
@@ -106,7 +112,9 @@ def check_declared_length(header: str | None, limit: int) -> None:
             400, "bad-header", "Content-Length is not a number", field="Content-Length"
         ) from None
     if declared > limit:
-        raise too_large(f"body of {declared} bytes exceeds the upload limit of {limit} bytes")
+        raise too_large(
+            f"body of {declared} bytes exceeds the upload limit of {limit} bytes", field="body"
+        )
 
 
 def too_large(detail: str, **extra: Any) -> Problem:
@@ -121,11 +129,11 @@ async def receive_body(stream: AsyncIterator[bytes], dest: Path, limit: int) -> 
         async for chunk in stream:
             size += len(chunk)
             if size > limit:
-                raise too_large(f"body exceeds the upload limit of {limit} bytes")
+                raise too_large(f"body exceeds the upload limit of {limit} bytes", field="body")
             digest.update(chunk)
             fh.write(chunk)
     if size == 0:
-        raise Problem(422, "empty-body", "the request body is empty; send an archive")
+        raise Problem(422, "empty-body", "the request body is empty; send an archive", field="body")
     return Received(dest, size, digest.hexdigest())
 
 
@@ -185,13 +193,28 @@ async def receive_form(
         await form.close()
 
 
+def _tar_header(block: bytes) -> bool:
+    """Whether a 512-byte block is a tar header (any format: v7, ustar, GNU, pax) or the
+    all-zero block that ends (or, alone, makes up) an empty archive."""
+    if len(block) < 512:
+        return False
+    if block.count(0) == 512:
+        return True
+    try:
+        tarfile.TarInfo.frombuf(block, "utf-8", "surrogateescape")
+    except tarfile.HeaderError:
+        return False
+    return True
+
+
 def sniff(path: Path) -> ArchiveKind | None:
-    """Archive kind from magic bytes: zip (``PK``), gzip (assumed tar.gz) or ustar."""
+    """Archive kind from magic bytes: zip (``PK``), gzip (assumed tar.gz) or a tar header
+    with a valid checksum (v7 tars have no ``ustar`` magic)."""
     with open(path, "rb") as fh:
         head = fh.read(512)
     if head[:4] in (b"PK\x03\x04", b"PK\x05\x06"):
         return "zip"
-    if head[:2] == b"\x1f\x8b" or head[257:262] == b"ustar":
+    if head[:2] == b"\x1f\x8b" or head[257:262] == b"ustar" or _tar_header(head):
         return "tar"
     return None
 
@@ -206,13 +229,28 @@ class Member:
 
 
 def _unsafe(raw: str, reason: str) -> Problem:
-    return Problem(422, "unsafe-member", f"{raw!r}: {reason}", member=raw, reason=reason)
+    shown = printable(raw)
+    return Problem(422, "unsafe-member", f"{shown}: {reason}", member=shown, reason=reason)
+
+
+def _not_utf8(raw: str) -> bool:
+    """Whether the name held bytes that are not UTF-8 (decoded as surrogate escapes)."""
+    return any("\udc80" <= ch <= "\udcff" for ch in raw)
 
 
 def safe_member_name(raw: str, is_dir: bool = False) -> str:
-    """Normalised relative POSIX path of a member, or 422 naming it (absolute, ``..``, ...)."""
+    """Normalised relative POSIX path of a member, or 422 naming it (absolute, ``..``, ...).
+
+    The name shown in the error is :func:`app.problems.printable` (bytes that are not
+    UTF-8 as ``\\xNN``, long names shortened)."""
     if not raw or "\x00" in raw:
         raise _unsafe(raw, "empty member name or NUL in it")
+    if _not_utf8(raw):
+        raise _unsafe(raw, "member name is not valid UTF-8")
+    if len(raw) > MAX_MEMBER_PATH:
+        raise _unsafe(raw, f"member path longer than {MAX_MEMBER_PATH} characters")
+    if any(len(part.encode()) > MAX_NAME_BYTES for part in raw.split("/")):
+        raise _unsafe(raw, f"a path component is longer than {MAX_NAME_BYTES} bytes")
     if "\\" in raw:
         raise _unsafe(raw, "backslash in member path")
     if raw.startswith("/") or re.match(r"^[A-Za-z]:", raw):
@@ -263,19 +301,96 @@ class _Budget:
 
 
 def _copy(src: IO[bytes], dest: Path, budget: _Budget, member: str) -> None:
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    with open(dest, "wb") as out:
-        for chunk in iter(lambda: src.read(CHUNK), b""):
-            budget.take(len(chunk), member)
-            out.write(chunk)
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        with open(dest, "wb") as out:
+            for chunk in iter(lambda: src.read(CHUNK), b""):
+                budget.take(len(chunk), member)
+                out.write(chunk)
+    except OSError as exc:
+        # e.g. a file and a folder of the same name; the reason only, never the scratch path
+        reason = f"cannot be unpacked ({exc.strerror or type(exc).__name__})"
+        shown = printable(member)
+        raise Problem(
+            422, "unsafe-member", f"{shown}: {reason}", member=shown, reason=reason
+        ) from None
+
+
+def _raw_size(field: bytes) -> int | None:
+    """A tar header's size field (octal, or GNU base-256); ``None`` when unreadable."""
+    if field[:1] in (b"\x80", b"\xff"):
+        return int.from_bytes(field[1:], "big", signed=field[:1] == b"\xff")
+    text = field.rstrip(b"\x00 ").lstrip(b" ")
+    try:
+        return int(text or b"0", 8)
+    except ValueError:
+        return None
+
+
+def count_tar_members(path: Path, limit: int) -> int:
+    """Members of a tar or tar.gz counted from the raw headers, before anything is parsed
+    or unpacked; 413 as soon as the count passes ``limit``.
+
+    A header walk skips each member's data without decoding names or building
+    ``TarInfo`` objects, so an archive of a million empty members costs a fraction of a
+    second to refuse. pax and GNU long-name headers belong to the member after them and
+    are not counted; the walk stops where ``tarfile`` would (a zero or invalid block).
+    """
+    with open(path, "rb") as fh:
+        gz = fh.read(2) == b"\x1f\x8b"
+    count = 0
+    with gzip.open(path, "rb") if gz else open(path, "rb") as fh:
+        while True:
+            block = fh.read(512)
+            if len(block) < 512 or block.count(0) == 512:
+                return count
+            stored = _raw_size(block[148:156])
+            if stored is None or stored != sum(block) - sum(block[148:156]) + 8 * 32:
+                return count  # not a header: tarfile reports what is wrong
+            size = _raw_size(block[124:136])
+            if size is None or size < 0:
+                return count
+            if block[156:157] not in (b"x", b"g", b"L", b"K"):
+                count += 1
+                if count > limit:
+                    raise too_large(f"archive has more than {limit} members", field="body")
+            fh.seek(-(-size // 512) * 512, 1)
+
+
+CORRUPT = (tarfile.TarError, zipfile.BadZipFile, zlib.error, EOFError)
+
+
+@contextlib.contextmanager
+def _corrupt_names(member: str) -> Iterator[None]:
+    """A member whose data is truncated or fails its checksum: 422 naming it."""
+    try:
+        yield
+    except CORRUPT as exc:
+        shown = printable(member)
+        raise Problem(
+            422,
+            "corrupt-archive",
+            f"{shown}: archive is corrupt or truncated in this member ({exc})",
+            member=shown,
+            reason="corrupt or truncated",
+        ) from None
+
+
+def _check_extracted_name(raw: str) -> None:
+    """Sequence files (the members that are unpacked and stored) need printable names:
+    control and invisible format characters (e.g. a right-to-left override) would
+    disguise a frame's name. Other members are only checked for safety."""
+    if not raw.isprintable():
+        raise _unsafe(raw, "control or invisible character in a sequence file name")
 
 
 def _tar_members(tf: tarfile.TarFile, limits: Limits) -> Iterator[tuple[tarfile.TarInfo, str]]:
     count = 0
+    seen: set[str] = set()
     for info in tf:
         count += 1
-        if count > limits.max_members:
-            raise too_large(f"archive has more than {limits.max_members} members")
+        if count > limits.max_members:  # counted up front already; kept as the invariant
+            raise too_large(f"archive has more than {limits.max_members} members", field="body")
         name = safe_member_name(info.name, info.isdir())
         if info.issym() or info.islnk():
             raise _unsafe(info.name, ("symbolic" if info.issym() else "hard") + " link in archive")
@@ -283,10 +398,14 @@ def _tar_members(tf: tarfile.TarFile, limits: Limits) -> Iterator[tuple[tarfile.
             continue
         if not info.isfile():
             raise _unsafe(info.name, "device, FIFO or other special file in archive")
+        if name in seen:  # tar would let the last copy win silently
+            raise _unsafe(info.name, "duplicate member name")
+        seen.add(name)
         yield info, name
 
 
 def _unpack_tar(path: Path, dest: Path, limits: Limits, budget: _Budget) -> list[Member]:
+    count_tar_members(path, limits.max_members)
     members: list[Member] = []
     with tarfile.open(path, mode="r:*") as tf:
         for info, name in _tar_members(tf, limits):
@@ -294,9 +413,11 @@ def _unpack_tar(path: Path, dest: Path, limits: Limits, budget: _Budget) -> list
                 # Not extracted, but reading past it still costs decompression: count it.
                 budget.take(info.size, name)
                 continue
+            _check_extracted_name(info.name)
             src = tf.extractfile(info)
             assert src is not None  # regular file
-            _copy(src, dest / name, budget, name)
+            with _corrupt_names(name):
+                _copy(src, dest / name, budget, name)
             members.append(Member(name, info.size))
     return members
 
@@ -306,7 +427,9 @@ def _unpack_zip(path: Path, dest: Path, limits: Limits, budget: _Budget) -> list
     with zipfile.ZipFile(path) as zf:
         infos = zf.infolist()
         if len(infos) > limits.max_members:
-            raise too_large(f"archive has {len(infos)} members, more than {limits.max_members}")
+            raise too_large(
+                f"archive has {len(infos)} members, more than {limits.max_members}", field="body"
+            )
         seen: set[str] = set()
         checked: list[tuple[zipfile.ZipInfo, str]] = []
         declared = 0
@@ -331,7 +454,8 @@ def _unpack_zip(path: Path, dest: Path, limits: Limits, budget: _Budget) -> list
         for info, name in checked:
             if _relevant(name) is None:
                 continue
-            with zf.open(info) as src:
+            _check_extracted_name(info.filename)
+            with _corrupt_names(name), zf.open(info) as src:
                 _copy(src, dest / name, budget, name)
             members.append(Member(name, info.file_size))
     return members
@@ -358,10 +482,16 @@ def unpack(received: Received, declared: ArchiveKind | None, dest: Path, limits:
         members = (_unpack_tar if kind == "tar" else _unpack_zip)(
             received.path, dest, limits, budget
         )
-    except (tarfile.TarError, zipfile.BadZipFile, zlib.error, EOFError) as exc:
-        raise Problem(422, "corrupt-archive", f"archive is corrupt or truncated: {exc}") from None
+    except CORRUPT as exc:
+        raise Problem(
+            422, "corrupt-archive", f"archive is corrupt or truncated: {exc}", field="body"
+        ) from None
     except (OSError, NotImplementedError) as exc:
-        raise Problem(422, "corrupt-archive", f"archive cannot be unpacked: {exc}") from None
+        # The reason only: str(exc) of an OSError shows the scratch path.
+        reason = getattr(exc, "strerror", None) or type(exc).__name__
+        raise Problem(
+            422, "corrupt-archive", f"archive cannot be unpacked: {reason}", field="body"
+        ) from None
     # A sequence root is the folder holding velodyne/; files under other roots are ignored.
     roots = sorted(
         {"/".join(PurePosixPath(m.name).parts[:-2]) for m in members if m.name.endswith(".bin")}
@@ -381,6 +511,8 @@ def unpack(received: Received, declared: ArchiveKind | None, dest: Path, limits:
             "layout",
             f"archive holds {len(roots)} sequence folders ({', '.join(r or '.' for r in roots)}); "
             "upload one sequence per request",
+            member=f"{roots[1]}/velodyne/",
+            reason="more than one sequence folder",
         )
     return dest / roots[0] if roots[0] else dest
 
@@ -391,7 +523,7 @@ def member_of(path: str | Path, dest: Path) -> str:
     try:
         return Path(path).resolve().relative_to(dest.resolve()).as_posix()
     except ValueError:
-        return str(path)
+        return Path(path).name  # never a server path
 
 
 def data_problem(errors: list[DataError], dest: Path, status: int = 422) -> Problem:
@@ -412,11 +544,22 @@ def data_problem(errors: list[DataError], dest: Path, status: int = 422) -> Prob
     )
 
 
+EMPTY_SCAN = "scan has no points (a frame needs at least one point)"
+
+
 def validate_unpacked(root: Path, dest: Path, class_map: ClassMap) -> SequenceReport:
-    """Validate the unpacked sequence folder; 422 naming the member at fault."""
+    """Validate the unpacked sequence folder; 422 naming the member at fault.
+
+    Scans with no points are refused too: a frame without points cannot be trained on,
+    pseudo-labeled or reviewed, so the service never stores one."""
     report = examine_sequence(root, class_map, check_points=True)
-    if report.problems:
-        raise data_problem(report.problems, dest)
+    empty = [
+        EmptyScanError(root / "velodyne" / f"{report.frame_names[i]}.bin", EMPTY_SCAN)
+        for i in np.flatnonzero(report.point_counts == 0)
+    ]
+    problems = [*empty, *report.problems]
+    if problems:
+        raise data_problem(problems, dest)
     return report
 
 

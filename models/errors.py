@@ -82,3 +82,9 @@ class TimesCountError(DataError):
     """Number of times in ``times.txt`` != number of scans."""
 
     code = "times-count"
+
+
+class EmptyScanError(ScanSizeError):
+    """A scan with no points: nothing to train on, label or review (the service refuses it)."""
+
+    code = "empty-scan"

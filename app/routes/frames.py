@@ -36,10 +36,10 @@ from app.routes.projects import project_class_map
 from app.routes.sequences import visible_sequence
 from app.schemas import FrameOut, Page
 from app.storage import CHUNK, BlobStore
-from app.upload import check_declared_length, data_problem, too_large
+from app.upload import EMPTY_SCAN, check_declared_length, data_problem, too_large
 from models.checks import nonrigid_indices
 from models.classmap import ClassMap
-from models.errors import DataError
+from models.errors import DataError, EmptyScanError
 from models.formats.pointfile import POINT_SUFFIXES, read_scan
 from models.formats.semantickitti import read_label
 from models.validation import check_scan
@@ -209,6 +209,8 @@ def read_checked_scan(
         if label_path is not None:
             labels = read_label(label_path)
         problems = check_scan(np.asarray(points), labels, scan_path, cmap, label_path)
+        if len(points) == 0:
+            problems.insert(0, EmptyScanError(scan_path, EMPTY_SCAN))
     except DataError as exc:
         problems = [exc]
     if problems:

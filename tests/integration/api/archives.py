@@ -75,3 +75,18 @@ def zip_members(entries: dict[str, bytes]) -> bytes:
         for name, data in entries.items():
             zf.writestr(name, data)
     return buf.getvalue()
+
+
+def v7_tar_bytes(root: Path, arcname: str) -> bytes:
+    """An old (v7) tar of ``root``: headers without the ``ustar`` magic, user or group names."""
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.USTAR_FORMAT) as tf:
+        tf.add(root, arcname=arcname)
+    body = bytearray(buf.getvalue())
+    with tarfile.open(fileobj=io.BytesIO(bytes(body))) as tf:
+        offsets = [m.offset for m in tf.getmembers()]
+    for at in offsets:
+        body[at + 257 : at + 500] = bytes(243)  # magic, version, uname, gname, dev, prefix
+        body[at + 148 : at + 156] = b" " * 8
+        body[at + 148 : at + 156] = b"%06o\0 " % sum(body[at : at + 512])
+    return bytes(body)

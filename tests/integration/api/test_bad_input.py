@@ -1,203 +1,37 @@
 """Every bad upload is a 4xx problem+json naming the member/field, and changes nothing.
 
-Each case builds its request body, snapshots row counts of every table and the storage
-listing, sends it, and checks the snapshot is unchanged afterwards.
+The archive cases are the corpus of :mod:`tests.integration.api.corpus`. Each case builds
+its request body, snapshots row counts of every table and the storage listing, sends it,
+and checks the answer (status, code, the member or field named, no server path shown) and
+that the snapshot is unchanged afterwards, scratch space included.
 """
 
 from __future__ import annotations
 
-import gzip
-import io
 import json
-import tarfile
-from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 
-from tests.integration.api.archives import (
-    copy_sequence,
-    member,
-    tar_bytes,
-    tar_with,
-    zip_members,
-    zip_with_symlink,
-)
+from tests.integration.api.archives import copy_sequence, tar_bytes
 from tests.integration.api.conftest import Api, assert_problem
+from tests.integration.api.corpus import CASES, GZ, MAX_MEMBERS, append_bytes, unknown_label
 
-GZ = {"Content-Type": "application/gzip"}
 JSON = "application/json"
-Case = tuple[bytes, dict[str, str], int, str]
-Builder = Callable[[Path, Path], Case]
+SERVER_ENV = {"CONCORD_MAX_ARCHIVE_MEMBERS": str(MAX_MEMBERS)}
 
 
-def _broken(mutate: Callable[[Path], None], mention: str, status: int = 422) -> Builder:
-    def build(seq: Path, tmp: Path) -> Case:
-        root = copy_sequence(seq, tmp / "00", mutate)
-        return tar_bytes(root, "00"), GZ, status, mention
-
-    return build
-
-
-def _odd_size(root: Path) -> None:
-    with open(root / "velodyne/000002.bin", "ab") as fh:
-        fh.write(b"\x00\x01\x02")
-
-
-def _short_labels(root: Path) -> None:
-    p = root / "labels/000001.label"
-    p.write_bytes(p.read_bytes()[:-4])
-
-
-def _nan(root: Path) -> None:
-    p = root / "velodyne/000003.bin"
-    pts = np.fromfile(p, dtype=np.float32).reshape(-1, 4)
-    pts[7, 1] = np.nan
-    pts.tofile(p)
-
-
-def _pose_count(root: Path) -> None:
-    p = root / "poses.txt"
-    p.write_text("".join(p.read_text().splitlines(keepends=True)[:-1]))
-
-
-def _nonrigid(root: Path) -> None:
-    p = root / "poses.txt"
-    lines = p.read_text().splitlines()
-    vals = [float(v) for v in lines[2].split()]
-    vals[0] *= 3.0
-    lines[2] = " ".join(f"{v:.9e}" for v in vals)
-    p.write_text("\n".join(lines) + "\n")
-
-
-def _unknown_label(root: Path) -> None:
-    p = root / "labels/000000.label"
-    lab = np.fromfile(p, dtype=np.uint32)
-    lab[:5] = 999
-    lab.tofile(p)
-
-
-def _crafted(extra: list[tarfile.TarInfo], mention: str, data: bytes = b"") -> Builder:
-    def build(seq: Path, tmp: Path) -> Case:
-        root = copy_sequence(seq, tmp / "00")
-        return tar_with(root, "00", extra, data), GZ, 422, mention
-
-    return build
-
-
-def _zip_symlink(seq: Path, tmp: Path) -> Case:
-    body = zip_with_symlink(copy_sequence(seq, tmp / "00"), "00")
-    return body, {"Content-Type": "application/zip"}, 422, "00/velodyne/link.bin"
-
-
-def _zip_dotdot(seq: Path, tmp: Path) -> Case:
-    body = zip_members({"00/velodyne/000000.bin": b"\x00" * 16, "00/../../evil.bin": b"x"})
-    return body, {"Content-Type": "application/zip"}, 422, "00/../../evil.bin"
-
-
-def _too_big(seq: Path, tmp: Path) -> Case:
-    root = copy_sequence(seq, tmp / "00")
-    rng = np.random.default_rng(0)
-    (root / "velodyne/000099.bin").write_bytes(rng.bytes(3_300_000 // 16 * 16))
-    return tar_bytes(root, "00", "w"), {"Content-Type": "application/x-tar"}, 413, "upload limit"
-
-
-def _bomb_ratio(seq: Path, tmp: Path) -> Case:
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w:gz") as tf:
-        zeros = member("00/velodyne/000000.bin", size=5 * 1024 * 1024)
-        tf.addfile(zeros, io.BytesIO(bytes(zeros.size)))
-    return buf.getvalue(), GZ, 413, "00/velodyne/000000.bin"
-
-
-def _bomb_other_member(seq: Path, tmp: Path) -> Case:
-    # A huge member outside the sequence layout is never extracted, but still counts.
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w:gz") as tf:
-        tf.add(copy_sequence(seq, tmp / "00"), arcname="00")
-        junk = member("00/image_2/blob.png", size=8 * 1024 * 1024)
-        tf.addfile(junk, io.BytesIO(bytes(junk.size)))
-    return buf.getvalue(), GZ, 413, "00/image_2/blob.png"
-
-
-def _bomb_size(seq: Path, tmp: Path) -> Case:
-    rng = np.random.default_rng(1)
-    body = zip_members(
-        {
-            "00/velodyne/000000.bin": rng.bytes(2_400_000 // 16 * 16),
-            "00/velodyne/000001.bin": bytes(4 * 1024 * 1024),
-        }
-    )
-    return body, {"Content-Type": "application/zip"}, 413, "6291456 bytes"
-
-
-def _wrong_type(seq: Path, tmp: Path) -> Case:
-    body = tar_bytes(copy_sequence(seq, tmp / "00"), "00")
-    return body, {"Content-Type": "text/plain"}, 415, "Content-Type"
-
-
-def _type_mismatch(seq: Path, tmp: Path) -> Case:
-    body = tar_bytes(copy_sequence(seq, tmp / "00"), "00")
-    return body, {"Content-Type": "application/zip"}, 415, "zip"
-
-
-def _truncated_gzip(seq: Path, tmp: Path) -> Case:
-    body = tar_bytes(copy_sequence(seq, tmp / "00"), "00")
-    return body[: len(body) // 2], GZ, 422, "corrupt"
-
-
-def _not_gzip_inside(seq: Path, tmp: Path) -> Case:
-    return gzip.compress(b"this is not a tar archive" * 40), GZ, 422, "corrupt"
-
-
-def _empty(seq: Path, tmp: Path) -> Case:
-    return b"", GZ, 422, "empty"
-
-
-def _no_velodyne(seq: Path, tmp: Path) -> Case:
-    body = zip_members({"00/poses.txt": b"1 0 0 0 0 1 0 0 0 0 1 0\n"})
-    return body, {"Content-Type": "application/zip"}, 422, "velodyne"
-
-
-def _bad_idempotency_key(seq: Path, tmp: Path) -> Case:
-    body = tar_bytes(copy_sequence(seq, tmp / "00"), "00")
-    return body, {**GZ, "Idempotency-Key": "has space"}, 422, "Idempotency-Key"
-
-
-CASES: dict[str, Builder] = {
-    "odd-size-bin": _broken(_odd_size, "00/velodyne/000002.bin"),
-    "label-count": _broken(_short_labels, "00/labels/000001.label"),
-    "nan": _broken(_nan, "00/velodyne/000003.bin"),
-    "pose-count": _broken(_pose_count, "00/poses.txt"),
-    "non-rigid-pose": _broken(_nonrigid, "00/poses.txt"),
-    "unknown-label": _broken(_unknown_label, "00/labels/000000.label"),
-    "absolute-path": _crafted([member("/etc/evil.bin", size=4)], "/etc/evil.bin", b"evil"),
-    "dotdot": _crafted([member("00/../../evil.bin", size=4)], "00/../../evil.bin", b"evil"),
-    "symlink": _crafted(
-        [member("00/velodyne/000009.bin", tarfile.SYMTYPE, linkname="/etc/passwd")],
-        "00/velodyne/000009.bin",
-    ),
-    "hardlink": _crafted(
-        [member("00/velodyne/000010.bin", tarfile.LNKTYPE, linkname="00/velodyne/000000.bin")],
-        "00/velodyne/000010.bin",
-    ),
-    "device": _crafted([member("00/ttyS0", tarfile.CHRTYPE)], "00/ttyS0"),
-    "fifo": _crafted([member("00/pipe", tarfile.FIFOTYPE)], "00/pipe"),
-    "zip-symlink": _zip_symlink,
-    "zip-dotdot": _zip_dotdot,
-    "too-large": _too_big,
-    "expansion-ratio": _bomb_ratio,
-    "expansion-size": _bomb_size,
-    "expansion-other-member": _bomb_other_member,
-    "wrong-content-type": _wrong_type,
-    "type-mismatch": _type_mismatch,
-    "truncated-gzip": _truncated_gzip,
-    "gzip-not-tar": _not_gzip_inside,
-    "empty-body": _empty,
-    "no-velodyne": _no_velodyne,
-    "bad-idempotency-key": _bad_idempotency_key,
-}
+def assert_no_server_path(api: Api, r: httpx.Response) -> None:
+    """No error body shows a folder of the server (nor the placeholder that hides one)."""
+    text = r.content.decode("utf-8", "replace")
+    for path in {str(api.server.data_dir), str(api.server.data_dir.resolve())}:
+        assert path not in text, text
+        assert path.replace("/", "\\/") not in text, text  # JSON may escape slashes
+    assert "<storage>" not in text, text
+    assert "/tmp/" not in text and "upload-" not in text, text
 
 
 @pytest.fixture(scope="module")
@@ -209,12 +43,25 @@ def project(api: Api) -> int:
 def test_bad_archive_is_rejected_and_leaves_nothing(
     api: Api, project: int, synth_seq: Path, tmp_path: Path, case: str
 ) -> None:
-    body, headers, status, mention = CASES[case](synth_seq, tmp_path)
+    spec = CASES[case]
+    body, headers = spec.build(synth_seq, tmp_path)
+    headers = {**headers, **spec.headers}
     before = api.snapshot()
     with api.client() as c:
         r = c.post(f"/api/v1/projects/{project}/sequences", content=body, headers=headers)
-    problem = assert_problem(r, status, mentions=mention)
+    problem: dict[str, Any] = assert_problem(r, spec.status)
+    assert problem["code"] == spec.code, problem
     assert problem["instance"] == f"/api/v1/projects/{project}/sequences"
+    if spec.member is not None:
+        assert problem.get("member") == spec.member, problem
+    elif spec.field is not None:
+        assert problem.get("field") == spec.field, problem
+    else:
+        assert problem.get("member") or problem.get("field"), problem
+    if problem.get("member"):
+        assert len(problem["member"]) <= 200 and problem["member"].isprintable(), problem
+    assert spec.mentions in problem["detail"], problem
+    assert_no_server_path(api, r)
     assert api.snapshot() == before
     assert not list((api.server.storage_dir / "tmp").iterdir())  # scratch cleaned up
 
@@ -223,8 +70,8 @@ def test_validation_reports_every_problem(
     api: Api, project: int, synth_seq: Path, tmp_path: Path
 ) -> None:
     def two(root: Path) -> None:
-        _odd_size(root)
-        _unknown_label(root)
+        append_bytes("velodyne/000002.bin", b"\0\1\2")(root)
+        unknown_label(root)
 
     body = tar_bytes(copy_sequence(synth_seq, tmp_path / "00", two), "00")
     with api.client() as c:
@@ -283,6 +130,8 @@ def _frame_case(
         return files, {"pose": pose}, 422, "000000.label"
     if kind == "no-pose":
         return good, {}, 422, "pose"
+    if kind == "empty-scan":
+        return {"scan": ("empty.bin", b"")}, {"pose": pose}, 422, "empty.bin"
     raise AssertionError(kind)
 
 
@@ -297,6 +146,7 @@ FRAME_CASES = [
     "bad-pcd",
     "unknown-label",
     "no-pose",
+    "empty-scan",
 ]
 
 

@@ -11,7 +11,7 @@ import pytest
 from models.formats.pointfile import write_pcd, write_ply
 from models.formats.semantickitti import read_bin, read_label
 from models.sequence import Sequence
-from tests.integration.api.archives import copy_sequence, tar_bytes, zip_bytes
+from tests.integration.api.archives import copy_sequence, tar_bytes, v7_tar_bytes, zip_bytes
 from tests.integration.api.conftest import Api, assert_problem
 
 GZ = {"Content-Type": "application/gzip"}
@@ -30,18 +30,21 @@ def _upload(api: Api, project: int, body: bytes, headers: dict[str, str], name: 
         )
 
 
-@pytest.mark.parametrize("fmt", ["tar.gz", "tar", "zip"])
+@pytest.mark.parametrize("fmt", ["tar.gz", "tar", "zip", "v7-tar"])
 def test_archive_upload_reads_back_byte_identical(
     api: Api, project: int, synth_seq: Path, tmp_path: Path, fmt: str
 ) -> None:
     # A distinct copy per format (times shifted) so each upload is new content.
     def shift(root: Path) -> None:
-        times = np.loadtxt(root / "times.txt") + {"tar.gz": 1, "tar": 2, "zip": 3}[fmt]
+        times = np.loadtxt(root / "times.txt") + {"tar.gz": 1, "tar": 2, "zip": 3, "v7-tar": 4}[fmt]
         (root / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
 
     seq_dir = copy_sequence(synth_seq, tmp_path / "00", shift)
     if fmt == "zip":
         body, ctype = zip_bytes(seq_dir, "sequences/00"), "application/zip"
+    elif fmt == "v7-tar":  # no ustar magic: recognised by its header checksum
+        body, ctype = v7_tar_bytes(seq_dir, "00"), "application/octet-stream"
+        assert b"ustar" not in body
     else:
         body = tar_bytes(seq_dir, "00", "w:gz" if fmt == "tar.gz" else "w")
         ctype = "application/gzip" if fmt == "tar.gz" else "application/x-tar"
