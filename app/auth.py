@@ -27,6 +27,10 @@ class KeyRequestError(ValueError):
     """Bad arguments for a new key (unknown role, annotator without a project, no such project)."""
 
 
+class UnknownProjectError(KeyRequestError):
+    """The key's project does not exist."""
+
+
 @dataclass(frozen=True)
 class Principal:
     """The authenticated caller."""
@@ -64,7 +68,7 @@ def create_key(
     if role != "admin" and project_id is None:
         raise KeyRequestError("annotator keys must be scoped to a project (--project ID)")
     if project_id is not None and session.get(Project, project_id) is None:
-        raise KeyRequestError(f"project {project_id} does not exist")
+        raise UnknownProjectError(f"project {project_id} does not exist")
     prefix = secrets.token_hex(6)
     key = f"ck_{prefix}_{secrets.token_urlsafe(32)}"
     row = ApiKey(prefix=prefix, key_hash=hash_key(key), role=role, project_id=project_id, name=name)

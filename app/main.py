@@ -13,6 +13,7 @@ from app import problems
 from app.body_limit import JsonBodyLimit
 from app.metrics import Metrics, MetricsMiddleware
 from app.routes import routers
+from app.schemas import drop_null
 from app.settings import Settings, get_settings
 from app.storage import BlobStore
 
@@ -57,13 +58,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router, prefix=prefix)
     app.add_middleware(JsonBodyLimit, limit=settings.max_json_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics, api_prefix=API_PREFIX)
-    app.openapi = lambda: _openapi_with_problems(app)  # type: ignore[method-assign]
+    app.openapi = lambda: _openapi_with_problems(app, settings.api_key_header)  # type: ignore[method-assign]
     logging.getLogger("concord").setLevel(settings.log_level)
     return app
 
 
-def _openapi_with_problems(app: FastAPI) -> dict[str, Any]:
-    """The OpenAPI document with every error response declared as problem+json."""
+def _openapi_with_problems(app: FastAPI, key_header: str = "X-API-Key") -> dict[str, Any]:
+    """The OpenAPI document with every error response declared as problem+json, and the
+    API key every operation under the API prefix needs (401 without it)."""
     if app.openapi_schema is not None:
         return app.openapi_schema
     from fastapi.openapi.utils import get_openapi
@@ -74,13 +76,22 @@ def _openapi_with_problems(app: FastAPI) -> dict[str, Any]:
     schemas = doc.setdefault("components", {}).setdefault("schemas", {})
     schemas["Problem"] = problems.ProblemDoc.model_json_schema()
     ref = {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
-    for ops in doc.get("paths", {}).values():
+    doc["components"]["securitySchemes"] = {
+        "ApiKey": {"type": "apiKey", "in": "header", "name": key_header}
+    }
+    for path, ops in doc.get("paths", {}).items():
         for op in ops.values():
             responses = op.setdefault("responses", {})
+            if path.startswith(API_PREFIX + "/"):
+                op["security"] = [{"ApiKey": []}]
+                responses.setdefault("401", {"description": "Missing, invalid or revoked API key"})
             for code, resp in responses.items():
                 if code[0] in "45":
                     resp["content"] = ref
             responses.setdefault("default", {"description": "Error (RFC 9457)", "content": ref})
+    for name, schema in schemas.items():
+        if name.startswith("Body_"):  # multipart forms: an absent field is the only null
+            drop_null(schema, set(schema.get("properties", {})))
     schemas.pop("HTTPValidationError", None)
     schemas.pop("ValidationError", None)
     app.openapi_schema = doc

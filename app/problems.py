@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import unicodedata
 from pathlib import Path
 from typing import Any
@@ -173,6 +174,25 @@ def _field_name(loc: tuple[Any, ...] | list[Any]) -> str:
     return ".".join(str(p) for p in loc)
 
 
+def allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """Every method the OpenAPI document serves at ``path`` (Starlette's own 405 names only
+    the first matching route's methods, so ``Allow`` would miss a GET served by another)."""
+    table: list[tuple[re.Pattern[str], list[str]]] | None = getattr(app.state, "allow_table", None)
+    if table is None:
+        table = [
+            (
+                re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$"),
+                sorted(m.upper() for m in ops if m in HTTP_METHODS),
+            )
+            for template, ops in app.openapi().get("paths", {}).items()
+        ]
+        app.state.allow_table = table
+    return sorted({m for rx, methods in table if rx.match(path) for m in methods})
+
+
+HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
+
+
 def install(app: FastAPI) -> None:
     """Register the problem+json exception handlers on ``app``."""
 
@@ -182,12 +202,37 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        raw = exc.errors()
         errors = [
             {"field": _field_name(e.get("loc", ())), "reason": str(e.get("msg", "invalid"))}
-            for e in exc.errors()
+            for e in raw
         ]
         detail = "; ".join(f"{e['field']}: {e['reason']}" for e in errors) or "invalid request"
-        return problem_response(request, Problem(422, "validation", detail, errors=errors))
+        # 'validation': the request breaks a rule its OpenAPI schema states; 'invalid': only a
+        # check the schema cannot state failed (a validator's ValueError, e.g. a cron range 5-3).
+        code = (
+            "invalid" if raw and all(e.get("type") == "value_error" for e in raw) else "validation"
+        )
+        extra: dict[str, Any] = {"errors": errors}
+        if raw:
+            loc = list(raw[0].get("loc", ()))
+            extra["field"] = _field_name(
+                loc[1:]
+                if loc[:1] in (["body"], ["query"], ["header"], ["path"]) and len(loc) > 1
+                else loc
+            )
+        return problem_response(request, Problem(422, code, detail, **extra))
+
+    @app.exception_handler(405)
+    async def _method(request: Request, exc: Exception) -> JSONResponse:
+        allowed = allowed_methods(app, request.url.path) or sorted(
+            m.strip() for m in (getattr(exc, "headers", None) or {}).get("Allow", "").split(",")
+        )
+        detail = f"{request.method} is not served here; allowed: {', '.join(allowed)}"
+        return problem_response(
+            request,
+            Problem(405, "method-not-allowed", detail, headers={"Allow": ", ".join(allowed)}),
+        )
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -6,7 +6,9 @@ import datetime as dt
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel as _PydanticBase
-from pydantic import ConfigDict, Field, StringConstraints, field_validator
+from pydantic import ConfigDict, Field, StringConstraints, field_validator, model_validator
+
+from app.retrain_policy import parse_cron
 
 # No control characters (NUL would be a database error) and no path separators.
 Name = Annotated[
@@ -26,6 +28,102 @@ class BaseModel(_PydanticBase):
     model_config = ConfigDict(allow_inf_nan=False)
 
 
+def integral_floats(value: Any) -> Any:
+    """``value`` with every integral float (``3.0``) made an int, in nested lists and dicts:
+    JSON Schema counts ``3.0`` as an integer, pydantic's strict mode does not."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(value, dict):
+        return {k: integral_floats(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [integral_floats(v) for v in value]
+    return value
+
+
+class RequestModel(BaseModel):
+    """Base of request bodies: strict types (below), integral floats read as integers."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _json_integers(cls, data: Any) -> Any:
+        return integral_floats(data)
+
+
+# Request bodies are strict: JSON ``false`` is not the integer 0 nor ``"1"`` the number 1,
+# exactly as the OpenAPI types say (a lax model would accept what the schema forbids).
+REQUEST = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+
+def _cron_field(numbers: str) -> str:
+    """Regex of one cron field whose numbers match ``numbers`` (``*``, n, a-b, /s, lists)."""
+    num = f"({numbers})"
+    item = rf"(\*|{num}(-{num})?)(/[1-9][0-9]{{0,2}})?"
+    return rf"{item}(,{item})*"
+
+
+# Five fields (minute hour day-of-month month day-of-week), each within its range, so a
+# client can check an expression before it sends it; the server also checks a <= b in ranges.
+CRON_PATTERN = (
+    r"^ *"
+    + r" +".join(
+        _cron_field(numbers)
+        for numbers in (
+            r"[0-9]|[1-5][0-9]",  # minute
+            r"[0-9]|1[0-9]|2[0-3]",  # hour
+            r"[1-9]|[12][0-9]|3[01]",  # day of month
+            r"[1-9]|1[0-2]",  # month
+            r"[0-7]",  # day of week (0 and 7: Sunday)
+        )
+    )
+    + r" *$"
+)
+
+
+def _settings_not_null(schema: dict[str, Any]) -> None:
+    """Only :data:`CLEARABLE_SETTINGS` take ``null``; the others may only be left out."""
+    drop_null(
+        schema,
+        {
+            f.alias or name
+            for name, f in ProjectSettings.model_fields.items()
+            if name not in CLEARABLE_SETTINGS
+        },
+    )
+
+
+def _project_create_schema(schema: dict[str, Any]) -> None:
+    _settings_not_null(schema)
+    # class_map_yaml with 'custom' only, and then required
+    schema["if"] = {"properties": {"class_map": {"const": "custom"}}, "required": ["class_map"]}
+    schema["then"] = {
+        "required": ["class_map_yaml"],
+        "properties": {"class_map_yaml": {"type": "string", "minLength": 1}},
+    }
+    schema["else"] = {
+        "properties": {"class_map_yaml": {"anyOf": [{"type": "null"}, {"const": ""}]}}
+    }
+
+
+# Settings that ``null`` clears; the others may be left out but not set to null.
+CLEARABLE_SETTINGS = frozenset({"retrain_after_n_accepted", "retrain_cron", "retrain_params"})
+
+
+def drop_null(schema: dict[str, Any], names: set[str]) -> None:
+    """Make the properties ``names`` of a JSON schema non-nullable (optional all the same)."""
+    for name in names:
+        prop = schema.get("properties", {}).get(name)
+        if prop is None or "anyOf" not in prop:
+            continue
+        rest = [s for s in prop["anyOf"] if s != {"type": "null"}]
+        del prop["anyOf"]
+        if len(rest) == 1:
+            prop.update(rest[0])
+        else:
+            prop["anyOf"] = rest
+        if "default" in prop and prop["default"] is None:
+            del prop["default"]
+
+
 class Health(BaseModel):
     status: Literal["ok"]
 
@@ -36,11 +134,11 @@ class Ready(BaseModel):
 
 
 # ---------------------------------------------------------------------------- projects
-class TrainingParams(BaseModel):
+class TrainingParams(RequestModel):
     """Training knobs of a job; a project's ``retrain_params`` holds defaults of the same
     fields for every retraining, policy-triggered or not (a job's own params win)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = REQUEST
 
     epochs: int | None = Field(None, ge=1, le=10_000, description="training epochs")
     steps: int | None = Field(
@@ -68,10 +166,16 @@ class TrainingParams(BaseModel):
     )
 
 
-class ProjectSettings(BaseModel):
+class ProjectSettings(RequestModel):
     """Concordance and retraining settings of a project (all optional on update)."""
 
-    model_config = ConfigDict(populate_by_name=True, extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(
+        populate_by_name=True,
+        extra="forbid",
+        allow_inf_nan=False,
+        strict=True,
+        json_schema_extra=lambda schema, cls: _settings_not_null(schema),
+    )
 
     teacher_ranges: list[Annotated[int, Field(ge=1, le=MAX_RANGE)]] | None = Field(
         None, min_length=1, max_length=8, description="Temporal range n of each teacher T_{-n:n}"
@@ -87,9 +191,13 @@ class ProjectSettings(BaseModel):
     )
     theta: float | None = Field(None, ge=0.0, le=1.0, description="Confidence threshold θ")
     retrain_after_n_accepted: int | None = Field(None, ge=1, le=1_000_000)
-    retrain_cron: (
-        Annotated[str, StringConstraints(max_length=100, pattern=r"^[0-9*/,\- ]+$")] | None
-    ) = Field(None, description="Five-field cron expression, e.g. '0 3 * * *'")
+    retrain_cron: Annotated[str, StringConstraints(max_length=100, pattern=CRON_PATTERN)] | None = (
+        Field(
+            None,
+            description="Five-field cron expression (UTC; minute hour day-of-month month "
+            "day-of-week: *, n, a-b, /step and lists), e.g. '0 3 * * *'",
+        )
+    )
     retrain_params: TrainingParams | None = Field(
         None,
         description="Defaults for every retraining job (policy-triggered or created by hand; "
@@ -102,9 +210,9 @@ class ProjectSettings(BaseModel):
 
     @field_validator("retrain_cron")
     @classmethod
-    def _five_fields(cls, v: str | None) -> str | None:
-        if v is not None and len(v.split()) != 5:
-            raise ValueError("cron expression needs 5 fields")
+    def _parses(cls, v: str | None) -> str | None:
+        if v is not None:
+            parse_cron(v)  # ValueError naming the field at fault (e.g. a range 5-3)
         return v
 
 
@@ -120,6 +228,8 @@ class ProjectCreate(ProjectSettings):
         None, description="A class map YAML in the semantic-kitti.yaml format (class_map='custom')"
     )
     task_type: Literal["segmentation"] = "segmentation"
+
+    model_config = ConfigDict(json_schema_extra=lambda schema, cls: _project_create_schema(schema))
 
 
 class ProjectOut(BaseModel):
@@ -144,10 +254,10 @@ class ProjectOut(BaseModel):
 
 
 # ---------------------------------------------------------------------------- sequences
-class SequenceCreate(BaseModel):
+class SequenceCreate(RequestModel):
     """An empty sequence to be filled frame by frame."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = REQUEST
     name: Name
 
 
@@ -176,14 +286,30 @@ class FrameOut(BaseModel):
     label_url: str | None
 
 
-class SplitRequest(BaseModel):
+class SplitRequest(RequestModel):
     """Set frame splits: explicit frames, and/or the first ``labeled_percent`` of each sequence.
 
     With ``labeled_percent`` the first ``ceil(p% * F)`` frames of every sequence become
     ``labeled`` (they must carry labels) and the rest ``unlabeled``; validation frames stay.
     """
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        strict=True,
+        json_schema_extra={
+            "anyOf": [
+                {
+                    "required": ["labeled_percent"],
+                    "properties": {"labeled_percent": {"type": "number"}},
+                },
+                {
+                    "required": ["frames"],
+                    "properties": {"frames": {"type": "array", "minItems": 1}},
+                },
+            ]
+        },
+    )
     labeled_percent: float | None = Field(None, gt=0.0, le=100.0)
     sequence_ids: list[Annotated[int, Field(ge=1, le=2_147_483_647)]] | None = Field(
         None,
@@ -193,8 +319,8 @@ class SplitRequest(BaseModel):
     frames: list[FrameSplit] | None = Field(None, max_length=1_000_000)
 
 
-class FrameSplit(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+class FrameSplit(RequestModel):
+    model_config = REQUEST
     sequence_id: int = Field(ge=1, le=2_147_483_647)
     index: int = Field(ge=0, le=2_147_483_647)
     split: Split
@@ -233,8 +359,18 @@ class ModelVersionOut(BaseModel):
 
 
 # ---------------------------------------------------------------------------- keys
-class KeyCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+class KeyCreate(RequestModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        strict=True,
+        json_schema_extra={
+            # A global admin must name the project of an annotator key (a project admin's
+            # own project is the default, so the server is laxer than this)
+            "if": {"properties": {"role": {"const": "annotator"}}, "required": ["role"]},
+            "then": {"required": ["project_id"], "properties": {"project_id": {"type": "integer"}}},
+        },
+    )
     role: Role
     project_id: int | None = Field(None, ge=1, le=2_147_483_647)
     name: Annotated[str, StringConstraints(max_length=200, pattern=r"^[^\x00-\x1f]*$")] = ""

@@ -35,6 +35,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from starlette.datastructures import UploadFile as StarletteUploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 
 from app.db.audit import record
@@ -61,7 +62,9 @@ CONTENT_TYPES: dict[str, ArchiveKind | None] = {
     "application/octet-stream": None,
 }
 SEQUENCE_FILES = ("poses.txt", "calib.txt", "times.txt")
-IDEMPOTENCY_KEY_RE = re.compile(r"^[\x21-\x7e]{1,200}$")
+IDEMPOTENCY_KEY_MAX = 200
+IDEMPOTENCY_KEY_PATTERN = r"^[\x21-\x7e]+$"  # printable ASCII, no space
+IDEMPOTENCY_KEY_RE = re.compile(IDEMPOTENCY_KEY_PATTERN)
 MAX_REPORTED = 20
 # Longest member path (characters) and path component (bytes, the usual NAME_MAX) read from
 # an archive: longer ones cannot be unpacked on common filesystems.
@@ -145,6 +148,7 @@ ARCHIVE_SUFFIXES: dict[str, ArchiveKind] = {
     ".gz": "tar",
 }
 FORM_FIELDS = ("file", "archive")
+MAX_FORM_FIELDS = 8  # form fields besides the archive (the OpenAPI document says so too)
 
 
 async def receive_form(
@@ -154,7 +158,16 @@ async def receive_form(
 
     The kind comes from the part's content type, else its filename suffix; 415 otherwise.
     """
-    form = await request.form(max_files=1, max_fields=8)
+    try:
+        form = await request.form(max_files=1, max_fields=MAX_FORM_FIELDS)
+    except StarletteHTTPException as exc:  # too many parts, or a malformed form
+        raise Problem(
+            422,
+            "validation",
+            f"multipart form: {exc.detail} (one archive file and at most {MAX_FORM_FIELDS} "
+            "other fields)",
+            field="body",
+        ) from None
     try:
         part = next((form[f] for f in FORM_FIELDS if f in form), None)
         if not isinstance(part, StarletteUploadFile):
@@ -718,7 +731,7 @@ def check_idempotency_key(value: str | None) -> str | None:
     """The header value if printable ASCII of 1-200 chars; 422 otherwise."""
     if value is None:
         return None
-    if not IDEMPOTENCY_KEY_RE.match(value):
+    if len(value) > IDEMPOTENCY_KEY_MAX or not IDEMPOTENCY_KEY_RE.match(value):
         raise Problem(
             422,
             "validation",

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query, status
 from sqlalchemy import select
 
-from app.auth import KeyRequestError, create_key, revoke_key
+from app.auth import KeyRequestError, UnknownProjectError, create_key, revoke_key
 from app.db.audit import record
 from app.db.tables import ApiKey, AuditLog
 from app.deps import MAX_ID, Admin, SessionDep
@@ -47,6 +47,8 @@ def create_api_key(body: KeyCreate, session: SessionDep, principal: Admin) -> Ke
             )
     try:
         row, key = create_key(session, body.role, project_id, body.name)
+    except UnknownProjectError as exc:
+        raise Problem(422, "invalid", str(exc), field="project_id") from None
     except KeyRequestError as exc:
         raise Problem(
             422, "validation", str(exc), field="project_id" if "project" in str(exc) else "role"

@@ -169,11 +169,11 @@ def parse_pose(text: str) -> npt.NDArray[np.float64]:
         )
         arr = np.asarray(value, dtype=np.float64)
     except (ValueError, TypeError):
-        raise Problem(422, "validation", "pose: not a list of numbers", field="pose") from None
+        raise Problem(422, "invalid-pose", "pose: not a list of numbers", field="pose") from None
     if arr.size not in (12, 16):
         raise Problem(
             422,
-            "validation",
+            "invalid-pose",
             f"pose: need 12 (3x4) or 16 (4x4) numbers, got {arr.size}",
             field="pose",
         )
@@ -247,7 +247,9 @@ async def upload_frame(
     pose: Annotated[
         str,
         Form(
-            max_length=4000, description="4x4 LiDAR pose (sensor -> world): JSON or 12/16 numbers"
+            min_length=1,
+            max_length=4000,
+            description="4x4 LiDAR pose (sensor -> world): JSON or 12/16 numbers",
         ),
     ],
     label: Annotated[
@@ -344,7 +346,7 @@ def _insert_frame(
         )
     if idx != seq.frame_count:
         raise Problem(
-            422, "validation", f"index must be {seq.frame_count} (the next frame)", field="index"
+            422, "invalid", f"index must be {seq.frame_count} (the next frame)", field="index"
         )
     # Blobs only now, after every check passed: a rejected upload stores nothing.
     store.put_bytes(new.scan_bytes)

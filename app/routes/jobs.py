@@ -33,7 +33,7 @@ class JobParams(TrainingParams):
 
 
 class JobCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     type: JobType
     params: JobParams = Field(default_factory=JobParams)
     idempotency_key: str | None = Field(None, min_length=1, max_length=200, pattern=r"^[!-~]+$")
@@ -109,7 +109,12 @@ def _labeled_frames(session: SessionDep, project_id: int) -> int:
     return len(session.scalars(q).all())
 
 
-@router.post("/projects/{project_id}/jobs", status_code=201, response_model=JobOut)
+@router.post(
+    "/projects/{project_id}/jobs",
+    status_code=201,
+    response_model=JobOut,
+    responses={200: {"model": JobOut, "description": "A repeated idempotency_key: that job"}},
+)
 def create_job(
     project_id: ProjectId,
     body: JobCreate,

@@ -181,7 +181,7 @@ def set_split(
         missing = sorted(set(body.sequence_ids) - {s.id for s in seqs})
         raise Problem(
             422,
-            "validation",
+            "invalid",
             f"sequences {missing} are not in project {project_id}",
             field="sequence_ids",
         )
@@ -221,7 +221,7 @@ def set_split(
         if frame is None:
             raise Problem(
                 422,
-                "validation",
+                "invalid",
                 f"frame {fs.index} of sequence {fs.sequence_id} is not in project {project_id}",
                 field="frames",
             )

@@ -109,10 +109,15 @@ def _out(request: Request, item: ReviewItem, frame: FrameRow, lsf: LabelSetFrame
     )
 
 
+# A float as repr() writes it, then the item id (a PostgreSQL INTEGER: at most 10 digits).
+CURSOR_PATTERN = r"^-?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][-+]?[0-9]+)?:[0-9]{1,10}$"
+
+
 def _parse_cursor(cursor: str) -> tuple[float, int]:
     try:
         p, i = cursor.split(":", 1)
-        return float(p), int(i)
+        # No id passes MAX_ID; comparing with a larger one would be a database error.
+        return float(p), min(int(i), MAX_ID)
     except ValueError:
         raise invalid(
             "cursor: expected the next_cursor of a previous page", field="cursor"
@@ -125,7 +130,14 @@ def review_queue(
     request: Request,
     session: SessionDep,
     principal: Annotator,
-    cursor: Annotated[str | None, Query(max_length=64)] = None,
+    cursor: Annotated[
+        str | None,
+        Query(
+            max_length=64,
+            pattern=CURSOR_PATTERN,
+            description="The next_cursor of the previous page ('priority:id')",
+        ),
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
 ) -> ReviewPage:
     """Undecided pseudo-labeled frames, highest priority first (cursor pagination).

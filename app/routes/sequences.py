@@ -31,6 +31,9 @@ from app.schemas import Name, Page, SequenceCreate, SequenceOut
 from app.storage import BlobStore
 from app.upload import (
     CONTENT_TYPES,
+    IDEMPOTENCY_KEY_MAX,
+    IDEMPOTENCY_KEY_PATTERN,
+    MAX_FORM_FIELDS,
     IngestRequest,
     Limits,
     archive_kind,
@@ -61,6 +64,9 @@ UPLOAD_BODY: dict[str, Any] = {
                     "type": "object",
                     "properties": {"file": {"type": "string", "format": "binary"}},
                     "required": ["file"],
+                    # other fields are ignored; at most MAX_FORM_FIELDS of them (more: 422)
+                    "additionalProperties": {"type": "string", "maxLength": 1000},
+                    "maxProperties": 1 + MAX_FORM_FIELDS,
                 }
             },
             "application/json": {"schema": SequenceCreate.model_json_schema()},
@@ -130,7 +136,16 @@ async def upload_sequence(
     name: Annotated[
         Name | None, Query(description="Sequence name (default: its folder name)")
     ] = None,
-    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            alias="Idempotency-Key",
+            min_length=1,
+            max_length=IDEMPOTENCY_KEY_MAX,
+            pattern=IDEMPOTENCY_KEY_PATTERN,
+            description="Makes a repeated upload return the first one's sequence (200)",
+        ),
+    ] = None,
 ) -> SequenceOut:
     key = check_idempotency_key(idempotency_key)
     content_type = request.headers.get("content-type", "")

@@ -18,6 +18,7 @@ from sqlalchemy import create_engine, func, select
 from sqlalchemy.pool import NullPool
 
 from app.db.tables import Base
+from tests.integration.api.archives import tar_bytes
 from tests.support.servers import (
     CONCORD,
     ServerHandle,
@@ -55,6 +56,19 @@ class Api:
             r = c.post("/api/v1/projects", json={"name": name, **body})
         assert r.status_code == 201, r.text
         return int(r.json()["id"])
+
+    def upload(self, project: int, folder: Path) -> dict[str, Any]:
+        """Upload a sequence folder as a tar.gz; returns the created sequence."""
+        body = tar_bytes(folder, folder.name)
+        with self.client() as c:
+            r = c.post(
+                f"/api/v1/projects/{project}/sequences",
+                content=body,
+                headers={"Content-Type": "application/gzip"},
+            )
+        assert r.status_code == 201, r.text
+        out: dict[str, Any] = r.json()
+        return out
 
     def key(self, role: str, project: int | None) -> str:
         """A new key made through the admin API (the CLI path is tested on its own)."""

@@ -1,145 +1,220 @@
-"""Spec-driven fuzzing: random requests to every operation of the OpenAPI document never
-produce a 5xx, and every error is problem+json (against the real server, both backends)."""
+"""API fuzzing: schemathesis runs every operation of the OpenAPI document against a real
+``concord serve`` on PostgreSQL (the production backend; the upload corpus and the other
+API tests cover both), once with a global admin key and once with an annotator key scoped
+to one project.
+
+A run fails on any 5xx, any response that breaks the document (status, content type,
+headers, body schema, ``Allow`` of a 405), any schema-invalid request the server accepts
+(``negative_data_rejection``) and any schema-valid request the server refuses for its
+shape (``tests/support/fuzz_checks.py``). ``CONCORD_FUZZ_LONG=1`` runs many more cases
+per operation (the figures in ``docs/SERVICE.md``); the default is a bounded CI run.
+"""
 
 from __future__ import annotations
 
 import json
-import random
-import re
-from collections import Counter
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-from urllib.parse import quote
 
+import numpy as np
 import pytest
 
-from tests.integration.api.archives import copy_sequence, tar_bytes
+from app.db.labelsets import create_label_set, write_label_set_frame
+from app.db.session import dispose_all, session_scope
+from app.db.tables import FrameRow, ModelVersion, ReviewItem
+from app.storage import BlobStore
+from models.sequence import Sequence
+from tests.integration.api.archives import copy_sequence
 from tests.integration.api.conftest import Api
+from tests.support.servers import REPO
 
-ROUNDS = 3
-WEIRD = [
-    "",
-    "0",
-    "1",
-    "-1",
-    "2",
-    "99999999999999999999",
-    "1e309",
-    "NaN",
-    "abc",
-    "\x00",
-    "é",
-    "../x",
-    "true",
-    "null",
-    " ",
-    "2147483648",
-    "-2147483649",
-    "0.5",
-    "%00",
+LONG = os.environ.get("CONCORD_FUZZ_LONG") == "1"
+MAX_EXAMPLES = 150 if LONG else 5
+SEED = int(os.environ.get("CONCORD_FUZZ_SEED", "20261216"))
+SCHEMATHESIS = str(Path(sys.executable).parent / "schemathesis")
+CHECKS = [
+    "not_a_server_error",
+    "status_code_conformance",
+    "content_type_conformance",
+    "response_headers_conformance",
+    "response_schema_conformance",
+    "negative_data_rejection",
+    "missing_required_header",
+    "unsupported_method",
+    "allow_header_conformance",
+    "ignored_auth",
+    "schema_valid_request_refused",
 ]
 
 
-def _value(rng: random.Random) -> str:
-    r = rng.random()
-    if r < 0.5:
-        return rng.choice(WEIRD)
-    if r < 0.8:
-        return str(rng.randint(-3, 5))
-    return "".join(rng.choice("ab\x01\u2603{}[]\"'") for _ in range(rng.randint(0, 8)))
+@dataclass(frozen=True)
+class World:
+    """Ids the fuzzer is steered to (most of the time) so requests reach real rows."""
+
+    project: int
+    sequence: int
+    model: int
+    job: int
+    items: list[int]  # open review items of frames 0-3
+    spare_key: int  # DELETE /admin/keys/{key_id} revokes only this one
+    keys: dict[str, str]
 
 
-def _json_body(rng: random.Random) -> str:
-    doc: dict[str, Any] = {
-        "name": _value(rng),
-        "theta": rng.choice([0.5, -1, 2, "x", None]),
-        "lambda": rng.choice([0.1, 5, None]),
-        "review_settings": {"a": rng.choice([1, "x\u0000", None, [1]])},
-        "teacher_ranges": rng.choice([[1], [], [0], [1] * 10, "x"]),
-        "class_map": rng.choice(["custom", "semantic-kitti", "x"]),
-        "class_map_yaml": rng.choice(["labels: {}", "x: [", None]),
-        "role": rng.choice(["admin", "annotator", "x"]),
-        "project_id": rng.choice([1, 2, 0, 10**12, None]),
-        "labeled_percent": rng.choice([10, 0, 200, None]),
-        "frames": rng.choice([None, [{"sequence_id": 1, "index": 0, "split": "validation"}], [{}]]),
-    }
-    keep = {k: v for k, v in doc.items() if rng.random() < 0.5}
-    return json.dumps(keep).replace('"NaN"', "NaN")
+def _pseudo_labels(api: Api, pid: int, sid: int, synth_seq: Path) -> tuple[int, list[int]]:
+    """A teacher with a checkpoint, a pseudo label set of frames 0-3 and their open review
+    items, stored as the worker stores them; returns the model id and the item ids."""
+    store = BlobStore(api.server.storage_dir)
+    local = Sequence(synth_seq)
+    items = []
+    with session_scope(api.server.database_url) as s:
+        mv = ModelVersion(
+            project_id=pid,
+            role="teacher",
+            window_past=1,
+            window_future=1,
+            metrics={"miou": 0.5},
+            checkpoint_blob=store.put_bytes(b"checkpoint" * 10),
+        )
+        s.add(mv)
+        s.flush()
+        ls = create_label_set(s, pid, "pseudo", model_version_id=mv.id, params={"theta": 0.5})
+        frames = s.query(FrameRow).filter(FrameRow.sequence_id == sid).order_by(FrameRow.index)
+        for f in list(frames)[:4]:
+            labels = local.labels(f.index)
+            assert labels is not None
+            n = len(labels)
+            lsf = write_label_set_frame(
+                s,
+                store,
+                ls.id,
+                f.id,
+                labels,
+                np.full(n, 0.8, np.float32),
+                np.full(n, 2, np.uint8),
+                theta=0.5,
+                n_teachers=2,
+            )
+            item = ReviewItem(
+                project_id=pid, frame_id=f.id, label_set_frame_id=lsf.id, priority=0.1 * f.index
+            )
+            s.add(item)
+            s.flush()
+            items.append(item.id)
+        model = mv.id
+    dispose_all()
+    return model, items
 
 
-def _body(rng: random.Random, archive: bytes) -> tuple[str, bytes]:
-    pose = rng.choice([b"1 0 0 0 0 1 0 0 0 0 1 0", b"[[1]]", b"x", b"[[[[", b"1e400 " * 12])
-    form = (
-        b'--x\r\nContent-Disposition: form-data; name="scan"; filename="a.bin"\r\n\r\n'
-        + bytes(32)
-        + b'\r\n--x\r\nContent-Disposition: form-data; name="pose"\r\n\r\n'
-        + pose
-        + b"\r\n--x--\r\n"
+@pytest.fixture(scope="module")
+def world(api: Api, synth_seq: Path, tmp_path_factory: pytest.TempPathFactory) -> World:
+    pid = api.create_project("fuzz")
+    api.create_project("fuzz-other")  # a project the scoped key must not see
+    sid = api.upload(pid, copy_sequence(synth_seq, tmp_path_factory.mktemp("fuzz") / "00"))["id"]
+    model, items = _pseudo_labels(api, pid, sid, synth_seq)
+    with api.client() as c:
+        job = c.post(f"/api/v1/projects/{pid}/jobs", json={"type": "export"})
+        assert job.status_code == 201, job.text
+        spare = c.post("/api/v1/admin/keys", json={"role": "annotator", "project_id": pid})
+        assert spare.status_code == 201, spare.text
+    return World(
+        project=pid,
+        sequence=sid,
+        model=model,
+        job=int(job.json()["id"]),
+        items=items,
+        spare_key=int(spare.json()["id"]),
+        keys={"admin": api.admin_key, "annotator": api.key("annotator", pid)},
     )
-    options: list[tuple[str, bytes]] = [
-        ("application/json", _json_body(rng).encode()),
-        ("application/json", b"{"),
-        ("application/json", b"NaN"),
-        ("application/json", b"[1, 2]"),
-        ("application/gzip", archive[: rng.randint(0, 2000)]),
-        ("application/zip", bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 300)))),
-        ("application/octet-stream", b"PK\x03\x04" + bytes(50)),
-        ("text/plain", b"hello"),
-        ("multipart/form-data", b"--x\r\n"),
-        ("multipart/form-data; boundary=x", form),
+
+
+def config_toml(w: World) -> str:
+    """The run's schemathesis.toml: id dictionaries, the pinned key id, the hooks' check."""
+    return f"""
+[checks.positive_data_acceptance]
+enabled = false
+
+# 413: a body over CONCORD_MAX_JSON_BYTES is refused before it is validated
+[checks.negative_data_rejection]
+expected-statuses = ["400", "401", "403", "404", "405", "409", "413", "415", "422"]
+
+[dictionaries]
+projects = {{ values = [{w.project}] }}
+sequences = {{ values = [{w.sequence}] }}
+indices = {{ values = [0, 3, 5] }}
+models = {{ values = [{w.model}] }}
+jobs = {{ values = [{w.job}] }}
+items = {{ values = {w.items} }}
+
+[parameters]
+"path.project_id" = {{ dictionary = "projects", probability = 0.7 }}
+"path.sequence_id" = {{ dictionary = "sequences", probability = 0.7 }}
+"path.index" = {{ dictionary = "indices", probability = 0.5 }}
+"path.model_id" = {{ dictionary = "models", probability = 0.7 }}
+"path.job_id" = {{ dictionary = "jobs", probability = 0.7 }}
+"path.item_id" = {{ dictionary = "items", probability = 0.8 }}
+
+[[operations]]
+include-path = "/api/v1/admin/keys/{{key_id}}"
+parameters = {{ key_id = {w.spare_key} }}
+"""
+
+
+def run_schemathesis(api: Api, w: World, role: str, out: Path) -> dict[str, object]:
+    out.mkdir(parents=True, exist_ok=True)
+    config = out / "schemathesis.toml"
+    config.write_text(config_toml(w))
+    cmd = [
+        SCHEMATHESIS,
+        "--config-file",
+        str(config),
+        "run",
+        f"{api.server.base_url}/openapi.json",
+        "-H",
+        f"X-API-Key: {w.keys[role]}",
+        "--checks",
+        ",".join(CHECKS),
+        "--phases",
+        "examples,coverage,fuzzing",
+        "--max-examples",
+        str(MAX_EXAMPLES),
+        "--seed",
+        str(SEED),
+        "--workers",
+        "1",
+        "--request-timeout",
+        "60",
+        "--report",
+        "json",
+        "--report-json-path",
+        str(out / "report.json"),
+        "--output-truncate",
+        "true",
     ]
-    return rng.choice(options)
+    env = {**os.environ, "SCHEMATHESIS_HOOKS": "tests.support.fuzz_checks", "PYTHONPATH": str(REPO)}
+    proc = subprocess.run(
+        cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=3600, check=False
+    )
+    (out / "output.txt").write_text(proc.stdout + proc.stderr)
+    report: dict[str, object] = json.loads((out / "report.json").read_text())
+    report["_output"] = proc.stdout[-12000:] + proc.stderr[-3000:]
+    return report
 
 
 @pytest.mark.slow
-def test_no_request_gets_a_5xx(api: Api, synth_seq: Path, tmp_path: Path) -> None:
-    pid = api.create_project("fuzz")
-    archive = tar_bytes(copy_sequence(synth_seq, tmp_path / "00"), "00")
-    with api.client() as c:
-        assert (
-            c.post(
-                f"/api/v1/projects/{pid}/sequences",
-                content=archive,
-                headers={"Content-Type": "application/gzip"},
-            ).status_code
-            == 201
-        )
-        spec = c.get("/openapi.json").json()
-    rng = random.Random(1234)
-    seen: Counter[int] = Counter()
-    bad: list[str] = []
-    with api.client() as c:
-        for _ in range(ROUNDS):
-            for path, ops in spec["paths"].items():
-                for method, op in ops.items():
-                    if method == "delete":  # revoking our own key would end the run
-                        continue
-                    url = re.sub(
-                        r"\{[^}]+\}",
-                        lambda _m: quote(rng.choice(["1", "1", "2", "0", _value(rng)]), safe=""),
-                        path,
-                    )
-                    params = {
-                        p["name"]: _value(rng)
-                        for p in op.get("parameters", [])
-                        if p["in"] == "query" and rng.random() < 0.7
-                    }
-                    headers = {}
-                    if rng.random() < 0.3:
-                        headers["Idempotency-Key"] = rng.choice(["k", "a b", "x" * 300])
-                    content = None
-                    if method in ("post", "put", "patch"):
-                        headers["Content-Type"], content = _body(rng, archive)
-                    r = c.request(
-                        method.upper(), url, params=params, headers=headers, content=content
-                    )
-                    seen[r.status_code] += 1
-                    ctype = r.headers.get("content-type", "")
-                    if r.status_code >= 500 or (
-                        r.status_code >= 400 and "problem+json" not in ctype
-                    ):
-                        bad.append(
-                            f"{r.status_code} {method.upper()} {url} {params}: {r.text[:200]}"
-                        )
-    assert not bad, "\n".join(bad[:10])
-    assert sum(n for code, n in seen.items() if 200 <= code < 300) > 20  # the fuzz reached handlers
+@pytest.mark.parametrize("api", ["postgres"], indirect=True)
+@pytest.mark.parametrize("role", ["admin", "annotator"])
+def test_fuzz_every_operation(api: Api, world: World, role: str, tmp_path: Path) -> None:
+    report = run_schemathesis(api, world, role, tmp_path)
+    cases = report["test_cases"]
+    operations = report["operations"]
+    assert isinstance(cases, dict) and isinstance(operations, dict)
+    print(  # the figures docs/SERVICE.md reports (pytest -s shows them)
+        f"\nfuzz {api.backend}/{role}: {cases['generated']} cases, "
+        f"{operations['tested']}/{operations['total']} operations, {report['running_time']:.0f} s"
+    )
+    assert report["failures"] == [] and report["errors"] == [], report["_output"]
+    assert operations["tested"] == operations["total"], report["_output"]
+    assert int(cases["generated"]) >= 20 * int(operations["total"]), cases  # it really ran

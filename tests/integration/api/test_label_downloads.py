@@ -21,7 +21,7 @@ from models.classmap import ClassMap
 from models.inference import PseudoLabelPaths
 from models.metrics import SegmentationEvaluator, evaluate_folders
 from models.sequence import Sequence
-from tests.integration.api.archives import copy_sequence, tar_bytes
+from tests.integration.api.archives import copy_sequence
 from tests.integration.api.conftest import Api, assert_problem
 
 WRONG_SHARE = 0.3  # share of points the second model gets wrong (with low confidence)
@@ -34,15 +34,7 @@ def world(
 ) -> Iterator[dict[str, Any]]:
     """A project with sequence 00 and two pseudo label sets (model 1 exact, model 2 noisy)."""
     pid = api.create_project("labels")
-    body = tar_bytes(copy_sequence(synth_seq, tmp_path_factory.mktemp("l") / "00"), "00")
-    with api.client() as c:
-        r = c.post(
-            f"/api/v1/projects/{pid}/sequences",
-            content=body,
-            headers={"Content-Type": "application/gzip"},
-        )
-    assert r.status_code == 201, r.text
-    sid = r.json()["id"]
+    sid = api.upload(pid, copy_sequence(synth_seq, tmp_path_factory.mktemp("l") / "00"))["id"]
     local = Sequence(synth_seq)
     store = BlobStore(api.server.storage_dir)
     ckpt = b"checkpoint-bytes" * 100
