@@ -115,6 +115,14 @@ class BlobStore:
         os.replace(path, target)
         return blob_id
 
+    def delete(self, blob_id: str) -> bool:
+        """Remove a blob (``concord admin check --repair`` of orphans); False if absent."""
+        try:
+            self.path(blob_id).unlink()
+        except FileNotFoundError:
+            return False
+        return True
+
     def put_array(self, array: npt.ArrayLike) -> str:
         """Store an array as ``.npy`` bytes (dtype and shape preserved); returns the id."""
         buf = io.BytesIO()

@@ -9,7 +9,7 @@ from app.cli.errors import fail
 
 def register(cli: typer.Typer) -> None:
     """Attach this module's commands to the root CLI."""
-    admin = typer.Typer(help="Administration: API keys.", no_args_is_help=True)
+    admin = typer.Typer(help="Administration: API keys, integrity check.", no_args_is_help=True)
     db = typer.Typer(help="Database schema.", no_args_is_help=True)
     cli.add_typer(admin, name="admin")
     cli.add_typer(db, name="db")
@@ -93,6 +93,45 @@ def register(cli: typer.Typer) -> None:
         except KeyRequestError as exc:
             raise fail(str(exc)) from None
         typer.echo(key)
+
+    @admin.command("check")
+    def check(
+        repair: bool = typer.Option(
+            False, help="Apply the safe fixes: delete orphan blobs, release expired leases"
+        ),
+        hashes: bool = typer.Option(True, help="Hash every referenced blob (reads them all)"),
+        grace: float = typer.Option(
+            3600.0, min=0.0, help="Seconds an unreferenced blob may be an upload in flight"
+        ),
+    ) -> None:
+        """Check the database against the blob store; one line per problem, exit 1 on any.
+
+        Exit 0 when everything holds (after --repair: when only repaired problems were found).
+        """
+        from app import integrity
+        from app.db.session import session_scope
+        from app.settings import get_settings
+        from app.storage import BlobStore
+
+        settings = get_settings()
+        try:
+            store = BlobStore(settings.blob_dir)
+            with session_scope(settings.database_url) as session:
+                report = integrity.check(session, store, verify_hashes=hashes, grace_s=grace)
+                fixed = integrity.repair(session, store, report) if repair else []
+        except Exception as exc:
+            raise fail(f"database {_safe_url(settings.database_url)}: {_one_line(exc)}") from None
+        left = [f for f in report.findings if f not in fixed]
+        for f in fixed:
+            typer.echo(f"repaired {f.line()}")
+        for f in left:
+            typer.echo(f.line())
+        typer.echo(
+            f"{report.blobs_checked} blobs, {report.rows_checked} rows checked: "
+            f"{len(left)} problems" + (f", {len(fixed)} repaired" if repair else "")
+        )
+        if left:
+            raise typer.Exit(1)
 
 
 def _one_line(exc: BaseException) -> str:

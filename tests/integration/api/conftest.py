@@ -13,11 +13,16 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.pool import NullPool
 
-from app.db.tables import Base
+from app.db.labelsets import create_label_set, write_label_set_frame
+from app.db.session import dispose_all, session_scope
+from app.db.tables import Base, FrameRow, ModelVersion, ReviewItem
+from app.storage import BlobStore
+from models.sequence import Sequence
 from tests.integration.api.archives import tar_bytes
 from tests.support.servers import (
     CONCORD,
@@ -96,6 +101,52 @@ class Api:
 
     def snapshot(self) -> tuple[dict[str, int], list[str]]:
         return self.row_counts(), self.storage_listing()
+
+
+def add_pseudo_labels(api: Api, pid: int, sid: int, synth_seq: Path) -> tuple[int, list[int]]:
+    """A teacher with a checkpoint, a pseudo label set of frames 0-3 and their open review
+    items, stored as the worker stores them; returns the model id and the item ids."""
+    store = BlobStore(api.server.storage_dir)
+    local = Sequence(synth_seq)
+    items = []
+    with session_scope(api.server.database_url) as s:
+        mv = ModelVersion(
+            project_id=pid,
+            role="teacher",
+            window_past=1,
+            window_future=1,
+            metrics={"miou": 0.5},
+            checkpoint_blob=store.put_bytes(b"checkpoint" * 10),
+        )
+        s.add(mv)
+        s.flush()
+        ls = create_label_set(s, pid, "pseudo", model_version_id=mv.id, params={"theta": 0.5})
+        frames = s.query(FrameRow).filter(FrameRow.sequence_id == sid).order_by(FrameRow.index)
+        for f in list(frames)[:4]:
+            labels = local.labels(f.index)
+            assert labels is not None
+            n = len(labels)
+            lsf = write_label_set_frame(
+                s,
+                store,
+                ls.id,
+                f.id,
+                labels,
+                np.full(n, 0.8, np.float32),
+                np.full(n, 2, np.uint8),
+                theta=0.5,
+                n_teachers=2,
+            )
+            item = ReviewItem(
+                project_id=pid, frame_id=f.id, label_set_frame_id=lsf.id, priority=0.1 * f.index
+            )
+            s.add(item)
+            f.review_status = "pending"
+            s.flush()
+            items.append(item.id)
+        model = mv.id
+    dispose_all()
+    return model, items
 
 
 @pytest.fixture(scope="session")
