@@ -41,6 +41,7 @@ CHECKS = [
     "allow_header_conformance",
     "ignored_auth",
     "schema_valid_request_refused",
+    "scoped_key_sees_only_its_project",
 ]
 
 
@@ -50,6 +51,8 @@ class World:
 
     project: int
     sequence: int
+    other_project: int  # with a sequence of its own: the scoped key must never see them
+    other_sequence: int
     model: int
     job: int
     items: list[int]  # open review items of frames 0-3
@@ -60,17 +63,21 @@ class World:
 @pytest.fixture(scope="module")
 def world(api: Api, synth_seq: Path, tmp_path_factory: pytest.TempPathFactory) -> World:
     pid = api.create_project("fuzz")
-    api.create_project("fuzz-other")  # a project the scoped key must not see
+    other = api.create_project("fuzz-other")
     sid = api.upload(pid, copy_sequence(synth_seq, tmp_path_factory.mktemp("fuzz") / "00"))["id"]
     model, items = add_pseudo_labels(api, pid, sid, synth_seq)
     with api.client() as c:
         job = c.post(f"/api/v1/projects/{pid}/jobs", json={"type": "export"})
         assert job.status_code == 201, job.text
+        hidden = c.post(f"/api/v1/projects/{other}/sequences", json={"name": "hidden"})
+        assert hidden.status_code == 201, hidden.text
         spare = c.post("/api/v1/admin/keys", json={"role": "annotator", "project_id": pid})
         assert spare.status_code == 201, spare.text
     return World(
         project=pid,
         sequence=sid,
+        other_project=other,
+        other_sequence=int(hidden.json()["id"]),
         model=model,
         job=int(job.json()["id"]),
         items=items,
@@ -90,8 +97,8 @@ enabled = false
 expected-statuses = ["400", "401", "403", "404", "405", "409", "413", "415", "422"]
 
 [dictionaries]
-projects = {{ values = [{w.project}] }}
-sequences = {{ values = [{w.sequence}] }}
+projects = {{ values = [{w.project}, {w.other_project}] }}
+sequences = {{ values = [{w.sequence}, {w.other_sequence}] }}
 indices = {{ values = [0, 3, 5] }}
 models = {{ values = [{w.model}] }}
 jobs = {{ values = [{w.job}] }}
@@ -143,6 +150,8 @@ def run_schemathesis(api: Api, w: World, role: str, out: Path) -> dict[str, obje
         "true",
     ]
     env = {**os.environ, "SCHEMATHESIS_HOOKS": "tests.support.fuzz_checks", "PYTHONPATH": str(REPO)}
+    if role == "annotator":
+        env["CONCORD_FUZZ_SCOPE_PROJECT"] = str(w.project)
     proc = subprocess.run(
         cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=3600, check=False
     )
