@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.db.session import get_engine
-from app.problems import Problem
+from app.problems import Problem, printable
 from app.routes.frames import attachment, parse_pose
 from app.routes.pseudo_labels import folder_names
 from app.storage import BlobNotFoundError, BlobStore, sha256_file
@@ -82,7 +82,8 @@ def test_safe_member_names(raw: str, ok: str) -> None:
 def test_unsafe_member_names(raw: str) -> None:
     with pytest.raises(Problem) as err:
         safe_member_name(raw)
-    assert err.value.status == 422 and err.value.extra["member"] == raw
+    # the member as shown: printable (a NUL as \x00), so the problem is always valid JSON text
+    assert err.value.status == 422 and err.value.extra["member"] == printable(raw)
 
 
 def test_directory_entry_dot_is_allowed() -> None:

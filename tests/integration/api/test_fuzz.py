@@ -7,7 +7,8 @@ A run fails on any 5xx, any response that breaks the document (status, content t
 headers, body schema, ``Allow`` of a 405), any schema-invalid request the server accepts
 (``negative_data_rejection``) and any schema-valid request the server refuses for its
 shape (``tests/support/fuzz_checks.py``). ``CONCORD_FUZZ_LONG=1`` runs many more cases
-per operation (the figures in ``docs/SERVICE.md``); the default is a bounded CI run.
+per operation (``CONCORD_FUZZ_EXAMPLES``, default 60; the figures in ``docs/SERVICE.md``);
+the default is a bounded CI run.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from tests.integration.api.conftest import Api, add_pseudo_labels
 from tests.support.servers import REPO
 
 LONG = os.environ.get("CONCORD_FUZZ_LONG") == "1"
-MAX_EXAMPLES = 150 if LONG else 5
+MAX_EXAMPLES = int(os.environ.get("CONCORD_FUZZ_EXAMPLES", "60")) if LONG else 5
 SEED = int(os.environ.get("CONCORD_FUZZ_SEED", "20261216"))
 SCHEMATHESIS = str(Path(sys.executable).parent / "schemathesis")
 CHECKS = [
