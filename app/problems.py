@@ -140,7 +140,8 @@ def _scrub(value: Any, hidden: tuple[str, ...]) -> Any:
 def _server_paths(request: Request) -> tuple[str, ...]:
     """Folders of this server that no error may show (a last line of defence: the
     messages themselves name archive members and fields, never paths)."""
-    settings = getattr(request.app.state, "settings", None)
+    app = request.scope.get("app")
+    settings = getattr(app.state, "settings", None) if app is not None else None
     paths: set[str] = set()
     for attr in ("storage_dir", "data_dir", "blob_dir"):
         value = getattr(settings, attr, None) if settings is not None else None
