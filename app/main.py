@@ -22,6 +22,8 @@ from app.routes import (
     pseudo_labels,
     review,
     sequences,
+    ui,
+    viewer,
 )
 from app.schemas import drop_null
 from app.settings import Settings, get_settings
@@ -66,7 +68,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     problems.install(app)
     # Probes and scrapers expect /healthz, /readyz and /metrics at the root.
     app.include_router(health.router)
-    for module in (projects, sequences, frames, pseudo_labels, models, admin, jobs, review):
+    app.include_router(ui.router)  # the review page at /ui (and / redirects there)
+    api = (projects, sequences, frames, pseudo_labels, models, admin, jobs, review, viewer)
+    for module in api:
         app.include_router(module.router, prefix=API_PREFIX)
     app.add_middleware(JsonBodyLimit, limit=settings.max_json_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics, api_prefix=API_PREFIX)
