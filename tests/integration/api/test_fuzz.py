@@ -153,8 +153,9 @@ def run_schemathesis(api: Api, w: World, role: str, out: Path) -> dict[str, obje
     env = {**os.environ, "SCHEMATHESIS_HOOKS": "tests.support.fuzz_checks", "PYTHONPATH": str(REPO)}
     if role == "annotator":
         env["CONCORD_FUZZ_SCOPE_PROJECT"] = str(w.project)
+    # cwd: the run's own folder, where schemathesis keeps its cache (no state across runs)
     proc = subprocess.run(
-        cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=3600, check=False
+        cmd, cwd=out, env=env, capture_output=True, text=True, timeout=3600, check=False
     )
     (out / "output.txt").write_text(proc.stdout + proc.stderr)
     report: dict[str, object] = json.loads((out / "report.json").read_text())
