@@ -13,11 +13,9 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select, update
 
-from app.db.labelsets import create_label_set, write_label_set_frame
 from app.db.session import dispose_all, session_scope
 from app.db.tables import FrameRow, Job, LabelSet, ReviewItem, SequenceRow
 from app.storage import BlobStore
-from models.sequence import Sequence
 from tests.integration.api.archives import copy_sequence
 from tests.integration.api.conftest import Api, add_pseudo_labels
 from tests.support.servers import CONCORD, REPO
@@ -72,18 +70,7 @@ def test_each_broken_invariant_is_reported_and_the_safe_ones_repaired(
         frames[0].review_status = "accepted"  # its item is open: review-state
         frames[5].review_status = "pending"  # no item at all: review-state
         s.execute(update(SequenceRow).where(SequenceRow.id == sid).values(frame_count=7))
-        # A second open item for frame 1 (another label set): two undecided items
-        other = create_label_set(s, world["pid"], "pseudo")
-        labels = Sequence(synth_seq).labels(1)
-        lsf = write_label_set_frame(s, store, other.id, frames[1].id, labels)
-        s.add(
-            ReviewItem(
-                project_id=world["pid"],
-                frame_id=frames[1].id,
-                label_set_frame_id=lsf.id,
-                priority=0.5,
-            )
-        )
+        # (A second live item for a frame cannot be made: a unique index forbids it.)
         # A succeeded job whose label set lacks frames; an export job naming its blob
         job = Job(
             project_id=world["pid"], type="pseudo_label", status="succeeded", result={"frames": 6}
@@ -123,7 +110,6 @@ def test_each_broken_invariant_is_reported_and_the_safe_ones_repaired(
     review = [ln for ln in lines if ln.startswith("review-state: ")]
     assert any("frame 0: review_status accepted" in ln for ln in review), out.stdout
     assert any("frame 5: review_status pending without items" in ln for ln in review), out.stdout
-    assert any("frame 1: 2 undecided items" in ln for ln in review), out.stdout
     assert young not in out.stdout and exported not in out.stdout
     assert str(api.server.data_dir) not in out.stdout + out.stderr
 
