@@ -7,7 +7,11 @@ Raise :class:`Problem` (or a helper below) anywhere in a request; the handlers i
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import re
+import unicodedata
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -83,6 +87,32 @@ class Problem(Exception):  # noqa: N818 (RFC 9457 name)
         self.extra = extra
 
 
+SHOWN_CHARS = 160  # longest name an error shows in full; longer ones keep both ends
+
+
+def printable(text: str, limit: int = SHOWN_CHARS) -> str:
+    """``text`` as printable, JSON-encodable characters, at most about ``limit`` long.
+
+    Bytes that were not valid UTF-8 (Python's surrogate escapes, as in tar member names)
+    show as ``\\xNN``, other control or unassigned characters as ``\\uNNNN``; a longer
+    name keeps its start and end around ``...``.
+    """
+    out = []
+    for ch in text:
+        code = ord(ch)
+        if 0xDC80 <= code <= 0xDCFF:
+            out.append(f"\\x{code - 0xDC00:02x}")
+        elif ch.isprintable() and unicodedata.category(ch) != "Cs":
+            out.append(ch)
+        else:
+            out.append(f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}")
+    shown = "".join(out)
+    if len(shown) > limit:
+        head = limit * 2 // 3
+        shown = f"{shown[:head]}...{shown[-(limit - head - 3) :]}"
+    return shown
+
+
 def not_found(what: str, ident: object) -> Problem:
     return Problem(404, "not-found", f"{what} {ident} not found")
 
@@ -93,6 +123,36 @@ def conflict(detail: str, **extra: Any) -> Problem:
 
 def invalid(detail: str, **extra: Any) -> Problem:
     return Problem(422, "invalid", detail, **extra)
+
+
+def _scrub(value: Any, hidden: tuple[str, ...]) -> Any:
+    """``value`` with server paths in ``hidden`` replaced and every string encodable."""
+    if isinstance(value, str):
+        for path in hidden:
+            value = value.replace(path, "<storage>")
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    if isinstance(value, dict):
+        return {_scrub(k, hidden): _scrub(v, hidden) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_scrub(v, hidden) for v in value]
+    return value
+
+
+def _server_paths(request: Request) -> tuple[str, ...]:
+    """Folders of this server that no error may show (a last line of defence: the
+    messages themselves name archive members and fields, never paths)."""
+    app = request.scope.get("app")
+    settings = getattr(app.state, "settings", None) if app is not None else None
+    paths: set[str] = set()
+    for attr in ("storage_dir", "data_dir", "blob_dir"):
+        value = getattr(settings, attr, None) if settings is not None else None
+        if value:
+            if Path(value).is_absolute():
+                paths.add(str(value))
+            with contextlib.suppress(OSError):
+                paths.add(str(Path(value).resolve()))
+    # Longest first, so a folder inside another is replaced whole.
+    return tuple(sorted((p for p in paths if len(p) > 1), key=len, reverse=True))
 
 
 def problem_response(request: Request, problem: Problem) -> JSONResponse:
@@ -106,6 +166,7 @@ def problem_response(request: Request, problem: Problem) -> JSONResponse:
         "code": problem.code,
     }
     body.update(problem.extra)
+    body = _scrub(body, _server_paths(request))
     return JSONResponse(
         body, status_code=problem.status, media_type=PROBLEM_JSON, headers=problem.headers
     )
@@ -113,6 +174,25 @@ def problem_response(request: Request, problem: Problem) -> JSONResponse:
 
 def _field_name(loc: tuple[Any, ...] | list[Any]) -> str:
     return ".".join(str(p) for p in loc)
+
+
+def allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """Every method the OpenAPI document serves at ``path`` (Starlette's own 405 names only
+    the first matching route's methods, so ``Allow`` would miss a GET served by another)."""
+    table: list[tuple[re.Pattern[str], list[str]]] | None = getattr(app.state, "allow_table", None)
+    if table is None:
+        table = [
+            (
+                re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$"),
+                sorted(m.upper() for m in ops if m in HTTP_METHODS),
+            )
+            for template, ops in app.openapi().get("paths", {}).items()
+        ]
+        app.state.allow_table = table
+    return sorted({m for rx, methods in table if rx.match(path) for m in methods})
+
+
+HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
 
 
 def install(app: FastAPI) -> None:
@@ -124,12 +204,37 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        raw = exc.errors()
         errors = [
             {"field": _field_name(e.get("loc", ())), "reason": str(e.get("msg", "invalid"))}
-            for e in exc.errors()
+            for e in raw
         ]
         detail = "; ".join(f"{e['field']}: {e['reason']}" for e in errors) or "invalid request"
-        return problem_response(request, Problem(422, "validation", detail, errors=errors))
+        # 'validation': the request breaks a rule its OpenAPI schema states; 'invalid': only a
+        # check the schema cannot state failed (a validator's ValueError, e.g. a cron range 5-3).
+        code = (
+            "invalid" if raw and all(e.get("type") == "value_error" for e in raw) else "validation"
+        )
+        extra: dict[str, Any] = {"errors": errors}
+        if raw:
+            loc = list(raw[0].get("loc", ()))
+            extra["field"] = _field_name(
+                loc[1:]
+                if loc[:1] in (["body"], ["query"], ["header"], ["path"]) and len(loc) > 1
+                else loc
+            )
+        return problem_response(request, Problem(422, code, detail, **extra))
+
+    @app.exception_handler(405)
+    async def _method(request: Request, exc: Exception) -> JSONResponse:
+        allowed = allowed_methods(app, request.url.path) or sorted(
+            m.strip() for m in (getattr(exc, "headers", None) or {}).get("Allow", "").split(",")
+        )
+        detail = f"{request.method} is not served here; allowed: {', '.join(allowed)}"
+        return problem_response(
+            request,
+            Problem(405, "method-not-allowed", detail, headers={"Allow": ", ".join(allowed)}),
+        )
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -35,10 +35,10 @@ from app.responses import OCTET, blob_response
 from app.schemas import MAX_ID, FrameOut, Page
 from app.scoping import get_frame, project_class_map, visible_sequence
 from app.storage import CHUNK, BlobStore
-from app.upload import check_declared_length, data_problem, too_large
+from app.upload import EMPTY_SCAN, check_declared_length, data_problem, too_large
 from models.checks import nonrigid_indices
 from models.classmap import ClassMap
-from models.errors import DataError
+from models.errors import DataError, EmptyScanError
 from models.formats.pointfile import POINT_SUFFIXES, read_scan
 from models.formats.semantickitti import read_label
 from models.validation import check_scan
@@ -137,11 +137,11 @@ def parse_pose(text: str) -> npt.NDArray[np.float64]:
         )
         arr = np.asarray(value, dtype=np.float64)
     except (ValueError, TypeError):
-        raise Problem(422, "validation", "pose: not a list of numbers", field="pose") from None
+        raise Problem(422, "invalid-pose", "pose: not a list of numbers", field="pose") from None
     if arr.size not in (12, 16):
         raise Problem(
             422,
-            "validation",
+            "invalid-pose",
             f"pose: need 12 (3x4) or 16 (4x4) numbers, got {arr.size}",
             field="pose",
         )
@@ -177,6 +177,8 @@ def read_checked_scan(
         if label_path is not None:
             labels = read_label(label_path)
         problems = check_scan(np.asarray(points), labels, scan_path, cmap, label_path)
+        if len(points) == 0:
+            problems.insert(0, EmptyScanError(scan_path, EMPTY_SCAN))
     except DataError as exc:
         problems = [exc]
     if problems:
@@ -213,7 +215,9 @@ async def upload_frame(
     pose: Annotated[
         str,
         Form(
-            max_length=4000, description="4x4 LiDAR pose (sensor -> world): JSON or 12/16 numbers"
+            min_length=1,
+            max_length=4000,
+            description="4x4 LiDAR pose (sensor -> world): JSON or 12/16 numbers",
         ),
     ],
     label: Annotated[
@@ -311,7 +315,7 @@ def _insert_frame(
         )
     if idx != seq.frame_count:
         raise Problem(
-            422, "validation", f"index must be {seq.frame_count} (the next frame)", field="index"
+            422, "invalid", f"index must be {seq.frame_count} (the next frame)", field="index"
         )
     # Blobs only now, after every check passed: a rejected upload stores nothing.
     store.put_bytes(new.scan_bytes)

@@ -71,7 +71,12 @@ def _has_labeled_frames(session: SessionDep, project_id: int) -> bool:
     return session.scalar(q) is not None
 
 
-@router.post("/projects/{project_id}/jobs", status_code=201, response_model=JobOut)
+@router.post(
+    "/projects/{project_id}/jobs",
+    status_code=201,
+    response_model=JobOut,
+    responses={200: {"model": JobOut, "description": "A repeated idempotency_key: that job"}},
+)
 def create_job(
     project_id: ProjectId,
     body: JobCreate,

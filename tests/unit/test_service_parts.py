@@ -11,7 +11,7 @@ import pytest
 
 from app.db.session import get_engine
 from app.loop.export import folder_names
-from app.problems import Problem
+from app.problems import Problem, printable
 from app.responses import attachment
 from app.routes.frames import parse_pose
 from app.storage import BlobNotFoundError, BlobStore, sha256_file
@@ -83,7 +83,8 @@ def test_safe_member_names(raw: str, ok: str) -> None:
 def test_unsafe_member_names(raw: str) -> None:
     with pytest.raises(Problem) as err:
         safe_member_name(raw)
-    assert err.value.status == 422 and err.value.extra["member"] == raw
+    # the member as shown: printable (a NUL as \x00), so the problem is always valid JSON text
+    assert err.value.status == 422 and err.value.extra["member"] == printable(raw)
 
 
 def test_directory_entry_dot_is_allowed() -> None:
