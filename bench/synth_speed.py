@@ -41,10 +41,15 @@ def main() -> None:
     ap.add_argument("--beams", type=int, default=64)
     ap.add_argument("--columns", type=int, default=2048)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--diverse",
+        action="store_true",
+        help="a diverse world (SynthConfig.diverse: the drive draws its own config)",
+    )
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    cfg = SynthConfig(beams=args.beams, columns=args.columns)
+    cfg = SynthConfig(beams=args.beams, columns=args.columns, diverse=args.diverse)
 
     t0 = time.perf_counter()
     scene = build_scene(cfg, rng_stream(args.seed, 0, 0), args.scans)
@@ -71,6 +76,7 @@ def main() -> None:
     per_scan = np.array(times)
     doc = {
         "sensor": f"{args.beams}x{args.columns}",
+        "diverse": args.diverse,
         "rays_per_scan": args.beams * args.columns,
         "scans": args.scans,
         "render_s_median": round(float(np.median(per_scan)), 4),
@@ -90,7 +96,8 @@ def main() -> None:
         "threads": 1,
         "machine": f"{platform.machine()}, {os.cpu_count()} cpus, pinned to 1",
         "command": "python -m bench.synth_speed "
-        f"--scans {args.scans} --beams {args.beams} --columns {args.columns}",
+        f"--scans {args.scans} --beams {args.beams} --columns {args.columns}"
+        + (" --diverse" if args.diverse else ""),
     }
     RESULTS.mkdir(parents=True, exist_ok=True)
     atomic_write_text(RESULTS / "synth-speed.json", json.dumps(doc, indent=2) + "\n")

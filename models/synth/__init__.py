@@ -39,7 +39,8 @@ Knobs (:class:`SynthConfig`, default in brackets; metres, degrees, m/s):
   ``range_noise`` [0.02] (Gaussian std), ``dropout`` [0.05] (loss anywhere),
   ``far_dropout`` [0.35] (extra loss at max range, x (r/max)^2: sparse far returns),
   ``intensity_noise`` [0.03], ``vegetation_penetration`` [0.15] (mean extra depth into
-  foliage), ``frame_rate`` [10];
+  foliage), ``frame_rate`` [10], ``sensor_pitch_deg`` [0] / ``sensor_roll_deg`` [0]
+  (mounting tilt: scans are written in the tilted sensor's frame, poses carry the tilt);
 - ego: ``ego_speed_min`` [5], ``ego_speed_max`` [14] (smoothly varying speed),
   ``ego_sway`` [0.3] (in-lane lateral drift amplitude), ``max_curvature`` [0.004]
   (each sequence's street bends with a curvature drawn in +-this, 1/m; 0: straight);
@@ -51,15 +52,23 @@ Knobs (:class:`SynthConfig`, default in brackets; metres, degrees, m/s):
 - look-alike ground: ``curb_height`` [0.12], ``parking_height`` [0.03], ``terrain_height``
   [0.10], ``terrain_roughness`` [0.04], ``road_intensity`` [0.18], ``ground_contrast``
   [0.04] (reflectivity step road -> parking -> sidewalk), ``terrain_vegetation_contrast``
-  [0.03], ``pole_trunk_contrast`` [0.03];
+  [0.03], ``pole_trunk_contrast`` [0.03], ``material_jitter`` [0] (each class's
+  reflectivity x a factor in 1 +- this, drawn per drive);
 - objects (per 100 m): ``parked_car_density`` [7 /side], ``truck_fraction`` [0.12],
+  ``van_fraction`` [0] (cars that are vans), ``bus_fraction`` [0] (moving-lane vehicles
+  that are buses, raw id 13 / 257), ``shape_variants`` [False] (sedans, hatchbacks, SUVs;
+  people with legs, torso, head, walking or standing; upright or leaning riders),
+  ``child_fraction`` [0] (pedestrians 0.95-1.4 m tall),
   ``moving_car_density`` [3 /lane; every lane but the ego's], ``stopped_car_fraction``
   [0.15] (chance a lane is a standing queue: static ids), ``cyclist_density``
   [1 /bike lane], ``pedestrian_density`` [4 /sidewalk], ``standing_fraction`` [0.3],
   ``tree_density`` [6 /side], ``pole_density`` [4 /side], ``sign_fraction`` [0.4],
   ``rare_object_density`` [0.8 /side];
 - labels/boxes: ``moving_labels`` [False], ``box_min_points`` [1];
-- raster: ``ground_cell`` [0.1].
+- raster: ``ground_cell`` [0.1];
+- ``diverse`` [False]: every sequence draws its own street, heights, materials, object
+  mix, densities and sensor mounting from the documented ranges of
+  :mod:`models.synth.variation` (written to ``synth-drive.json`` in its folder).
 
 Speed: ``python -m bench.synth_speed`` (one pinned core) -> ``bench/results/synth-speed.*``.
 """

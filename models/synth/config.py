@@ -35,6 +35,10 @@ class SynthConfig(BaseModel):
         description="Mean extra depth (m) a ray travels into foliage before a return.",
     )
     frame_rate: float = Field(10.0, gt=0, le=100, description="Scans per second (times.txt step).")
+    sensor_pitch_deg: float = Field(
+        0.0, ge=-5, le=5, description="Mounting pitch of the LiDAR (nose down > 0)."
+    )
+    sensor_roll_deg: float = Field(0.0, ge=-5, le=5, description="Mounting roll of the LiDAR.")
 
     # ---------------------------------------------------------------- ego
     ego_speed_min: float = Field(5.0, ge=0, le=40, description="Slowest ego speed.")
@@ -77,6 +81,12 @@ class SynthConfig(BaseModel):
         0.03, ge=0, le=0.5, description="Reflectivity gap between grass and foliage."
     )
 
+    material_jitter: float = Field(
+        0.0,
+        ge=0,
+        le=0.5,
+        description="Every class's reflectivity times a factor drawn in 1 +- this per drive.",
+    )
     pole_trunk_contrast: float = Field(
         0.03, ge=-0.3, le=0.7, description="Reflectivity of poles minus that of tree trunks."
     )
@@ -86,6 +96,15 @@ class SynthConfig(BaseModel):
     truck_fraction: float = Field(
         0.12, ge=0, le=1, description="Share of vehicles that are trucks."
     )
+    van_fraction: float = Field(0.0, ge=0, le=1, description="Share of cars that are vans.")
+    bus_fraction: float = Field(
+        0.0, ge=0, le=1, description="Share of moving-lane vehicles that are buses."
+    )
+    shape_variants: bool = Field(
+        False,
+        description="Car body variants, people with legs/torso/head (walking or standing), "
+        "upright or leaning riders; False: the plain one-shape classes.",
+    )
     moving_car_density: float = Field(3.0, ge=0, le=20, description="Moving cars /100 m /lane.")
     stopped_car_fraction: float = Field(
         0.15, ge=0, le=1, description="Chance a lane's traffic is a standing queue (static ids)."
@@ -93,6 +112,9 @@ class SynthConfig(BaseModel):
     cyclist_density: float = Field(1.0, ge=0, le=20, description="Cyclists /100 m /bike lane.")
     pedestrian_density: float = Field(4.0, ge=0, le=40, description="Pedestrians /100 m /sidewalk.")
     standing_fraction: float = Field(0.3, ge=0, le=1, description="Share of pedestrians standing.")
+    child_fraction: float = Field(
+        0.0, ge=0, le=1, description="Share of pedestrians that are children (0.95-1.4 m)."
+    )
     tree_density: float = Field(6.0, ge=0, le=40, description="Street trees /100 m /side.")
     pole_density: float = Field(4.0, ge=0, le=40, description="Poles /100 m /side.")
     sign_fraction: float = Field(0.4, ge=0, le=1, description="Share of poles carrying a sign.")
@@ -103,6 +125,12 @@ class SynthConfig(BaseModel):
         False, description="Label moving objects 252+ (semantic-kitti-all) instead of static ids."
     )
     box_min_points: int = Field(1, ge=0, description="Write a box only if it has this many points.")
+
+    diverse: bool = Field(
+        False,
+        description="Every sequence draws its own street, materials, object mix, densities "
+        "and sensor mounting from the ranges of models.synth.variation.",
+    )
 
     # ---------------------------------------------------------------- raster
     ground_cell: float = Field(0.1, ge=0.02, le=1, description="Ground map resolution.")

@@ -71,14 +71,26 @@ def lidar_poses(ego: F64) -> F64:
     return poses
 
 
+def tilted_poses(poses: F64, tilt: F64) -> F64:
+    """(F, 4, 4) poses of a sensor mounted with rotation ``tilt`` (3, 3; sensor ->
+    gravity-aligned, :func:`models.synth.lidar.mount_rotation`) from the level poses
+    ``poses`` of :func:`lidar_poses`: ``inv(T) @ P @ T``, so the first stays the identity
+    and relative poses map the tilted scans' points onto each other."""
+    t4 = np.eye(4)
+    t4[:3, :3] = tilt
+    out: F64 = np.linalg.inv(t4) @ poses @ t4
+    return out
+
+
 class Renderer:
     """Casts the scans of one scene; ``render(i)`` is deterministic for (seed, sequence, i)."""
 
     def __init__(self, scene: Scene, cfg: SynthConfig, seed: int, sequence: int) -> None:
-        self.scene, self.cfg = scene, cfg
+        # the drive's own config: ``cfg`` itself unless the world is diverse
+        self.scene, self.cfg = scene, scene.config if cfg.diverse else cfg
         self.seed, self.sequence = seed, sequence
-        self.lidar = Lidar(cfg)
-        self.ground_reflect = cl.ground_reflectivity(cfg)
+        self.lidar = Lidar(self.cfg)
+        self.ground_reflect = cl.ground_reflectivity(self.cfg, scene.materials)
         self.static_radius = scene.static.footprint_radius()
 
     def world_shapes(self, time: float) -> tuple[Primitives, F64, F64]:
@@ -133,6 +145,8 @@ class Renderer:
         xyz = dirs[idx] * t[idx, None]
         terrain = label[idx] == cl.TERRAIN
         xyz[:, 2] += cfg.terrain_roughness * noise[1, idx] * terrain
+        if self.lidar.tilted:  # gravity-aligned -> the tilted sensor's own frame
+            xyz = xyz @ self.lidar.tilt
         inten = reflect[idx] * (0.35 + 0.65 * cos[idx]) * (1.0 - 0.3 * frac[idx])
         inten = np.clip(inten + cfg.intensity_noise * noise[2, idx], 0.0, 1.0)
         points = np.empty((len(idx), 4), dtype=np.float32)
@@ -174,6 +188,7 @@ class Renderer:
         """
         ex, ey, eyaw = ego
         th = self.scene.things
+        tilt = self.lidar.tilt
         counts = np.bincount(instance, minlength=len(th) + 1)[1:]
         boxed = np.isin(th.base, list(cl.BOX_TYPE))
         dx, dy = pos[:, 0] - ex, pos[:, 1] - ey
@@ -185,13 +200,16 @@ class Renderer:
         occluded = np.where(
             alone[1:] == 0, 3, np.where(share >= 0.8, 0, np.where(share >= 0.4, 1, 2))
         )
+        lz = th.start[:, 2] + th.size[:, 2] / 2 - self.cfg.sensor_height
+        # centres in the sensor's frame (a tilted mount: rotated; yaw stays the heading)
+        centre = np.stack([lx, ly, lz], axis=1) @ tilt if self.lidar.tilted else None
         return [
             Box3D(
                 type=cl.BOX_TYPE[int(th.base[k])],
                 center=(
-                    float(lx[k]),
-                    float(ly[k]),
-                    float(th.start[k, 2] + th.size[k, 2] / 2 - self.cfg.sensor_height),
+                    (float(lx[k]), float(ly[k]), float(lz[k]))
+                    if centre is None
+                    else (float(centre[k, 0]), float(centre[k, 1]), float(centre[k, 2]))
                 ),
                 size=(float(th.size[k, 0]), float(th.size[k, 1]), float(th.size[k, 2])),
                 yaw=wrap_angle(float(heading[k]) - eyaw),
@@ -238,9 +256,14 @@ def generate_sequence(
         seq_dir = tmp / "seq"
         times = np.arange(frames, dtype=np.float64) / cfg.frame_rate
         poses = lidar_poses(scene.ego)
+        if renderer.lidar.tilted:
+            poses = tilted_poses(poses, renderer.lidar.tilt)
         write_sequence(seq_dir, scans, labels, poses, TR_LIDAR_TO_CAMERA, times)
         for i, bx in enumerate(boxes):
             write_boxes(seq_dir / "boxes" / f"{i:06d}.txt", bx)
+        if cfg.diverse:
+            drive = {"config": scene.config.model_dump(), "materials": scene.materials}
+            atomic_write_text(seq_dir / "synth-drive.json", json.dumps(drive, indent=2) + "\n")
         os.replace(seq_dir, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

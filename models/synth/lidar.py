@@ -5,6 +5,11 @@ elevations spaced evenly from ``fov_up_deg`` to ``fov_down_deg`` and ``columns``
 Column ``c`` looks at azimuth ``pi - 2 pi (c + 0.5) / columns``, i.e. the scan starts behind
 the car and turns clockwise (seen from above), like a Velodyne. Ray ``beam * columns + c``.
 
+A mount with pitch or roll (``sensor_pitch_deg``, ``sensor_roll_deg``) tilts every ray:
+rays are cast in the gravity-aligned frame at the sensor (``dirs``) and points are written
+in the sensor's own frame (``sensor_dirs``); the culling widens its beam and column spans
+by the most a tilted ray strays from its nominal beam and column.
+
 Culling keeps a scan fast: each shape is tested only against the rays of its azimuth and
 elevation span (from its bounding circle, or the four footprint corners of a box), so the
 work grows with the number of rays that can hit something, not rays x shapes.
@@ -37,6 +42,16 @@ class RayHits:
     cos: F64
 
 
+def mount_rotation(pitch_deg: float, roll_deg: float) -> F64:
+    """(3, 3) float64 rotation sensor frame -> gravity-aligned frame of a LiDAR mounted with
+    ``pitch_deg`` (nose down > 0: about +y) and ``roll_deg`` (about +x)."""
+    p, r = np.deg2rad(pitch_deg), np.deg2rad(roll_deg)
+    ry = np.array([[np.cos(p), 0.0, np.sin(p)], [0.0, 1.0, 0.0], [-np.sin(p), 0.0, np.cos(p)]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(r), -np.sin(r)], [0.0, np.sin(r), np.cos(r)]])
+    out: F64 = ry @ rx
+    return out
+
+
 class Lidar:
     """Ray directions of one sensor configuration and the object ray cast."""
 
@@ -48,7 +63,9 @@ class Lidar:
         elev = up - self.step * np.arange(cfg.beams)
         azim = np.pi - 2 * np.pi * (np.arange(cfg.columns) + 0.5) / cfg.columns
         ce, se = np.cos(elev)[:, None], np.sin(elev)[:, None]
-        self.dirs: F64 = np.stack(
+        # Ray directions in the sensor's own frame; ``dirs`` are the same rays in the
+        # gravity-aligned frame at the sensor (equal when the mount has no pitch or roll).
+        self.sensor_dirs: F64 = np.stack(
             [
                 (ce * np.cos(azim)[None]).reshape(-1),
                 (ce * np.sin(azim)[None]).reshape(-1),
@@ -56,6 +73,20 @@ class Lidar:
             ],
             axis=1,
         )
+        self.tilt = mount_rotation(cfg.sensor_pitch_deg, cfg.sensor_roll_deg)
+        self.tilted = bool(cfg.sensor_pitch_deg or cfg.sensor_roll_deg)
+        self.dirs: F64 = self.sensor_dirs @ self.tilt.T if self.tilted else self.sensor_dirs
+        # Culling reasons in nominal beams and columns; a tilted ray lies a few of them off.
+        self.beam_margin = self.column_margin = 0
+        if self.tilted:
+            d_el = np.arcsin(np.clip(self.dirs[:, 2], -1, 1)) - np.repeat(elev, cfg.columns)
+            d_az = np.angle(
+                np.exp(
+                    1j * (np.arctan2(self.dirs[:, 1], self.dirs[:, 0]) - np.tile(azim, cfg.beams))
+                )
+            )
+            self.beam_margin = int(np.ceil(np.abs(d_el).max() / max(self.step, 1e-9))) + 1
+            self.column_margin = int(np.ceil(np.abs(d_az).max() * cfg.columns / (2 * np.pi))) + 1
         self.max_range = cfg.max_range
 
     @property
@@ -91,6 +122,10 @@ class Lidar:
         c1 = np.floor(self._column(lo)).astype(np.int64) + 1
         ncol = np.where(full, self.columns, np.clip(c1 - c0 + 1, 0, self.columns))
         c0 = np.where(full, 0, c0)
+        if self.column_margin:
+            m = self.column_margin
+            c0 = np.where(full, 0, c0 - m)
+            ncol = np.where(full, self.columns, np.minimum(ncol + 2 * m, self.columns))
         dmin, dmax = np.maximum(dist - rad, 0.05), dist + rad
         z0 = prims.center[:, 2] - prims.half[:, 2]
         z1 = prims.center[:, 2] + prims.half[:, 2]
@@ -98,6 +133,9 @@ class Lidar:
         e_lo = np.arctan2(z0, np.where(z0 < 0, dmin, dmax))
         b0 = np.clip(np.floor((self.up - e_hi) / self.step), 0, self.beams - 1).astype(np.int64)
         b1 = np.clip(np.ceil((self.up - e_lo) / self.step), -1, self.beams - 1).astype(np.int64)
+        if self.beam_margin:
+            b0 = np.maximum(b0 - self.beam_margin, 0)
+            b1 = np.minimum(b1 + self.beam_margin, self.beams - 1)
         nbeam = np.maximum(b1 - b0 + 1, 0)
         ncol = np.where(dmin > self.max_range, 0, ncol)
         return c0, ncol, b0, nbeam

@@ -30,6 +30,7 @@ from models.synth.config import SynthConfig
 from models.synth.ground import GroundMap
 from models.synth.primitives import BOX, CYLINDER, ELLIPSOID, Primitives
 from models.synth.street import StreetFrame
+from models.synth.variation import draw_drive
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -88,6 +89,10 @@ class Scene:
     owner: I64
     ego: F64
     street: StreetFrame
+    # the drive's own config (drawn from the ranges of models.synth.variation when the
+    # world is diverse) and its material factors (raw id -> reflectivity factor)
+    config: SynthConfig
+    materials: dict[int, float]
 
 
 @dataclass
@@ -149,8 +154,15 @@ def ego_trajectory(cfg: SynthConfig, rng: np.random.Generator, frames: int, lane
 class _Street:
     """Builds one scene; each method draws from ``rng`` in a fixed order (determinism)."""
 
-    def __init__(self, cfg: SynthConfig, rng: np.random.Generator, frames: int) -> None:
+    def __init__(
+        self,
+        cfg: SynthConfig,
+        rng: np.random.Generator,
+        frames: int,
+        materials: dict[int, float],
+    ) -> None:
         self.cfg, self.rng = cfg, rng
+        self.materials = materials
         self.duration = max(frames - 1, 0) / cfg.frame_rate
         self.lanes_edge = cfg.lanes_per_direction * cfg.lane_width
         self.road_edge = self.lanes_edge + cfg.bike_lane_width
@@ -409,12 +421,44 @@ class _Street:
         self.parts.add(kind, center, half, 0.0, label, inst)
         self.owner.append(inst - 1)
 
-    def vehicle_size(self, truck: bool) -> tuple[float, float, float, float]:
-        """Length, width, height and (cars) body height of a new vehicle, m."""
+    def vehicle_kind(self, moving_lane: bool) -> str:
+        """``car``, ``van``, ``truck`` or ``bus`` (buses only in moving lanes); a knob at 0
+        draws nothing, so worlds without vans or buses keep their random streams."""
+        cfg, r = self.cfg, self.rng
+        if moving_lane and cfg.bus_fraction > 0 and r.random() < cfg.bus_fraction:
+            return "bus"
+        if r.random() < cfg.truck_fraction:
+            return "truck"
+        if cfg.van_fraction > 0 and r.random() < cfg.van_fraction:
+            return "van"
+        return "car"
+
+    def vehicle_size(self, kind: str) -> tuple[float, ...]:
+        """Length, width, height and (cars, vans) body height of a new vehicle, m; cars with
+        ``shape_variants`` add the cabin's half length and rear shift (shares of the length):
+        sedan, hatchback or SUV."""
         r = self.rng
-        if truck:
+        if kind == "truck":
             return r.uniform(6.0, 9.5), r.uniform(2.3, 2.55), r.uniform(2.8, 3.6), 0.0
-        return r.uniform(3.7, 4.9), r.uniform(1.65, 1.95), r.uniform(1.4, 1.7), r.uniform(0.8, 0.95)
+        if kind == "bus":
+            return r.uniform(10.5, 12.5), r.uniform(2.45, 2.55), r.uniform(2.9, 3.3), 0.0
+        if kind == "van":
+            h = r.uniform(1.9, 2.4)
+            return r.uniform(4.7, 5.6), r.uniform(1.9, 2.05), h, 0.55 * h
+        if not self.cfg.shape_variants:
+            return (
+                r.uniform(3.7, 4.9),
+                r.uniform(1.65, 1.95),
+                r.uniform(1.4, 1.7),
+                r.uniform(0.8, 0.95),
+            )
+        style = int(r.integers(0, 3))  # sedan, hatchback, SUV
+        length = r.uniform(*((4.2, 4.9), (3.6, 4.3), (4.3, 4.9))[style])
+        width = r.uniform(1.65, 1.95)
+        h = r.uniform(*((1.35, 1.55), (1.4, 1.6), (1.6, 1.85))[style])
+        hb = r.uniform(*((0.78, 0.9), (0.8, 0.92), (0.95, 1.1))[style])
+        cabin, shift = ((0.26, 0.06), (0.3, 0.14), (0.34, 0.1))[style]
+        return length, width, h, hb, cabin, shift
 
     def vehicle(
         self,
@@ -423,39 +467,97 @@ class _Street:
         z: float,
         yaw: float,
         speed: float,
-        truck: bool,
-        size: tuple[float, float, float, float] | None = None,
+        kind: str,
+        size: tuple[float, ...] | None = None,
     ) -> float:
-        """Place a car (body + cabin) or truck (cab + cargo box) with its box centre at x, y
-        and bottom at z; ``size`` from :meth:`vehicle_size` (drawn when None). Returns the
-        length."""
-        length, w, h, hb = size or self.vehicle_size(truck)
-        if truck:
+        """Place a car or van (body + cabin), truck (cab + cargo box) or bus (one box) with
+        its box centre at x, y and bottom at z; ``size`` from :meth:`vehicle_size` (drawn
+        when None). Returns the length."""
+        length, w, h, hb, *cabin = size or self.vehicle_size(kind)
+        if kind == "truck":
             inst = self.thing(cl.TRUCK, (length, w, h), x, y, z, yaw, speed)
             self.part(inst, BOX, (length / 2 - 1.0, 0.0, z + 0.4 * h), (1.0, w / 2 - 0.05, 0.4 * h))
             cargo = (length - 2.2) / 2
             self.part(inst, BOX, (-length / 2 + cargo, 0.0, z + h / 2), (cargo, w / 2, h / 2))
+        elif kind == "bus":
+            inst = self.thing(cl.BUS, (length, w, h), x, y, z, yaw, speed)
+            self.part(
+                inst, BOX, (0.0, 0.0, z + 0.2 + (h - 0.2) / 2), (length / 2, w / 2, (h - 0.2) / 2)
+            )
+        elif kind == "van":
+            inst = self.thing(cl.CAR, (length, w, h), x, y, z, yaw, speed)
+            self.part(inst, BOX, (0.0, 0.0, z + hb / 2), (length / 2, w / 2, hb / 2))
+            top = (length - 0.9) / 2
+            self.part(
+                inst,
+                BOX,
+                (-length / 2 + top, 0.0, z + (hb + h) / 2),
+                (top, w / 2 - 0.03, (h - hb) / 2),
+            )
         else:
+            half_cabin, shift = cabin if cabin else (0.28, 0.08)
             inst = self.thing(cl.CAR, (length, w, h), x, y, z, yaw, speed)
             self.part(inst, BOX, (0.0, 0.0, z + hb / 2), (length / 2, w / 2, hb / 2))
             self.part(
                 inst,
                 BOX,
-                (-0.08 * length, 0.0, z + (hb + h) / 2),
-                (0.28 * length, w / 2 - 0.08, (h - hb) / 2),
+                (-shift * length, 0.0, z + (hb + h) / 2),
+                (half_cabin * length, w / 2 - 0.08, (h - hb) / 2),
             )
         return length
 
     def cyclist(self, x: float, y: float, z: float, yaw: float, speed: float) -> None:
+        if self.cfg.shape_variants:
+            self._rider(x, y, z, yaw, speed)
+            return
         s = self.rng.uniform(0.95, 1.08)
         inst = self.thing(cl.BICYCLIST, (1.8, 0.6, 1.8 * s), x, y, z, yaw, speed)
         self.part(inst, BOX, (0.0, 0.0, z + 0.5 * s), (0.85, 0.07, 0.5 * s))
         self.part(inst, CYLINDER, (-0.1, 0.0, z + 1.325 * s), (0.2, 0.2, 0.475 * s))
 
+    def _rider(self, x: float, y: float, z: float, yaw: float, speed: float) -> None:
+        """A bicycle with an upright or a leaning rider (torso, head), size x 0.85-1.1."""
+        r = self.rng
+        s = r.uniform(0.85, 1.1)
+        leaning = r.random() < 0.5
+        height = (1.68 if leaning else 1.9) * s
+        inst = self.thing(cl.BICYCLIST, (1.8 * s, 0.6, height), x, y, z, yaw, speed)
+        self.part(inst, BOX, (0.0, 0.0, z + 0.5 * s), (0.85 * s, 0.07, 0.5 * s))
+        if leaning:
+            self.part(inst, CYLINDER, (0.15 * s, 0.0, z + 1.2 * s), (0.2, 0.2, 0.3 * s))
+            self.part(inst, ELLIPSOID, (0.35 * s, 0.0, z + 1.5 * s), (0.11, 0.11, 0.12 * s))
+        else:
+            self.part(inst, CYLINDER, (-0.15 * s, 0.0, z + 1.3 * s), (0.19, 0.19, 0.33 * s))
+            self.part(inst, ELLIPSOID, (-0.12 * s, 0.0, z + 1.72 * s), (0.11, 0.11, 0.12 * s))
+
     def pedestrian(self, x: float, y: float, z: float, yaw: float, speed: float) -> None:
+        if self.cfg.shape_variants:
+            self._person(x, y, z, yaw, speed)
+            return
         rad, h = self.rng.uniform(0.2, 0.3), self.rng.uniform(1.55, 1.9)
         inst = self.thing(cl.PERSON, (2 * rad, 2 * rad, h), x, y, z, yaw, speed)
         self.part(inst, CYLINDER, (0.0, 0.0, z + h / 2), (rad, rad, h / 2))
+
+    def _person(self, x: float, y: float, z: float, yaw: float, speed: float) -> None:
+        """Legs (apart when walking), torso and head; an adult 1.55-1.95 m or a child
+        0.95-1.4 m tall (``child_fraction``)."""
+        cfg, r = self.cfg, self.rng
+        child = cfg.child_fraction > 0 and r.random() < cfg.child_fraction
+        h = r.uniform(0.95, 1.4) if child else r.uniform(1.55, 1.95)
+        k = h / 1.75
+        torso = r.uniform(0.16, 0.23) * k
+        leg, hip = 0.065 * k, 0.09 * k
+        stride = r.uniform(0.12, 0.25) * k if speed > 0 else 0.0
+        half_l = max(torso, stride + leg)
+        half_w = max(torso, hip + leg)
+        inst = self.thing(cl.PERSON, (2 * half_l, 2 * half_w, h), x, y, z, yaw, speed)
+        leg_h = 0.47 * h
+        for side in (-1.0, 1.0):
+            self.part(
+                inst, CYLINDER, (side * stride, side * hip, z + leg_h / 2), (leg, leg, leg_h / 2)
+            )
+        self.part(inst, CYLINDER, (0.0, 0.0, z + 0.65 * h), (torso, torso, 0.18 * h))
+        self.part(inst, ELLIPSOID, (0.0, 0.0, z + 0.9 * h), (0.1 * k, 0.1 * k, 0.12 * k))
 
     def two_wheeler(self, base: int, x: float, y: float, z: float, yaw: float) -> None:
         length, w, h = (1.7, 0.14, 1.0) if base == cl.BICYCLE else (2.0, 0.7, 1.15)
@@ -473,13 +575,13 @@ class _Street:
             yaw = 0.0 if side < 0 else np.pi
             x = self.x_lo + r.uniform(0, spacing)
             while x < self.x_hi and cfg.parked_car_density > 0:
-                truck = r.random() < cfg.truck_fraction
-                size = self.vehicle_size(truck)
+                kind = self.vehicle_kind(moving_lane=False)
+                size = self.vehicle_size(kind)
                 length = size[0]
                 # Park only where the whole car is on the parking strip.
                 code = g.lookup(np.array([x, x + length]), np.array([y, y]))
                 if (code == cl.G_PARKING).all():
-                    self.vehicle(x + length / 2, y, cfg.parking_height, yaw, 0.0, truck, size)
+                    self.vehicle(x + length / 2, y, cfg.parking_height, yaw, 0.0, kind, size)
                 x += length + r.uniform(0.6, max(2 * (spacing - length), 1.0))
             # Rare classes: motorcycles in parking gaps, bicycles along the lot edge.
             for xm in self._positions(cfg.rare_object_density / 2, self.x_lo, self.x_hi, 5.0, 2.0):
@@ -515,7 +617,7 @@ class _Street:
                 spacing = 100.0 / max(cfg.moving_car_density, 1e-6)
                 x = lo + r.uniform(0, spacing)
                 while x < hi and cfg.moving_car_density > 0:
-                    length = self.vehicle(x, y, 0.0, yaw, speed, r.random() < cfg.truck_fraction)
+                    length = self.vehicle(x, y, 0.0, yaw, speed, self.vehicle_kind(True))
                     x += length + r.uniform(4.0, max(2 * spacing, 8.0))
             if cfg.bike_lane_width > 0 and cfg.cyclist_density > 0:
                 y = side * (self.lanes_edge + cfg.bike_lane_width / 2)
@@ -563,7 +665,7 @@ class _Street:
                 f"{len(t)} objects exceed the 16-bit instance id range; shorten the drive"
             )
         arr = np.array([row[2:] for row in t], dtype=np.float64).reshape(-1, 8)
-        table = cl.object_reflectivity(self.cfg)
+        table = cl.object_reflectivity(self.cfg, self.materials)
         things = Things(
             label=np.array([row[0] for row in t], dtype=np.uint32),
             base=np.array([row[1] for row in t], dtype=np.uint32),
@@ -581,9 +683,15 @@ class _Street:
             owner=np.array(self.owner, dtype=np.int64),
             ego=self._ego_world(),
             street=self.street,
+            config=self.cfg,
+            materials=self.materials,
         )
 
 
 def build_scene(cfg: SynthConfig, rng: np.random.Generator, frames: int) -> Scene:
-    """Draw one street and the ego drive of ``frames`` scans from ``rng``."""
-    return _Street(cfg, rng, frames).build()
+    """Draw one street and the ego drive of ``frames`` scans from ``rng``; a ``diverse``
+    ``cfg`` first draws the drive's own config (:func:`models.synth.variation.draw_drive`),
+    then its material factors, from the same ``rng``."""
+    drive = draw_drive(cfg, rng)
+    street = _Street(drive, rng, frames, cl.material_factors(drive, rng))
+    return street.build()

@@ -20,7 +20,7 @@ from models.synth import SynthConfig, generate_dataset, generate_sequence
 from models.synth import classes as cl
 from models.synth.generate import Renderer, rng_stream
 from models.synth.ground import GroundMap
-from models.synth.lidar import Lidar
+from models.synth.lidar import Lidar, mount_rotation
 from models.synth.primitives import BOX, CYLINDER, ELLIPSOID, Primitives, intersect
 from models.synth.scene import build_scene
 from models.synth.street import StreetFrame
@@ -246,8 +246,11 @@ def test_nearer_shape_occludes_farther() -> None:
     assert np.isclose(hits.t[front] * np.abs(lidar.dirs[front, 0]), 9.5).all()
 
 
-def test_culled_cast_equals_brute_force() -> None:
-    cfg = SynthConfig(beams=24, columns=360, max_range=60.0)
+@pytest.mark.parametrize("tilt", [(0.0, 0.0), (1.5, -1.0), (-2.0, 0.7)])
+def test_culled_cast_equals_brute_force(tilt: tuple[float, float]) -> None:
+    cfg = SynthConfig(
+        beams=24, columns=360, max_range=60.0, sensor_pitch_deg=tilt[0], sensor_roll_deg=tilt[1]
+    )
     lidar = Lidar(cfg)
     scene = build_scene(cfg, rng_stream(9, 0, 0), 2)
     renderer = Renderer(scene, cfg, 9, 0)
@@ -398,10 +401,16 @@ def test_intensity_follows_material() -> None:
     assert flat[cl.G_ROAD] == flat[cl.G_PARKING] == flat[cl.G_SIDEWALK]
 
 
-def test_written_points_lie_on_the_scene_through_poses(tmp_path: Path) -> None:
+@pytest.mark.parametrize("tilt", [(0.0, 0.0), (1.2, -0.8)])
+def test_written_points_lie_on_the_scene_through_poses(
+    tmp_path: Path, tilt: tuple[float, float]
+) -> None:
     """End to end through the files: building points of every scan, moved by poses.txt and
-    calib.txt's Tr into frame 0, lie on the faces of the scene's building boxes."""
-    cfg = SynthConfig(beams=32, columns=512, range_noise=0.0)
+    calib.txt's Tr into frame 0, lie on the faces of the scene's building boxes (a tilted
+    mount: once frame 0's tilt is undone)."""
+    cfg = SynthConfig(
+        beams=32, columns=512, range_noise=0.0, sensor_pitch_deg=tilt[0], sensor_roll_deg=tilt[1]
+    )
     generate_dataset(tmp_path, 1, 4, seed=8, config=cfg)
     seq = Sequence(tmp_path / "sequences" / "00")
     scene = build_scene(cfg, rng_stream(8, 0, 0), 4)
@@ -417,6 +426,7 @@ def test_written_points_lie_on_the_scene_through_poses(tmp_path: Path) -> None:
         sem, _ = split_label(read_label(seq.label_path(i)))
         pts = np.asarray(seq.scan(i)[sem == cl.BUILDING, :3], dtype=np.float64)
         p0 = pts @ seq.poses[i][:3, :3].T + seq.poses[i][:3, 3]
+        p0 = p0 @ mount_rotation(*tilt).T  # frame 0's sensor frame -> gravity-aligned
         rel = p0[:, None, :] - boxes.center[None]
         c, s = np.cos(boxes.yaw)[None], np.sin(boxes.yaw)[None]
         local = np.stack(
@@ -498,6 +508,8 @@ def test_box_occlusion_codes_hand_made() -> None:
         owner=np.array([0, 1], dtype=np.int64),
         ego=np.zeros((1, 3)),
         street=StreetFrame(0.0),
+        config=cfg,
+        materials={},
     )
     boxes = {b.track_id: b for b in Renderer(scene, cfg, 0, 0).render(0).boxes}
     assert boxes[1].occluded == 0
