@@ -75,7 +75,10 @@ class Boxes:
         if s.shape[0] != n or y.shape[0] != n:
             raise DataError(name, f"center has {n} rows, size {s.shape[0]}, yaw {y.shape[0]}")
         checks: tuple[tuple[str, NDArray[np.floating[Any]]], ...] = (
-            ("center", c), ("size", s), ("yaw", y), ("probs", p)
+            ("center", c),
+            ("size", s),
+            ("yaw", y),
+            ("probs", p),
         )
         for field, arr in checks:
             if not np.isfinite(arr).all():
@@ -210,9 +213,17 @@ class BoxPseudoLabels:
         """Only the kept clusters (confidence >= theta)."""
         k = self.kept
         return BoxPseudoLabels(
-            self.center[k], self.size[k], self.yaw[k], self.label[k], self.confidence[k],
-            self.votes[k], self.agreement[k], self.strongest[k], self.source[k],
-            self.members[k], self.kept[k],
+            self.center[k],
+            self.size[k],
+            self.yaw[k],
+            self.label[k],
+            self.confidence[k],
+            self.votes[k],
+            self.agreement[k],
+            self.strongest[k],
+            self.source[k],
+            self.members[k],
+            self.kept[k],
         )
 
 

@@ -114,9 +114,9 @@ def _vote_entropy(choice: NDArray[np.int64]) -> NDArray[np.float32]:
     return out
 
 
-def vote_stats(choice: NDArray[np.int64], label: NDArray[np.int64]) -> tuple[
-    NDArray[np.uint8], NDArray[np.uint64]
-]:
+def vote_stats(
+    choice: NDArray[np.int64], label: NDArray[np.int64]
+) -> tuple[NDArray[np.uint8], NDArray[np.uint64]]:
     """Votes ``(P,) uint8`` and agreement bitmask ``(P,) uint64`` of ``choice: (T, P)``
     teacher labels (-1 = no vote) for ``label: (P,)``."""
     agree = choice == label[None, :]

@@ -131,7 +131,8 @@ def select_offsets(prep: Prepared, wide: NetworkConfig, cfg: NetworkConfig) -> P
 
     Both configs must share the encoder (voxel size, radii, k) and ``cfg``'s offsets must be
     a subset of ``wide``'s; the result equals ``prepare_window`` run for ``cfg`` (same
-    reference points and neighbours), so teachers of one concordance share one search.
+    reference points, neighbours and window points), so teachers of one concordance share
+    one search.
     """
     if wide.encoder != cfg.encoder:
         raise ValueError("select_offsets needs the same encoder config")
@@ -141,7 +142,19 @@ def select_offsets(prep: Prepared, wide: NetworkConfig, cfg: NetworkConfig) -> P
     r, k = len(prep.ref_xyz), cfg.encoder.k
     slots = [wide.offsets.index(o) for o in cfg.offsets]
     nbr = prep.nbr_idx.reshape(r, len(wide.offsets), k)[:, slots].reshape(r, -1)
-    return replace(prep, nbr_idx=np.ascontiguousarray(nbr))
+    if cfg.offsets == wide.offsets:
+        return replace(prep, nbr_idx=np.ascontiguousarray(nbr))
+    # The window points of the narrow window only (the backbone pools all of them into its
+    # grid); the kept slots point at those alone, renumbered.
+    t = prep.window_feat[:, 0]
+    keep = (t >= -cfg.past) & (t <= cfg.future)
+    renumber = np.cumsum(keep) - 1
+    return replace(
+        prep,
+        window_xyz=np.ascontiguousarray(prep.window_xyz[keep]),
+        window_feat=np.ascontiguousarray(prep.window_feat[keep]),
+        nbr_idx=np.ascontiguousarray(renumber[nbr]),
+    )
 
 
 def load_targets(ref: FrameRef, n_points: int, classmap: ClassMap) -> tuple[I64, F32]:
@@ -267,7 +280,7 @@ class Batch:
 
 def collate(items: list[Prepared]) -> Batch:
     """Concatenate prepared windows; indices are offset so each sample stays separate."""
-    wx, wf, rx, nb, pts, p2r, pb, labs, wts = [], [], [], [], [], [], [], [], []
+    wx, wf, rx, nb, pts, p2r, pb, wb, labs, wts = [], [], [], [], [], [], [], [], [], []
     m_total = sum(len(p.window_xyz) for p in items)
     m_off = r_off = 0
     for b, p in enumerate(items):  # loop over samples, never points
@@ -279,6 +292,7 @@ def collate(items: list[Prepared]) -> Batch:
         pts.append(p.points)
         p2r.append(p.point_to_ref + r_off)
         pb.append(np.full(len(p.points), b, np.int64))
+        wb.append(np.full(m, b, np.int64))
         if p.labels is not None and p.weights is not None:
             labs.append(p.labels)
             wts.append(p.weights)
@@ -286,6 +300,7 @@ def collate(items: list[Prepared]) -> Batch:
         r_off += len(p.ref_xyz)
     wx.append(np.zeros((1, 3), np.float32))  # the sentinel row
     wf.append(np.zeros((1, 2), np.float32))
+    wb.append(np.full(1, -1, np.int64))
     inp = NetInput(
         window_xyz=torch.from_numpy(np.concatenate(wx)),
         window_feat=torch.from_numpy(np.concatenate(wf)),
@@ -294,6 +309,7 @@ def collate(items: list[Prepared]) -> Batch:
         points=torch.from_numpy(np.concatenate(pts)),
         point_to_ref=torch.from_numpy(np.concatenate(p2r)),
         point_batch=torch.from_numpy(np.concatenate(pb)),
+        window_batch=torch.from_numpy(np.concatenate(wb)),
         batch_size=len(items),
     )
     full = len(labs) == len(items)

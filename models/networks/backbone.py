@@ -1,11 +1,20 @@
 """Default backbone (pure PyTorch): point MLP -> bird's-eye-view 2D U-Net -> point head.
 
 Per-point features of ``X_0`` (raw point + its voxel's time-aware feature) are max-scattered
-into a BEV grid, a small U-Net adds context, and the grid features are gathered back and
-concatenated with the point features, so every point of ``X_0`` gets logits.
+into a BEV grid; beside them (``window_channels`` > 0) the features of every point of the
+window (all its frames, moved into the reference frame, with their time offset) are
+max-scattered into the same cells, so a teacher's grid holds what its whole window saw. A
+small U-Net adds context, and the grid features are gathered back and concatenated with
+the point features, so every point of ``X_0`` gets logits.
+
+:meth:`BevUNetBackbone.bev_features` returns the U-Net's output grid (B, C, G, G) for
+heads other than the segmentation one (cell ``(iy, ix)`` covers
+``[-extent + ix * cell_size, ...)`` in x and likewise in y, reference LiDAR frame).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -16,6 +25,8 @@ from models.networks.inputs import NetInput
 
 # Raw point features: x, y, z, intensity, planar range.
 POINT_FEATURES = 5
+# Window point features: the raw ones plus the time offset t and |t| (frames).
+WINDOW_FEATURES = 7
 # Logit given to the ignore class 0 so it is never predicted (finite: safe in bf16 softmax).
 IGNORE_LOGIT = -1.0e4
 
@@ -80,15 +91,28 @@ class UNet2d(nn.Module):
         return x
 
 
+@dataclass(frozen=True)
+class BevFeatures:
+    """The backbone's intermediate tensors: ``grid`` (B, C, G, G) U-Net output (C =
+    ``unet.out_channels``, rows y, columns x); ``cells`` (N,) int64 flat cell of every
+    reference-scan point (``b * G * G + iy * G + ix``); ``point`` (N, point_channels)
+    per-point features."""
+
+    grid: torch.Tensor
+    cells: torch.Tensor
+    point: torch.Tensor
+
+
 class BevUNetBackbone(nn.Module):
     """Logits (N, K) for every reference-scan point from its encoder feature."""
 
     def __init__(self, cfg: BackboneConfig, encoder_channels: int, num_classes: int) -> None:
         super().__init__()
         self.cfg = cfg
-        pc = cfg.point_channels
+        pc, wc = cfg.point_channels, cfg.window_channels
         self.point_mlp = mlp([POINT_FEATURES + encoder_channels, pc, pc])
-        self.unet = UNet2d(pc, cfg.channels, cfg.norm)
+        self.window_mlp = mlp([WINDOW_FEATURES, wc, wc]) if wc > 0 else None
+        self.unet = UNet2d(pc + wc, cfg.channels, cfg.norm)
         self.head = mlp(
             [pc + self.unet.out_channels, cfg.head_channels, num_classes - 1], last_relu=False
         )
@@ -103,7 +127,26 @@ class BevUNetBackbone(nn.Module):
         )
         return (inp.point_batch * g + ij[:, 1]) * g + ij[:, 0]
 
-    def forward(self, inp: NetInput, enc: torch.Tensor) -> torch.Tensor:
+    def _window_grid(self, inp: NetInput) -> torch.Tensor:
+        """(B * G * G, window_channels) max-pooled features of the window points in each
+        cell (zeros where none); points outside the grid (and the sentinel) are left out."""
+        assert self.window_mlp is not None
+        cfg, g = self.cfg, self.cfg.grid
+        xyz = inp.window_xyz
+        ij = torch.floor((xyz[:, :2] + cfg.extent) / cfg.cell_size).long()
+        inside = (inp.window_batch >= 0) & (ij >= 0).all(dim=1) & (ij < g).all(dim=1)
+        xyz, ij, feat = xyz[inside], ij[inside], inp.window_feat[inside]
+        cells = (inp.window_batch[inside] * g + ij[:, 1]) * g + ij[:, 0]
+        s = xyz / cfg.position_scale
+        t = feat[:, :1]
+        raw = torch.cat([s, feat[:, 1:2], s[:, :2].norm(dim=1, keepdim=True), t, t.abs()], dim=1)
+        f = self.window_mlp(raw)
+        out: torch.Tensor = f.new_zeros(inp.batch_size * g * g, f.shape[1])
+        return out.scatter_reduce(0, cells[:, None].expand_as(f), f, "amax", include_self=False)
+
+    def bev_features(self, inp: NetInput, enc: torch.Tensor) -> BevFeatures:
+        """The U-Net's output grid, every reference point's cell and point feature (see
+        :class:`BevFeatures`); ``enc``: (R, C) encoder features of the reference voxels."""
         pts = inp.points
         # Metres -> tens of metres, so the MLP's inputs are O(1) like the intensity.
         xyz = pts[:, :3] / self.cfg.position_scale
@@ -115,7 +158,14 @@ class BevUNetBackbone(nn.Module):
         bev = bev.scatter_reduce(
             0, cells[:, None].expand_as(f), f, reduce="amax", include_self=False
         )
+        if self.window_mlp is not None:
+            bev = torch.cat([bev, self._window_grid(inp)], dim=1)
         grid = bev.view(b, g, g, -1).permute(0, 3, 1, 2).contiguous()
-        out = self.unet(grid).permute(0, 2, 3, 1).reshape(b * g * g, -1)
-        logits = self.head[1:](_split_linear(self.head[0], f, out, cells))
+        return BevFeatures(grid=self.unet(grid), cells=cells, point=f)
+
+    def forward(self, inp: NetInput, enc: torch.Tensor) -> torch.Tensor:
+        feats = self.bev_features(inp, enc)
+        b, g = inp.batch_size, self.cfg.grid
+        out = feats.grid.permute(0, 2, 3, 1).reshape(b * g * g, -1)
+        logits = self.head[1:](_split_linear(self.head[0], feats.point, out, feats.cells))
         return torch.cat([logits.new_full((logits.shape[0], 1), IGNORE_LOGIT), logits], dim=1)

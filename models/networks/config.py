@@ -66,6 +66,13 @@ class BackboneConfig(BaseModel):
         (24, 32, 48), min_length=1, description="U-Net widths per level."
     )
     head_channels: int = Field(32, ge=4, description="Hidden width of the point head.")
+    window_channels: int = Field(
+        16,
+        ge=0,
+        description="Width of the window-point MLP whose features of every window point "
+        "(moved into the reference frame, time offset as a feature) are max-pooled into the "
+        "BEV grid beside the reference scan's; 0: the grid sees the reference scan only.",
+    )
     norm: Literal["group", "batch", "none"] = Field("group", description="U-Net normalisation.")
     position_scale: float = Field(10.0, gt=0, description="Point xyz are divided by this (m).")
 
@@ -115,7 +122,10 @@ def saved_network_doc(doc: dict[str, Any]) -> dict[str, Any]:
 
     ``doc``: the saved ``NetworkConfig`` as a dict. Networks saved before
     ``EncoderConfig.scan_period`` existed measured the radius gap in frames; they get
-    ``scan_period=None`` so that they see the neighbourhoods they were trained on."""
+    ``scan_period=None`` so that they see the neighbourhoods they were trained on. Networks
+    saved before ``BackboneConfig.window_channels`` had no window branch: they get 0."""
     encoder = dict(doc.get("encoder") or {})
     encoder.setdefault("scan_period", None)
-    return {**doc, "encoder": encoder}
+    backbone = dict(doc.get("backbone") or {})
+    backbone.setdefault("window_channels", 0)
+    return {**doc, "encoder": encoder, "backbone": backbone}

@@ -18,7 +18,8 @@ class NetInput:
     ``ref_xyz``: (R, 3) float32 voxel reference points; ``nbr_idx``: (R, S) int64 neighbour
     rows into ``window_xyz`` (``S`` = frames x k, sentinel ``M`` = none);
     ``points``: (N, 4) float32 reference-scan points x, y, z (m), intensity;
-    ``point_to_ref``: (N,) int64 row of ``ref_xyz``; ``point_batch``: (N,) int64 sample id.
+    ``point_to_ref``: (N,) int64 row of ``ref_xyz``; ``point_batch``: (N,) int64 sample id;
+    ``window_batch``: (M + 1,) int64 sample id of every window point (-1 for the sentinel).
     """
 
     window_xyz: torch.Tensor
@@ -28,6 +29,7 @@ class NetInput:
     points: torch.Tensor
     point_to_ref: torch.Tensor
     point_batch: torch.Tensor
+    window_batch: torch.Tensor
     batch_size: int
 
     def to(self, device: torch.device | str) -> NetInput:

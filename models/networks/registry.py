@@ -28,6 +28,13 @@ class ConcordSegNet(nn.Module):
         out: torch.Tensor = self.backbone(inp, self.encoder(inp))
         return out
 
+    def bev(self, inp: NetInput) -> torch.Tensor:
+        """(B, C, G, G) BEV feature map of the backbone's U-Net (for other heads, e.g.
+        detection); see :meth:`BevUNetBackbone.bev_features` for the cell geometry."""
+        assert isinstance(self.backbone, BevUNetBackbone)
+        grid: torch.Tensor = self.backbone.bev_features(inp, self.encoder(inp)).grid
+        return grid
+
 
 def _bev_unet(cfg: NetworkConfig, enc_channels: int) -> nn.Module:
     return BevUNetBackbone(cfg.backbone, enc_channels, cfg.num_classes)

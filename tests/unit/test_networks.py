@@ -136,3 +136,62 @@ def test_select_offsets_equals_preparing_the_narrow_window() -> None:
     assert torch.allclose(a, b, atol=1e-6)
     with pytest.raises(ValueError, match="offsets"):
         select_offsets(own, narrow, wide)
+
+
+def _far_frame(w: Window, xy: tuple[float, float]) -> Window:
+    """``w`` with one more past point at ``xy`` (beyond every neighbour radius)."""
+    pt = np.array([[xy[0], xy[1], 0.5, 0.7]], np.float32)
+    t = np.concatenate([w.t, np.array([-1], np.int16)])
+    return Window(
+        0, np.concatenate([w.points, pt]), t, t.astype(np.int32), None, np.zeros(len(t), bool)
+    )
+
+
+def test_window_points_enter_the_bev_grid() -> None:
+    """A past point no reference voxel has as a neighbour still changes a teacher's grid
+    (its cell's features) unless the window branch is off; outside the grid it is left out."""
+    rng = np.random.default_rng(4)
+    w = _window(rng, 200, (-1, 0))
+    w.points[:, :2] = np.clip(w.points[:, :2], -6, 6)  # everything near the sensor
+    far = _far_frame(w, (18.0, -18.0))
+    outside = _far_frame(w, (40.0, 3.0))  # beyond the 24 m extent
+    cfg = tiny_network(past=1, future=0)
+    for channels, changes in ((16, True), (0, False)):
+        c = cfg.model_copy(
+            update={"backbone": cfg.backbone.model_copy(update={"window_channels": channels})}
+        )
+        torch.manual_seed(0)
+        net = build_network(c).eval()
+        with torch.no_grad():
+            base = net.bev(collate([prepare_window(w, c)]).inp)
+            seen = net.bev(collate([prepare_window(far, c)]).inp)
+            left_out = net.bev(collate([prepare_window(outside, c)]).inp)
+        g = c.backbone.grid
+        assert base.shape == (1, c.backbone.channels[0], g, g)
+        assert (not torch.allclose(base, seen)) is changes
+        assert torch.allclose(base, left_out)
+
+
+def test_window_branch_features_and_batches() -> None:
+    """Batched windows keep their window points apart; the window MLP reads t and |t|."""
+    rng = np.random.default_rng(5)
+    cfg = tiny_network(past=1, future=1)
+    net = build_network(cfg).eval()
+    assert net.backbone.window_mlp[0].in_features == 7
+    a = prepare_window(_window(rng, 150), cfg)
+    b = prepare_window(_window(rng, 120), cfg)
+    batch = collate([a, b]).inp
+    assert batch.window_batch.shape == (len(a.window_xyz) + len(b.window_xyz) + 1,)
+    assert batch.window_batch[-1] == -1 and (batch.window_batch[: len(a.window_xyz)] == 0).all()
+    with torch.no_grad():
+        assert torch.allclose(net.bev(batch)[1:], net.bev(collate([b]).inp), atol=1e-5)
+
+
+def test_networks_saved_before_the_window_branch_load_without_it() -> None:
+    from models.networks.config import saved_network_doc
+
+    doc = tiny_network(past=1, future=1).model_dump()
+    del doc["backbone"]["window_channels"]
+    cfg = NetworkConfig.model_validate(saved_network_doc(doc))
+    assert cfg.backbone.window_channels == 0
+    assert build_network(cfg).backbone.window_mlp is None
