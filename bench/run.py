@@ -1,6 +1,10 @@
 """``python -m bench.run [--quick]``: the segmentation benchmark (``make bench-quick`` /
 ``make bench``). Results: ``bench/results/segmentation[-quick].{json,md,png}``.
 
+``--world-seed N`` reruns the whole protocol on another world (data, split, everything);
+its results go to ``bench/results/experiments/<scale>-world-N.*`` so the committed default
+world's results stay (the default world seed is ``DEFAULT_WORLD_SEED``).
+
 ``--experiment NAME --set FIELD=VALUE ...`` runs the full scale with ``Scale`` fields
 changed (e.g. ``--set teacher_views=8``, ``--set train_sequences=6 --set frames=15``) and
 writes ``bench/results/experiments/NAME.*`` instead; ``--work`` then defaults to
@@ -16,7 +20,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from bench.segmentation import FULL, QUICK, RESULTS, Scale, run
+from bench.segmentation import DEFAULT_WORLD_SEED, FULL, QUICK, RESULTS, Scale, run
 
 
 def overrides(pairs: list[str]) -> dict[str, Any]:
@@ -40,6 +44,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="~5 minute version")
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (data, checkpoints)")
     ap.add_argument("--experiment", default=None, help="name of an experiment (full scale)")
+    ap.add_argument(
+        "--world-seed",
+        type=int,
+        default=DEFAULT_WORLD_SEED,
+        help=f"seed of the synthetic world (default {DEFAULT_WORLD_SEED})",
+    )
     ap.add_argument("--set", action="append", default=[], help="FIELD=VALUE of Scale")
     # 1 thread: on 2 shared cores, 2 torch threads per process thrash (measured 2-3x slower).
     ap.add_argument("--threads", type=int, default=1)
@@ -59,6 +69,11 @@ def main() -> None:
             dataclasses.replace(FULL, name=args.experiment, **over),
             RESULTS / "experiments",
         )
+    if args.world_seed != DEFAULT_WORLD_SEED:
+        scale = dataclasses.replace(
+            scale, seed=args.world_seed, name=f"{scale.name}-world-{args.world_seed}"
+        )
+        results = RESULTS / "experiments"
     work = args.work or Path("bench") / "cache" / scale.name
     doc = run(scale, work, threads=args.threads, processes=args.processes, results=results)
     print(

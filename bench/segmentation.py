@@ -13,6 +13,7 @@ truth exists in the synthetic world but is never used for training).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import hashlib
 import json
@@ -31,7 +32,10 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from bench.drive_split import labeled_drives
+from bench.intervals import bootstrap
 from models.atomic import atomic_write_text
+from models.calibration_metrics import expected_calibration_error
 from models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from models.class_balance import ClassWeighting, label_counts
 from models.classmap import ClassMap
@@ -42,12 +46,13 @@ from models.metrics import (
     PrecisionCoverage,
     SegmentationEvaluator,
     confusion_matrix,
+    iou,
     precision_coverage,
 )
 from models.networks.config import BackboneConfig, EncoderConfig, NetworkConfig
 from models.networks.registry import build_network, count_parameters
 from models.sequence import Sequence, find_sequences
-from models.splits import make_split
+from models.splits import Split, make_split
 from models.synth.config import SynthConfig
 from models.synth.generate import generate_dataset
 from models.theta_choice import lowest_theta_at_precision
@@ -130,40 +135,57 @@ class Scale:
     single_scan_backbone: dict[str, Any] = field(default_factory=dict)
     # Per-class cross-entropy weights of every model (TrainConfig.class_weighting).
     class_weighting: ClassWeighting = "none"
+    # The labeled split: "drives" labels ceil(labeled_fraction * D) whole training drives,
+    # drawn by the world seed and redrawn until every class the drives hold has labeled
+    # points (bench.drive_split); "first_frames": the first frames of every drive.
+    split: str = "drives"
+    # Replicates: the whole pipeline (teachers, pseudo-labels, S_20, students, oracle)
+    # once per seed r; teachers use their seeds + 10 r, the single-scan models seed r.
+    # Every reported number is pooled over the replicates, with 95 % bootstrap intervals
+    # over test drives and replicates (bench.intervals).
+    seeds: tuple[int, ...] = (0,)
+    # Offset of the teachers' seeds in the replicate being run (set by run()).
+    teacher_seed_offset: int = 0
 
 
 # The world loses 30 % of returns at random (SynthConfig.dropout, default 0.05): at the
 # default a single scan is so complete that, trained to 2,160 steps, S_20 matched every
 # teacher and there was nothing for pseudo-labels to teach (docs/ENGINE.md, item 11).
-WORLD: dict[str, Any] = {"dropout": 0.3}
+# Every drive draws its own street, materials, objects and mounting (SynthConfig.diverse,
+# models/synth/variation.py; docs/benchmark.md).
+WORLD: dict[str, Any] = {"dropout": 0.3, "diverse": True}
+# The world seed of the committed results (python -m bench.run --world-seed N: another).
+DEFAULT_WORLD_SEED = 7
 
 QUICK = Scale(
     "segmentation-quick",
+    10,
     2,
-    1,
-    1,
-    20,
+    4,
+    6,
     16,
     256,
     steps=40,
-    eval_frames=12,
+    eval_frames=6,
     val_frames=6,
     theta_min_points=50,
-    single_scan_seeds=(0, 1),
+    seeds=(0, 1),
     synth=WORLD,
 )
+# Many short distinct drives (docs/benchmark.md): 40 training drives of 1 s (8 labeled),
+# 6 validation drives (every choice), 12 test drives (computed once, never used to choose).
 FULL = Scale(
     "segmentation",
-    3,
-    1,
-    4,
-    30,
+    40,
+    6,
+    12,
+    10,
     16,
     256,
     steps=2160,
-    eval_frames=30,
-    val_frames=15,
-    single_scan_seeds=(0, 1, 2),
+    eval_frames=10,
+    val_frames=30,
+    seeds=(0, 1),
     synth=WORLD,
 )
 
@@ -387,6 +409,75 @@ def unlabeled_miou(
 def frames_of(data: Path) -> list[tuple[Sequence, int]]:
     """Every ``(sequence, frame index)`` of the dataset folder ``data``."""
     return [(seq, i) for seq in find_sequences(data) for i in range(len(seq))]
+
+
+def evaluate_drives(pred: Predictor, data: Path, classmap: ClassMap) -> np.ndarray:
+    """(D, K, K) int64 confusion matrix of one network per drive (sequence) of ``data``,
+    rows = prediction: the unit the bootstrap intervals resample."""
+    out = []
+    for seq in find_sequences(data):
+        ev = SegmentationEvaluator(classmap.num_classes, classmap.ignore)
+        for i in range(len(seq)):
+            ev.add(pred.predict_probs(seq, i).argmax(1), classmap.to_train(gt_labels(seq, i)))
+        out.append(ev.conf)
+    return np.stack(out)
+
+
+def confusion_result(conf: np.ndarray, classmap: ClassMap) -> dict[str, Any]:
+    """``miou`` and per-class ``iou`` of one (K, K) confusion matrix."""
+    return iou(conf, classmap.ignore, classmap.class_names).to_dict()
+
+
+def drive_class_counts(seqs: list[Sequence], classmap: ClassMap) -> np.ndarray:
+    """(D, K) int64 ground-truth points per drive and training id."""
+    return np.stack(
+        [
+            label_counts(
+                (classmap.to_train(gt_labels(q, i)) for i in range(len(q))), classmap.num_classes
+            )
+            for q in seqs
+        ]
+    )
+
+
+def protocol_split(
+    train_seqs: list[Sequence], scale: Scale, classmap: ClassMap
+) -> tuple[Split, dict[str, Any]]:
+    """D^l / D^u of ``scale.split`` and what was drawn (labeled drives, attempt)."""
+    if scale.split == "first_frames":
+        return make_split(train_seqs, scale.labeled_fraction, classmap=classmap), {
+            "rule": "first frames of every drive"
+        }
+    if scale.split != "drives":
+        raise ValueError(f"split must be 'drives' or 'first_frames', got {scale.split!r}")
+    counts = drive_class_counts(train_seqs, classmap)
+    pick, attempt = labeled_drives(
+        counts, scale.labeled_fraction, scale.seed, list(classmap.evaluated_ids)
+    )
+    frames = {train_seqs[d].name: list(range(len(train_seqs[d]))) for d in pick}
+    split = make_split(train_seqs, frames=frames, classmap=classmap)
+    return split, {
+        "rule": f"ceil({scale.labeled_fraction} x {len(train_seqs)}) whole drives drawn by "
+        f"the world seed {scale.seed}, redrawn until every class the training drives hold "
+        "has labeled points",
+        "labeled_drives": [train_seqs[d].name for d in pick],
+        "attempt": attempt,
+    }
+
+
+def pseudo_label_ece(
+    pls: dict[tuple[str, int], PseudoLabels],
+    gts: dict[tuple[str, int], np.ndarray],
+    bins: int = 15,
+) -> float:
+    """ECE (``bins`` bins) of the unthresholded confidence ``c`` against pseudo-label
+    correctness over every point with a non-ignored ground truth."""
+    keys = sorted(pls)
+    gt = np.concatenate([gts[k] for k in keys])
+    lab = np.concatenate([pls[k].label for k in keys])
+    conf = np.concatenate([pls[k].confidence for k in keys])
+    keep = gt != IGNORE_ID
+    return expected_calibration_error(np.clip(conf[keep], 0, 1), lab[keep] == gt[keep], bins)
 
 
 def evaluate(pred: Predictor, data: Path, classmap: ClassMap) -> dict[str, Any]:
@@ -711,28 +802,31 @@ def speed_at_scale(checkpoints: list[Path], scale: Scale, work: Path) -> dict[st
     return res
 
 
-def run(
+@dataclass(frozen=True)
+class Replicate:
+    """One replicate's result document and its test confusions per model, (D, K, K)."""
+
+    doc: dict[str, Any]
+    test_conf: dict[str, np.ndarray]
+
+
+def run_replicate(
     scale: Scale,
     work: Path,
-    threads: int = 2,
+    data: dict[str, Path],
+    timer: Timer,
     processes: int = 2,
-    log: Callable[[str], None] = print,
-    results: Path = RESULTS,
-) -> dict[str, Any]:
-    """Run the protocol at ``scale``; returns the result document (also written to results/).
-
-    ``processes`` independent trainings run at a time (one torch thread each)."""
-    torch.set_num_threads(threads)
+    measure_speed: bool = True,
+) -> Replicate:
+    """The protocol once, with the teachers' seeds offset by ``scale.teacher_seed_offset``
+    and the single-scan models' seeds ``scale.single_scan_seeds``; trainings cached in
+    ``work``. Validation makes every choice; the test drives are scored once at the end."""
     t_start = time.perf_counter()
-    timer = Timer()
     work.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    data = ensure_data(work / "data", scale)
-    timer.add("synth", time.perf_counter() - t0)
     cm = ClassMap.builtin()
     K = cm.num_classes
     train_seqs = find_sequences(data["train"])
-    split = make_split(train_seqs, scale.labeled_fraction, classmap=cm)
+    split, split_info = protocol_split(train_seqs, scale, cm)
     val = validation_frames(data["val"], scale.val_frames)
     dkey = data_key(data)
     base = base_config(scale, K)
@@ -756,8 +850,16 @@ def run(
         # the concordance's teachers are independent trainings (seeds 1, 2, 0: no shared
         # initialisation or data order, whose correlated errors would read as agreement);
         # T_{-3:3} seed 0 is also the first member of the same-range ensemble
-        *(Job(f"teacher_{n}", teacher(n, n % 3), split.labeled, dkey) for n in (1, 2, 3)),
-        *(Job(f"teacher_3_seed{s}", teacher(3, s), split.labeled, dkey) for s in (1, 2)),
+        *(
+            Job(f"teacher_{n}", teacher(n, n % 3 + scale.teacher_seed_offset), split.labeled, dkey)
+            for n in (1, 2, 3)
+        ),
+        *(
+            Job(
+                f"teacher_3_seed{s}", teacher(3, s + scale.teacher_seed_offset), split.labeled, dkey
+            )
+            for s in (1, 2)
+        ),
         *(
             Job(f"{name}{seed_suffix(s)}", single_scan(refs, s), refs, dkey)
             for s in seeds
@@ -824,10 +926,12 @@ def run(
         paper = collect_pseudo(teachers, ct_index, split.unlabeled, cm, scale.lam, None)
         q = pl_quality(paper["concordance"], gts, th_paper, cm)
         quality[f"concordance_lambda_{scale.lam}"] = q
+    ece = {"calibrated_teachers": pseudo_label_ece(pls["concordance"], gts)}
     if scale.calibrate:  # ablation: the same rules on the raw (uncalibrated) probabilities
         raw = {"concordance": [_raw(t) for t in conc], "ensemble": [_raw(t) for t in ens]}
         val_raw = collect_pseudo(raw, ct_index, val, cm, best_lam, None)
         unl_raw = collect_pseudo(raw, ct_index, split.unlabeled, cm, best_lam, None)
+        ece["raw_teachers"] = pseudo_label_ece(unl_raw["concordance"], gts)
         for m in ("concordance", "ct"):
             curve = pl_quality(val_raw[m], val_gt, scale.theta, cm)["curve"]
             th_raw = choose_theta(curve, scale.target_precision)
@@ -886,23 +990,30 @@ def run(
     miou: dict[str, float] = {}
     class_iou: dict[str, dict[str, float]] = {}
     t0 = time.perf_counter()
-    test_points = test_scans = 0
+    test_frames = frames_of(data["test"])
+    test_scans = len(test_frames)
+    test_points = sum(q.point_count(i) for q, i in test_frames)
+    # the sealed test: every choice above was made on validation; scored here, once
+    test_conf: dict[str, np.ndarray] = {}
     for name, pred in models.items():
-        res = evaluate(pred, data["test"], cm)
+        test_conf[name] = evaluate_drives(pred, data["test"], cm)
+        res = confusion_result(test_conf[name].sum(axis=0), cm)
         miou[name], class_iou[name] = res["miou"], res["iou"]
-        test_points, test_scans = res["points"], res["scans"]
     per_seed = pool_seeds(miou, seeds)
     pool_class_iou(class_iou, seeds)
     t1 = time.perf_counter()
     unlabeled = unlabeled_miou(models, split.unlabeled, seeds, cm)
     timer.add("evaluate_unlabeled", time.perf_counter() - t1, scans=len(split.unlabeled))
-    ev = SegmentationEvaluator(K, cm.ignore)
+    ens_conf = []
     for seq in find_sequences(data["test"]):
+        ev = SegmentationEvaluator(K, cm.ignore)
         for i in range(len(seq)):
             w = seq.window(i, 3, 3)
             probs = np.mean([t.predict_window(w) for t in ens_pred], axis=0)
             ev.add(probs.argmax(1), cm.to_train(gt_labels(seq, i)))
-    ens_res = ev.result(cm)
+        ens_conf.append(ev.conf)
+    test_conf["ensemble"] = np.stack(ens_conf)
+    ens_res = confusion_result(test_conf["ensemble"].sum(axis=0), cm)
     miou["ensemble"], class_iou["ensemble"] = ens_res["miou"], ens_res["iou"]
     points = {
         "labeled": class_points(ground_truth(split.labeled, cm).values(), cm),
@@ -928,14 +1039,16 @@ def run(
         c > e
         for c, e in zip(per_seed["student_concordance"], per_seed["student_ensemble"], strict=True)
     )
-    speed = speed_at_scale(
-        [work / "teacher_1.pt", work / "teacher_2.pt", work / "teacher_3.pt"], scale, work
-    )
-    timer.add(
-        "pseudo_label_speed_120k",
-        speed["seconds"],
-        **{k: v for k, v in speed.items() if k != "seconds"},
-    )
+    speed: dict[str, Any] = {"scans_per_s": float("nan")}
+    if measure_speed:
+        speed = speed_at_scale(
+            [work / "teacher_1.pt", work / "teacher_2.pt", work / "teacher_3.pt"], scale, work
+        )
+        timer.add(
+            "pseudo_label_speed_120k",
+            speed["seconds"],
+            **{k: v for k, v in speed.items() if k != "seconds"},
+        )
 
     t3_net = with_window(base, 3, 3).network
     net = build_network(t3_net)
@@ -996,6 +1109,7 @@ def run(
             ),
             "synth_overrides": scale.synth,
             "absent_classes": split.absent_classes,
+            "split": split_info,
             "students": "S_{0:0} (single scan)",
             "single_scan_miou": f"mean over {len(seeds)} seeds (miou_per_seed)",
             "ct_teacher": f"teacher_{ct_index + 1}",
@@ -1015,6 +1129,11 @@ def run(
         # per ground-truth class on D^u: kept by theta, pseudo-labeled right, precision
         "pseudo_labels_per_class": {m: quality[m]["per_class"] for m in PL_METHODS},
         "pseudo_label_curves": {m: q["curve"] for m, q in quality.items()},
+        "ece": {k: round(v, 4) for k, v in ece.items()},
+        "final_loss": {
+            k: round(float(v.checkpoint.metrics["loss"][-1]), 4) for k, v in trained.items()
+        }
+        | {j.name: round(float(ckpts[j.name].metrics["loss"][-1]), 4) for j in student_jobs},
         "gap_closure": round(gap, 4),
         "gap_closure_per_seed": [round(g, 4) for g in gap_per_seed],
         "seeds_student_concordance_beats_student_ensemble": f"{wins}/{len(seeds)}",
@@ -1035,7 +1154,7 @@ def run(
         },
         "machine": {
             "cpus": os.cpu_count(),
-            "torch_threads": threads,
+            "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(),
             "torch": torch.__version__,
         },
@@ -1043,10 +1162,150 @@ def run(
     }
     # diagnostic beside the floor (which stays the all-class gap closure above)
     doc["gap_closure_represented_classes"] = represented_summary(doc)
+    doc["_quality"] = quality  # for the plot; dropped before writing
+    return Replicate(doc, test_conf)
+
+
+# Student-vs-student (and vs S_20) differences with intervals.
+DIFFERENCES = (
+    ("student_concordance", "student_ensemble"),
+    ("student_concordance", "student_ct"),
+    ("student_concordance", "supervised_20"),
+    ("student_ct", "student_ensemble"),
+    ("oracle", "supervised_20"),
+)
+
+
+def replicate_scale(scale: Scale, seed: int) -> Scale:
+    """``scale`` for the replicate of ``seed``: teachers' seeds + 10 seed, single-scan
+    models seed ``seed``."""
+    return dataclasses.replace(scale, single_scan_seeds=(seed,), teacher_seed_offset=10 * seed)
+
+
+def _mean_tree(values: list[Any]) -> Any:
+    """Element-wise mean of equally shaped JSON trees of numbers (other leaves: the first)."""
+    first = values[0]
+    if isinstance(first, dict):
+        return {k: _mean_tree([v[k] for v in values]) for k in first}
+    numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    return round(float(np.mean(values)), 4) if numbers else first
+
+
+def pool_replicates(reps: list[Replicate], seeds: tuple[int, ...], cm: ClassMap) -> dict[str, Any]:
+    """One result document from the replicates: means over them (the gap closure from the
+    pooled means), per-replicate values, and 95 % bootstrap intervals over test drives and
+    replicates (``ci``)."""
+    docs = [r.doc for r in reps]
+    doc = copy.deepcopy({k: v for k, v in docs[0].items() if not k.startswith("_")})
+    models = list(docs[0]["miou"])
+    doc["miou"] = {m: round(float(np.mean([d["miou"][m] for d in docs])), 4) for m in models}
+    doc["miou_per_seed"] = {m: [d["miou"][m] for d in docs] for m in models}
+    doc["iou_per_class"] = _mean_tree([d["iou_per_class"] for d in docs])
+    unl = [
+        {k: v for k, v in d["miou_unlabeled"].items() if not k.endswith("per_seed")} for d in docs
+    ]
+    doc["miou_unlabeled"] = _mean_tree(unl) | {"per_seed": unl}
+    for key in ("pseudo_labels", "pseudo_labels_global_theta", "pseudo_labels_per_class"):
+        doc[key] = _mean_tree([d[key] for d in docs])
+    doc["pseudo_labels_per_seed"] = [d["pseudo_labels"] for d in docs]
+    doc["ece"] = _mean_tree([d["ece"] for d in docs]) | {"per_seed": [d["ece"] for d in docs]}
+    doc["final_loss"] = {m: [d["final_loss"].get(m) for d in docs] for m in docs[0]["final_loss"]}
+    conf = {m: np.stack([r.test_conf[m] for r in reps]) for m in reps[0].test_conf}
+    doc["ci"] = bootstrap(
+        conf,
+        cm.ignore,
+        differences=DIFFERENCES,
+        gap=("student_concordance", "supervised_20", "oracle"),
+    )
+    m = doc["miou"]
+    doc["gap_closure"] = round(
+        _gap_closure(m["student_concordance"], m["supervised_20"], m["oracle"]), 4
+    )
+    doc["gap_closure_per_seed"] = [d["gap_closure"] for d in docs]
+    wins = sum(d["miou"]["student_concordance"] > d["miou"]["student_ensemble"] for d in docs)
+    doc["seeds_student_concordance_beats_student_ensemble"] = f"{wins}/{len(docs)}"
+    p = doc["protocol"]
+    p["seeds"] = list(seeds)
+    p["single_scan_seeds"] = list(seeds)
+    p["teacher_seeds"] = "per replicate r: T1 1 + 10 r, T2 2 + 10 r, T3 10 r; E^{3,3,3} adds 1, 2"
+    p["single_scan_miou"] = f"mean over {len(seeds)} replicates (miou_per_seed)"
+    p["theta"] = [d["protocol"]["theta"] for d in docs]
+    p["lambda"] = [d["protocol"]["lambda"] for d in docs]
+    p["temperatures"] = [d["protocol"]["temperatures"] for d in docs]
+    p["sealed_test"] = (
+        "theta, lambda, the CT teacher, the teachers' temperatures and every Scale setting "
+        "are chosen on the validation drives; the test drives are scored once per run, "
+        "after every training, and never feed a choice"
+    )
+    doc["throughput"] = {}
+    for i, d in enumerate(docs):
+        doc["throughput"] |= {
+            (k if i == 0 else f"rep{seeds[i]}/{k}"): v for k, v in d["throughput"].items()
+        }
+    doc["total_seconds"] = round(sum(d["total_seconds"] for d in docs), 1)
+    ci = doc["ci"]
+    diff = ci["difference"]
+    doc["floors"] = {
+        **docs[0]["floors"],
+        "concordance_beats_ct_at_equal_coverage": bool(
+            doc["pseudo_labels"]["concordance"]["precision_at_concordance_coverage"]
+            > doc["pseudo_labels"]["ct"]["precision_at_concordance_coverage"]
+        ),
+        "student_concordance_beats_student_ensemble": bool(
+            m["student_concordance"] > m["student_ensemble"]
+        ),
+        "student_concordance_beats_student_ensemble_lower_95": bool(
+            diff["student_concordance - student_ensemble"][1] > 0
+        ),
+        "student_concordance_beats_supervised_20": bool(
+            m["student_concordance"] > m["supervised_20"]
+        ),
+        "gap_closure_at_least_0.70": bool(doc["gap_closure"] >= 0.70),
+        "gap_closure_lower_95_at_least_0.70": bool(ci["gap_closure"][1] >= 0.70),
+        "ece_calibrated_at_most_0.05": bool(doc["ece"]["calibrated_teachers"] <= 0.05),
+    }
+    doc["gap_closure_represented_classes"] = represented_summary(doc)
+    return doc
+
+
+def run(
+    scale: Scale,
+    work: Path,
+    threads: int = 2,
+    processes: int = 2,
+    log: Callable[[str], None] = print,
+    results: Path = RESULTS,
+) -> dict[str, Any]:
+    """Run the protocol at ``scale``, once per replicate seed (``scale.seeds``), and pool;
+    returns the result document (also written to ``results/``).
+
+    ``processes`` independent trainings run at a time (one torch thread each); replicate
+    ``r``'s trainings are cached in ``work/rep{r}``, the data in ``work/data``."""
+    torch.set_num_threads(threads)
+    t_start = time.perf_counter()
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data = ensure_data(work / "data", scale)
+    synth_s = time.perf_counter() - t0
+    reps = []
+    for i, seed in enumerate(scale.seeds):
+        timer = Timer()
+        if i == 0:
+            timer.add("synth", synth_s)
+        rep = run_replicate(
+            replicate_scale(scale, seed), work / f"rep{seed}", data, timer, processes, i == 0
+        )
+        reps.append(rep)
+    cm = ClassMap.builtin()
+    doc = pool_replicates(reps, scale.seeds, cm)
+    doc["total_seconds"] = round(time.perf_counter() - t_start, 1)
+    doc["machine"]["torch_threads"] = threads
     results.mkdir(parents=True, exist_ok=True)
     atomic_write_text(results / f"{scale.name}.json", json.dumps(doc, indent=2) + "\n")
     plot(
-        results / f"{scale.name}.png", quality, f"Pseudo-labels on unlabeled frames ({scale.name})"
+        results / f"{scale.name}.png",
+        reps[0].doc["_quality"],
+        f"Pseudo-labels on unlabeled frames ({scale.name}, replicate {scale.seeds[0]})",
     )
     atomic_write_text(results / f"{scale.name}.md", markdown(doc))
     return doc
@@ -1072,6 +1331,71 @@ def _theta_text(theta: float | list[float]) -> str:
     if isinstance(theta, list):
         return f"per class {min(theta[1:])}-{max(theta[1:])}"
     return str(theta)
+
+
+def _interval(ci: list[float] | None) -> str:
+    """``[lo, hi]`` of a ``[value, lo, hi]`` interval ('' without one)."""
+    return f"[{ci[1]:.4f}, {ci[2]:.4f}]" if ci else ""
+
+
+def _ci_text(doc: dict[str, Any], model: str) -> str:
+    return _interval(doc.get("ci", {}).get("miou", {}).get(model))
+
+
+def _loss_text(doc: dict[str, Any], model: str) -> str:
+    """Final training losses of ``model`` (per seed; the ensemble: its members')."""
+    losses = doc.get("final_loss", {})
+    names = ["teacher_3", "teacher_3_seed1", "teacher_3_seed2"] if model == "ensemble" else [model]
+    found = [
+        v
+        for name in names
+        for k, vals in losses.items()
+        if k == name or (k.startswith(f"{name}_seed") and model != "ensemble")
+        for v in (vals if isinstance(vals, list) else [vals])
+        if v is not None
+    ]
+    return " / ".join(f"{v:.3f}" for v in found)
+
+
+def _difference_text(doc: dict[str, Any]) -> list[str]:
+    diff = doc.get("ci", {}).get("difference")
+    if not diff:
+        return []
+    ci = doc["ci"]
+    return [
+        f"Differences (paired bootstrap, {ci['draws']} draws over {ci['drives']} test drives "
+        f"and {ci['seeds']} seeds):",
+        "",
+        "| difference | mIoU | 95 % interval |",
+        "|---|---|---|",
+        *[f"| {k} | {v[0]:+.4f} | {_interval(v)} |" for k, v in diff.items()],
+        "",
+    ]
+
+
+def _ece_text(doc: dict[str, Any]) -> list[str]:
+    ece = doc.get("ece")
+    if not ece:
+        return []
+    raw = ece.get("raw_teachers")
+    return [
+        f"ECE (15 bins) of the concordance confidence c against pseudo-label correctness on "
+        f"D^u: {ece['calibrated_teachers']:.4f} with temperature-scaled teachers"
+        + (f", {raw:.4f} with the raw teachers" if raw is not None else "")
+        + ".",
+        "",
+    ]
+
+
+def _split_text(doc: dict[str, Any]) -> list[str]:
+    split = doc["protocol"].get("split")
+    if not split or "labeled_drives" not in split:
+        return []
+    return [
+        f"Labeled split: {split['rule']}; labeled drives {', '.join(split['labeled_drives'])}"
+        f" (draw {split['attempt']}).",
+        "",
+    ]
 
 
 def _seeds_text(values: list[float] | None) -> str:
@@ -1229,18 +1553,23 @@ def markdown(doc: dict[str, Any]) -> str:
         + _single_scan_network_text(doc.get("network", {}))
         + ".",
         "",
-        "| model | test mIoU | per seed |",
-        "|---|---|---|",
+        "| model | test mIoU | 95 % interval | per seed | final loss |",
+        "|---|---|---|---|---|",
         *[
-            f"| {k} | {v:.4f} | {_seeds_text(doc.get('miou_per_seed', {}).get(k))} |"
+            f"| {k} | {v:.4f} | {_ci_text(doc, k)} | "
+            f"{_seeds_text(doc.get('miou_per_seed', {}).get(k))} | {_loss_text(doc, k)} |"
             for k, v in doc["miou"].items()
         ],
         "",
-        f"Gap closure (S_concord - S_20) / (S_oracle - S_20): **{doc['gap_closure']:.3f}**"
+        f"Gap closure (S_concord - S_20) / (S_oracle - S_20) from the pooled means: "
+        f"**{doc['gap_closure']:.3f}** {_interval(doc.get('ci', {}).get('gap_closure'))}"
         f" (per seed: {_seeds_text(doc.get('gap_closure_per_seed'))}); concordance student "
         f"ahead of the ensemble student in "
         f"{doc.get('seeds_student_concordance_beats_student_ensemble', '?')} seeds",
         "",
+        *_difference_text(doc),
+        *_ece_text(doc),
+        *_split_text(doc),
         *_unlabeled_text(doc),
         *_represented_text(doc),
         *_class_table(doc),

@@ -31,6 +31,7 @@ from bench.segmentation import (
     ensure_data,
     evaluate_frames,
     frames_of,
+    protocol_split,
     single_scan_config,
     train_all,
     validation_frames,
@@ -42,7 +43,6 @@ from models.classmap import ClassMap
 from models.dataset import FrameRef
 from models.inference import Predictor
 from models.sequence import Sequence, find_sequences
-from models.splits import make_split
 
 OUT = RESULTS / "temporal-gain.json"
 
@@ -65,7 +65,7 @@ def measure(
     data = ensure_data(work / "data", sc)
     cm = ClassMap.builtin()
     train = find_sequences(data["train"])
-    split = make_split(train, sc.labeled_fraction, classmap=cm)
+    split, _ = protocol_split(train, sc, cm)
     val = validation_frames(data["val"], sc.val_frames)
     base = base_config(sc, cm.num_classes)
     teacher = with_window(base, 1, 1).model_copy(update={"seed": 1})

@@ -24,6 +24,9 @@ def test_measure_reports_both_models_and_their_difference(tmp_path: Path) -> Non
             eval_frames=3,
             val_frames=2,
             test_sequences=1,
+            train_sequences=5,
+            val_sequences=1,
+            split="first_frames",  # too tiny a world for a class-covering drive split
         )
     assert row["synth"] == {"dropout": 0.3} and row["steps"] == 2 and row["beams"] == 4
     assert row["points_per_scan"] > 0
@@ -35,6 +38,9 @@ def test_measure_reports_both_models_and_their_difference(tmp_path: Path) -> Non
         assert 0.0 <= row[extra]["test"] <= 1.0
     table = markdown({"tiny": row})
     # the world, then every Scale field the run changed (test_sequences is recorded always)
-    note = "`frames=5` `beams=4` `columns=32` `eval_frames=3` `val_frames=2`"
+    note = (
+        "`frames=5` `beams=4` `columns=32` `eval_frames=3` `val_frames=2` "
+        "`train_sequences=5` `val_sequences=1` `split=first_frames`"
+    )
     assert f'| tiny `{{"dropout": 0.3}}` {note} | 2 |' in table
     assert table.splitlines()[-1].endswith(f"| {row['oracle']['test']} |")

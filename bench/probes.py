@@ -1,0 +1,315 @@
+"""``python -m bench.probes learning-curve|teacher-lead [--steps N] [--world-seed N]``:
+cheap probes of the benchmark's world before a full ``make bench`` (docs/benchmark.md).
+
+- ``learning-curve``: S_{0:0} trained on every frame of 4, 8, 16 and all training drives
+  (the labeled drives first, so 8 of 40 is D^l), equal steps, scored on the validation
+  drives. Labels are scarce when 20 % -> 100 % of the drives gains >= 0.08 mIoU.
+- ``teacher-lead``: the teachers T_{-1:1}, T_{-2:2}, T_{-3:3} and S_20 scored on D^u, the
+  room (oracle - S_20) on the validation drives; the teachers must lead S_20 on D^u by
+  >= 0.6 x the room. Also the net correction on D^u: the share of points S_20 gets wrong
+  and the (unthresholded) concordance pseudo-labels get right, minus the reverse - the
+  ceiling of any student recipe that learns from them.
+
+Both use the full benchmark's world, split, networks and step budget
+(``bench.segmentation.FULL``) and share one training cache (the 8- and 40-drive models
+are S_20 and the oracle). Results: ``bench/results/probes/<probe>.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench.segmentation import (
+    DEFAULT_WORLD_SEED,
+    FULL,
+    RESULTS,
+    Job,
+    Scale,
+    base_config,
+    data_key,
+    ensure_data,
+    evaluate_frames,
+    frames_of,
+    gt_labels,
+    protocol_split,
+    train_all,
+    validation_frames,
+    with_steps,
+    with_window,
+)
+from models.atomic import atomic_write_text
+from models.classmap import ClassMap
+from models.concordance import IGNORE_ID
+from models.dataset import FrameRef
+from models.inference import Predictor, combine
+from models.sequence import Sequence, find_sequences
+
+OUT = RESULTS / "probes"
+CURVE_DRIVES = (4, 8, 16)  # and all training drives
+LEAD_FLOOR = 0.6
+CURVE_FLOOR = 0.08
+
+
+def _setup(scale: Scale, work: Path) -> dict[str, Any]:
+    data = ensure_data(work / "data", scale)
+    cm = ClassMap.builtin()
+    train = find_sequences(data["train"])
+    split, info = protocol_split(train, scale, cm)
+    val = validation_frames(data["val"], scale.val_frames)
+    return {"data": data, "cm": cm, "train": train, "split": split, "info": info, "val": val}
+
+
+def drive_order(train: list[Sequence], labeled: list[str], seed: int) -> list[Sequence]:
+    """The labeled drives (in name order), then the others in a seeded order."""
+    first = [q for q in train if q.name in labeled]
+    rest = [q for q in train if q.name not in labeled]
+    perm = np.random.default_rng([seed, 99]).permutation(len(rest))
+    return first + [rest[i] for i in perm]
+
+
+def curve_jobs(scale: Scale, ctx: dict[str, Any]) -> list[Job]:
+    """S_{0:0} on 4, 8, 16 and all drives (names ``drives_N``; 8 = D^l's drives)."""
+    cm, train = ctx["cm"], ctx["train"]
+    order = drive_order(train, ctx["info"].get("labeled_drives", []), scale.seed)
+    base = base_config(scale, cm.num_classes)
+    key = data_key(ctx["data"])
+    jobs = []
+    n_labeled = len(ctx["info"].get("labeled_drives", []))
+    for n in (*CURVE_DRIVES, len(train)):
+        drives = order[:n]
+        refs = [FrameRef(q.root, i) for q in drives for i in range(len(q))]
+        if n == n_labeled:  # exactly D^l, so the teacher-lead probe's S_20 is this model
+            refs = list(ctx["split"].labeled)
+        jobs.append(Job(f"drives_{n}", with_steps(base, refs, scale.steps), refs, key))
+    return jobs
+
+
+def learning_curve(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
+    ctx = _setup(scale, work)
+    t0 = time.perf_counter()
+    jobs = curve_jobs(scale, ctx)
+    ckpts = train_all(jobs, ctx["val"], work, processes)
+    val_frames = frames_of(ctx["data"]["val"])
+    rows = []
+    for j in jobs:
+        pred = Predictor(ckpts[j.name], device="cpu")
+        rows.append(
+            {
+                "drives": int(j.name.split("_")[1]),
+                "frames": len(j.refs),
+                "val_miou": round(float(evaluate_frames(pred, val_frames, ctx["cm"])["miou"]), 4),
+                "final_loss": round(float(ckpts[j.name].metrics["loss"][-1]), 4),
+                "train_seconds": round(float(ckpts[j.name].metrics["bench_train_seconds"]), 1),
+            }
+        )
+    n_lab = len(ctx["info"].get("labeled_drives", []))
+    at = {r["drives"]: r["val_miou"] for r in rows}
+    gain = at[len(ctx["train"])] - at.get(n_lab, float("nan"))
+    return {
+        "probe": "learning-curve",
+        "model": "S_{0:0}, seed 0, every frame of the first N drives (labeled drives first)",
+        "steps": scale.steps,
+        "scored_on": f"every frame of the {scale.val_sequences} validation drives",
+        "rows": rows,
+        "labeled_drives": n_lab,
+        "gain_20_to_100": round(gain, 4),
+        "floor": CURVE_FLOOR,
+        "floor_met": bool(gain >= CURVE_FLOOR),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def net_correction(s20: np.ndarray, pl: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """Shares of the points with a non-ignored ground truth: ``fixed`` (S_20 wrong, the
+    pseudo-label right), ``broken`` (the reverse) and ``net`` = fixed - broken. All (P,)
+    training ids."""
+    keep = gt != IGNORE_ID
+    s_ok, p_ok = s20[keep] == gt[keep], pl[keep] == gt[keep]
+    n = max(int(keep.sum()), 1)
+    fixed = float((~s_ok & p_ok).sum() / n)
+    broken = float((s_ok & ~p_ok).sum() / n)
+    return {"fixed": round(fixed, 4), "broken": round(broken, 4), "net": round(fixed - broken, 4)}
+
+
+def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
+    ctx = _setup(scale, work)
+    t0 = time.perf_counter()
+    cm, split = ctx["cm"], ctx["split"]
+    base = base_config(scale, cm.num_classes)
+    key = data_key(ctx["data"])
+    curve = {j.name: j for j in curve_jobs(scale, ctx)}
+    n_lab = len(ctx["info"]["labeled_drives"])
+    s20_job, oracle_job = curve[f"drives_{n_lab}"], curve[f"drives_{len(ctx['train'])}"]
+    teachers = [
+        Job(
+            f"teacher_{n}",
+            with_steps(
+                with_window(base, n, n).model_copy(update={"seed": n % 3}),
+                split.labeled,
+                scale.steps,
+            ),
+            split.labeled,
+            key,
+        )
+        for n in (1, 2, 3)
+    ]
+    jobs = [*teachers, s20_job, oracle_job]
+    ckpts = train_all(jobs, ctx["val"], work, processes)
+    preds = {j.name: Predictor(ckpts[j.name], device="cpu") for j in jobs}
+    seqs = {r.sequence: Sequence(r.sequence) for r in split.unlabeled}
+    unl = [(seqs[r.sequence], r.index) for r in split.unlabeled]
+    val_frames = frames_of(ctx["data"]["val"])
+    miou_u = {
+        n: round(float(evaluate_frames(preds[n], unl, cm)["miou"]), 4)
+        for n in (*(t.name for t in teachers), s20_job.name, oracle_job.name)
+    }
+    miou_v = {
+        n: round(float(evaluate_frames(preds[n], val_frames, cm)["miou"]), 4)
+        for n in (s20_job.name, oracle_job.name)
+    }
+    # pseudo-labels of D^u (unthresholded concordance, lambda 0.1) against S_20's argmax
+    conc = [preds[t.name] for t in teachers]
+    s20_all: list[np.ndarray] = []
+    pl_all: list[np.ndarray] = []
+    gt_all: list[np.ndarray] = []
+    t_all: list[list[np.ndarray]] = [[] for _ in conc]
+    for q, i in unl:
+        w = q.window(i, 3, 3)
+        probs = np.stack([t.predict_window(w) for t in conc])
+        pl_all.append(combine(probs, "concordance", 0.1, None).label)
+        for k in range(len(conc)):
+            t_all[k].append(probs[k].argmax(1))
+        s20_all.append(preds[s20_job.name].predict_probs(q, i).argmax(1))
+        gt_all.append(cm.to_train(gt_labels(q, i)))
+    s20, pl, gt = (np.concatenate(a) for a in (s20_all, pl_all, gt_all))
+    room_val = miou_v[oracle_job.name] - miou_v[s20_job.name]
+    s20_u = miou_u[s20_job.name]
+    leads = {t.name: round(miou_u[t.name] - s20_u, 4) for t in teachers}
+    pl_miou = evaluate_labels(pl, gt, cm)
+    return {
+        "probe": "teacher-lead",
+        "steps": scale.steps,
+        "miou_unlabeled": miou_u,
+        "miou_validation": miou_v,
+        "room_validation": round(room_val, 4),
+        "room_unlabeled": round(miou_u[oracle_job.name] - s20_u, 4),
+        "lead_unlabeled": leads,
+        "lead_over_room": {
+            k: round(v / room_val, 3) if room_val else None for k, v in leads.items()
+        },
+        "floor": f"lead >= {LEAD_FLOOR} x room (validation room)",
+        "floor_met": {
+            k: bool(room_val > 0 and v >= LEAD_FLOOR * room_val) for k, v in leads.items()
+        },
+        "concordance_pseudo_label_miou_unlabeled": round(pl_miou, 4),
+        "net_correction_concordance": net_correction(s20, pl, gt),
+        "net_correction_per_teacher": {
+            t.name: net_correction(s20, np.concatenate(t_all[k]), gt)
+            for k, t in enumerate(teachers)
+        },
+        "note": "S_20 = drives_8 (D^l), oracle = every training drive; the oracle's D^u score "
+        "is on frames it trained on, so the room is measured on validation",
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def evaluate_labels(pred: np.ndarray, gt: np.ndarray, cm: ClassMap) -> float:
+    """Official mIoU of (P,) predicted training ids against (P,) ground truth."""
+    from models.metrics import SegmentationEvaluator
+
+    ev = SegmentationEvaluator(cm.num_classes, cm.ignore)
+    ev.add(pred, gt)
+    return float(ev.iou().miou)
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    lines = [f"# probe: {doc['probe']}", "", f"`{doc['command']}` ({doc['load']})", ""]
+    if doc["probe"] == "learning-curve":
+        lines += [
+            f"S_{{0:0}} at {doc['steps']} steps, scored on {doc['scored_on']}.",
+            "",
+            "| training drives | frames | val mIoU | final loss | train s |",
+            "|---|---|---|---|---|",
+            *[
+                f"| {r['drives']} | {r['frames']} | {r['val_miou']:.4f} | {r['final_loss']:.3f} "
+                f"| {r['train_seconds']} |"
+                for r in doc["rows"]
+            ],
+            "",
+            f"Gain from the {doc['labeled_drives']} labeled drives (20 %) to all: "
+            f"**{doc['gain_20_to_100']:+.4f}** (floor +{doc['floor']}: "
+            f"{'met' if doc['floor_met'] else 'NOT met'}).",
+        ]
+    else:
+        lines += [
+            f"At {doc['steps']} steps. mIoU on D^u: "
+            + ", ".join(f"{k} {v:.4f}" for k, v in doc["miou_unlabeled"].items()),
+            "",
+            f"Room (oracle - S_20) on validation: {doc['room_validation']:+.4f} "
+            f"(on D^u, where the oracle trained: {doc['room_unlabeled']:+.4f}).",
+            "",
+            "| teacher | lead over S_20 on D^u | lead / room | floor 0.6 met | net correction |",
+            "|---|---|---|---|---|",
+            *[
+                f"| {k} | {v:+.4f} | {doc['lead_over_room'][k]} | "
+                f"{'yes' if doc['floor_met'][k] else 'NO'} | "
+                f"{doc['net_correction_per_teacher'][k]['net']:+.4f} |"
+                for k, v in doc["lead_unlabeled"].items()
+            ],
+            "",
+            f"Concordance pseudo-labels (unthresholded) on D^u: mIoU "
+            f"{doc['concordance_pseudo_label_miou_unlabeled']:.4f}; net correction "
+            f"{doc['net_correction_concordance']['net']:+.4f} (fixed "
+            f"{doc['net_correction_concordance']['fixed']:.4f}, broken "
+            f"{doc['net_correction_concordance']['broken']:.4f} of the D^u points).",
+            "",
+            doc["note"] + ".",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("probe", choices=("learning-curve", "teacher-lead"))
+    ap.add_argument("--steps", type=int, default=FULL.steps)
+    ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
+    ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument("--work", type=Path, default=Path("bench/cache/probes"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    scale = dataclasses.replace(FULL, steps=args.steps, seed=args.world_seed)
+    work = args.work / f"world-{args.world_seed}-steps-{args.steps}"
+    run = learning_curve if args.probe == "learning-curve" else teacher_lead
+    load0 = os.getloadavg()[0]
+    doc = run(scale, work, args.processes)
+    doc["command"] = (
+        f"python -m bench.probes {args.probe} --steps {args.steps} --world-seed {args.world_seed}"
+    )
+    doc["load"] = (
+        f"2 cores, load average {load0:.1f} at the start and {os.getloadavg()[0]:.1f} at the end"
+    )
+    doc["split"] = protocol_split(
+        find_sequences(work / "data" / "train"), scale, ClassMap.builtin()
+    )[1]
+    OUT.mkdir(parents=True, exist_ok=True)
+    name = (
+        args.probe
+        if args.world_seed == DEFAULT_WORLD_SEED
+        else f"{args.probe}-world-{args.world_seed}"
+    )
+    atomic_write_text(OUT / f"{name}.json", json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(OUT / f"{name}.md", markdown(doc))
+    print(json.dumps(doc, indent=2))
+
+
+if __name__ == "__main__":
+    main()
