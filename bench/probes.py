@@ -36,6 +36,7 @@ from bench.segmentation import (
     Scale,
     base_config,
     data_key,
+    drive_class_counts,
     ensure_data,
     evaluate_frames,
     frames_of,
@@ -57,6 +58,7 @@ OUT = RESULTS / "probes"
 CURVE_DRIVES = (4, 8, 16)  # and all training drives
 LEAD_FLOOR = 0.6
 CURVE_FLOOR = 0.08
+UNLABELED_STRIDE = 2
 
 
 def _setup(scale: Scale, work: Path) -> dict[str, Any]:
@@ -77,14 +79,15 @@ def drive_order(train: list[Sequence], labeled: list[str], seed: int) -> list[Se
 
 
 def curve_jobs(scale: Scale, ctx: dict[str, Any]) -> list[Job]:
-    """S_{0:0} on 4, 8, 16 and all drives (names ``drives_N``; 8 = D^l's drives)."""
+    """S_{0:0} on 4, 8, 16, the labeled (8 of 40) and all drives (names ``drives_N``)."""
     cm, train = ctx["cm"], ctx["train"]
     order = drive_order(train, ctx["info"].get("labeled_drives", []), scale.seed)
     base = base_config(scale, cm.num_classes)
     key = data_key(ctx["data"])
     jobs = []
     n_labeled = len(ctx["info"].get("labeled_drives", []))
-    for n in (*CURVE_DRIVES, len(train)):
+    sizes = sorted({*(n for n in CURVE_DRIVES if n < len(train)), n_labeled, len(train)})
+    for n in sizes:
         drives = order[:n]
         refs = [FrameRef(q.root, i) for q in drives for i in range(len(q))]
         if n == n_labeled:  # exactly D^l, so the teacher-lead probe's S_20 is this model
@@ -140,16 +143,12 @@ def net_correction(s20: np.ndarray, pl: np.ndarray, gt: np.ndarray) -> dict[str,
     return {"fixed": round(fixed, 4), "broken": round(broken, 4), "net": round(fixed - broken, 4)}
 
 
-def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
-    ctx = _setup(scale, work)
-    t0 = time.perf_counter()
-    cm, split = ctx["cm"], ctx["split"]
-    base = base_config(scale, cm.num_classes)
+def teacher_jobs(scale: Scale, ctx: dict[str, Any]) -> list[Job]:
+    """T_{-1:1}, T_{-2:2}, T_{-3:3} on D^l (seeds 1, 2, 0, as the benchmark's first replicate)."""
+    split = ctx["split"]
+    base = base_config(scale, ctx["cm"].num_classes)
     key = data_key(ctx["data"])
-    curve = {j.name: j for j in curve_jobs(scale, ctx)}
-    n_lab = len(ctx["info"]["labeled_drives"])
-    s20_job, oracle_job = curve[f"drives_{n_lab}"], curve[f"drives_{len(ctx['train'])}"]
-    teachers = [
+    return [
         Job(
             f"teacher_{n}",
             with_steps(
@@ -162,35 +161,46 @@ def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
         )
         for n in (1, 2, 3)
     ]
+
+
+def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
+    ctx = _setup(scale, work)
+    t0 = time.perf_counter()
+    cm, split = ctx["cm"], ctx["split"]
+    curve = {j.name: j for j in curve_jobs(scale, ctx)}
+    n_lab = len(ctx["info"]["labeled_drives"])
+    s20_job, oracle_job = curve[f"drives_{n_lab}"], curve[f"drives_{len(ctx['train'])}"]
+    teachers = teacher_jobs(scale, ctx)
     jobs = [*teachers, s20_job, oracle_job]
     ckpts = train_all(jobs, ctx["val"], work, processes)
     preds = {j.name: Predictor(ckpts[j.name], device="cpu") for j in jobs}
     seqs = {r.sequence: Sequence(r.sequence) for r in split.unlabeled}
-    unl = [(seqs[r.sequence], r.index) for r in split.unlabeled]
+    # every UNLABELED_STRIDE-th frame of D^u: neighbouring scans of a 1 s drive repeat
+    # each other, and the probe must stay cheap
+    unl = [(seqs[r.sequence], r.index) for r in split.unlabeled][::UNLABELED_STRIDE]
     val_frames = frames_of(ctx["data"]["val"])
-    miou_u = {
-        n: round(float(evaluate_frames(preds[n], unl, cm)["miou"]), 4)
-        for n in (*(t.name for t in teachers), s20_job.name, oracle_job.name)
-    }
     miou_v = {
         n: round(float(evaluate_frames(preds[n], val_frames, cm)["miou"]), 4)
         for n in (s20_job.name, oracle_job.name)
     }
-    # pseudo-labels of D^u (unthresholded concordance, lambda 0.1) against S_20's argmax
+    # one pass over D^u: each teacher, S_20, the oracle and the unthresholded concordance
+    # pseudo-labels (lambda 0.1), all against the ground truth
     conc = [preds[t.name] for t in teachers]
-    s20_all: list[np.ndarray] = []
-    pl_all: list[np.ndarray] = []
-    gt_all: list[np.ndarray] = []
-    t_all: list[list[np.ndarray]] = [[] for _ in conc]
+    names = [*(t.name for t in teachers), s20_job.name, oracle_job.name]
+    labels: dict[str, list[np.ndarray]] = {n: [] for n in [*names, "concordance", "gt"]}
     for q, i in unl:
         w = q.window(i, 3, 3)
         probs = np.stack([t.predict_window(w) for t in conc])
-        pl_all.append(combine(probs, "concordance", 0.1, None).label)
-        for k in range(len(conc)):
-            t_all[k].append(probs[k].argmax(1))
-        s20_all.append(preds[s20_job.name].predict_probs(q, i).argmax(1))
-        gt_all.append(cm.to_train(gt_labels(q, i)))
-    s20, pl, gt = (np.concatenate(a) for a in (s20_all, pl_all, gt_all))
+        labels["concordance"].append(combine(probs, "concordance", 0.1, None).label)
+        for k, t in enumerate(teachers):
+            labels[t.name].append(probs[k].argmax(1))
+        for n in (s20_job.name, oracle_job.name):
+            labels[n].append(preds[n].predict_probs(q, i).argmax(1))
+        labels["gt"].append(cm.to_train(gt_labels(q, i)))
+    flat = {n: np.concatenate(v) for n, v in labels.items()}
+    gt, s20, pl = flat["gt"], flat[s20_job.name], flat["concordance"]
+    miou_u = {n: round(evaluate_labels(flat[n], gt, cm), 4) for n in names}
+    t_all = [flat[t.name] for t in teachers]
     room_val = miou_v[oracle_job.name] - miou_v[s20_job.name]
     s20_u = miou_u[s20_job.name]
     leads = {t.name: round(miou_u[t.name] - s20_u, 4) for t in teachers}
@@ -213,12 +223,26 @@ def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
         "concordance_pseudo_label_miou_unlabeled": round(pl_miou, 4),
         "net_correction_concordance": net_correction(s20, pl, gt),
         "net_correction_per_teacher": {
-            t.name: net_correction(s20, np.concatenate(t_all[k]), gt)
-            for k, t in enumerate(teachers)
+            t.name: net_correction(s20, t_all[k], gt) for k, t in enumerate(teachers)
         },
-        "note": "S_20 = drives_8 (D^l), oracle = every training drive; the oracle's D^u score "
-        "is on frames it trained on, so the room is measured on validation",
+        "unlabeled_frames_scored": len(unl),
+        "note": f"S_20 = drives_{n_lab} (D^l), oracle = every training drive; the oracle's D^u "
+        "score is on frames it trained on, so the room is measured on validation; D^u is "
+        f"scored on every {UNLABELED_STRIDE}nd frame ({len(unl)} scans)",
         "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def split_class_points(
+    train: list[Sequence], labeled: list[str], cm: ClassMap
+) -> dict[str, dict[str, int]]:
+    """Ground-truth points per evaluated class in D^l (the ``labeled`` drives) and D^u."""
+    counts = drive_class_counts(train, cm)
+    lab = np.array([q.name in labeled for q in train])
+    names = cm.class_names
+    return {
+        part: {names[k]: int(counts[mask, k].sum()) for k in cm.evaluated_ids}
+        for part, mask in (("labeled", lab), ("unlabeled", ~lab))
     }
 
 
@@ -297,9 +321,10 @@ def main() -> None:
     doc["load"] = (
         f"2 cores, load average {load0:.1f} at the start and {os.getloadavg()[0]:.1f} at the end"
     )
-    doc["split"] = protocol_split(
-        find_sequences(work / "data" / "train"), scale, ClassMap.builtin()
-    )[1]
+    train = find_sequences(work / "data" / "train")
+    cm = ClassMap.builtin()
+    doc["split"] = protocol_split(train, scale, cm)[1]
+    doc["class_points"] = split_class_points(train, doc["split"]["labeled_drives"], cm)
     OUT.mkdir(parents=True, exist_ok=True)
     name = (
         args.probe

@@ -306,6 +306,16 @@ def with_steps(c: TrainConfig, refs: list[FrameRef], steps: int) -> TrainConfig:
     return c.model_copy(update={"epochs": max(1, round(steps / steps_per_epoch(c, refs)))})
 
 
+def plain_names(values: dict[str, Any], seeds: tuple[int, ...]) -> dict[str, Any]:
+    """``values`` with the single-scan models of a one-seed replicate under their plain
+    names (``oracle_seed1`` -> ``oracle``; teachers keep theirs)."""
+    if len(seeds) != 1:
+        return values
+    suffix = seed_suffix(seeds[0])
+    renamed = {f"{b}{suffix}": b for b in SINGLE_SCAN} if suffix else {}
+    return {renamed.get(k, k): v for k, v in values.items()}
+
+
 def pool_seeds(miou: dict[str, float], seeds: tuple[int, ...]) -> dict[str, list[float]]:
     """Replace, in ``miou``, every single-scan model's per-seed entries (``oracle``,
     ``oracle_seed1``, ...) by their mean under the plain name; returns the per-seed values
@@ -1000,6 +1010,9 @@ def run_replicate(
         res = confusion_result(test_conf[name].sum(axis=0), cm)
         miou[name], class_iou[name] = res["miou"], res["iou"]
     per_seed = pool_seeds(miou, seeds)
+    if len(seeds) == 1:  # one single-scan seed per replicate: its models under plain names
+        for b in SINGLE_SCAN:
+            test_conf[b] = test_conf.pop(f"{b}{seed_suffix(seeds[0])}")
     pool_class_iou(class_iou, seeds)
     t1 = time.perf_counter()
     unlabeled = unlabeled_miou(models, split.unlabeled, seeds, cm)
@@ -1130,10 +1143,11 @@ def run_replicate(
         "pseudo_labels_per_class": {m: quality[m]["per_class"] for m in PL_METHODS},
         "pseudo_label_curves": {m: q["curve"] for m, q in quality.items()},
         "ece": {k: round(v, 4) for k, v in ece.items()},
-        "final_loss": {
-            k: round(float(v.checkpoint.metrics["loss"][-1]), 4) for k, v in trained.items()
-        }
-        | {j.name: round(float(ckpts[j.name].metrics["loss"][-1]), 4) for j in student_jobs},
+        "final_loss": plain_names(
+            {k: round(float(v.checkpoint.metrics["loss"][-1]), 4) for k, v in trained.items()}
+            | {j.name: round(float(ckpts[j.name].metrics["loss"][-1]), 4) for j in student_jobs},
+            seeds,
+        ),
         "gap_closure": round(gap, 4),
         "gap_closure_per_seed": [round(g, 4) for g in gap_per_seed],
         "seeds_student_concordance_beats_student_ensemble": f"{wins}/{len(seeds)}",
@@ -1185,8 +1199,8 @@ def replicate_scale(scale: Scale, seed: int) -> Scale:
 def _mean_tree(values: list[Any]) -> Any:
     """Element-wise mean of equally shaped JSON trees of numbers (other leaves: the first)."""
     first = values[0]
-    if isinstance(first, dict):
-        return {k: _mean_tree([v[k] for v in values]) for k in first}
+    if isinstance(first, dict):  # a key some replicates lack: pooled over those with it
+        return {k: _mean_tree([v[k] for v in values if k in v]) for k in first}
     numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
     return round(float(np.mean(values)), 4) if numbers else first
 
@@ -1204,7 +1218,10 @@ def pool_replicates(reps: list[Replicate], seeds: tuple[int, ...], cm: ClassMap)
     unl = [
         {k: v for k, v in d["miou_unlabeled"].items() if not k.endswith("per_seed")} for d in docs
     ]
-    doc["miou_unlabeled"] = _mean_tree(unl) | {"per_seed": unl}
+    doc["miou_unlabeled"] = _mean_tree(unl) | {
+        "supervised_20_per_seed": [u["supervised_20"] for u in unl],
+        "per_seed": unl,
+    }
     for key in ("pseudo_labels", "pseudo_labels_global_theta", "pseudo_labels_per_class"):
         doc[key] = _mean_tree([d[key] for d in docs])
     doc["pseudo_labels_per_seed"] = [d["pseudo_labels"] for d in docs]
@@ -1350,7 +1367,7 @@ def _loss_text(doc: dict[str, Any], model: str) -> str:
         v
         for name in names
         for k, vals in losses.items()
-        if k == name or (k.startswith(f"{name}_seed") and model != "ensemble")
+        if k == name
         for v in (vals if isinstance(vals, list) else [vals])
         if v is not None
     ]

@@ -1,0 +1,49 @@
+"""bench.probes on a tiny world: both probes run end to end and report their floors."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from bench.probes import learning_curve, markdown, net_correction, teacher_lead
+from bench.segmentation import FULL
+
+TINY = dataclasses.replace(
+    FULL,
+    train_sequences=16,
+    val_sequences=1,
+    test_sequences=1,
+    frames=2,
+    eval_frames=2,
+    val_frames=2,
+    beams=8,
+    columns=64,
+    steps=2,
+    labeled_fraction=0.5,
+    synth={"dropout": 0.3},
+)
+
+
+def test_net_correction_counts_fixed_minus_broken() -> None:
+    gt = np.array([1, 1, 2, 2, 0])
+    s20 = np.array([1, 2, 2, 1, 1])  # right, wrong, right, wrong, (ignored)
+    pl = np.array([1, 1, 1, 1, 2])  # right, right, wrong, wrong
+    assert net_correction(s20, pl, gt) == {"fixed": 0.25, "broken": 0.25, "net": 0.0}
+
+
+def test_both_probes_run_and_share_their_models(tmp_path: Path) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # classes the tiny world never produces
+        curve = learning_curve(TINY, tmp_path, processes=1)
+        lead = teacher_lead(TINY, tmp_path, processes=1)
+    assert [r["drives"] for r in curve["rows"]] == [4, 8, 16]
+    assert curve["labeled_drives"] == 8 and isinstance(curve["floor_met"], bool)
+    assert set(lead["lead_unlabeled"]) == {"teacher_1", "teacher_2", "teacher_3"}
+    nc = lead["net_correction_concordance"]
+    assert nc["net"] == round(nc["fixed"] - nc["broken"], 4)
+    for doc in (curve, lead):
+        doc |= {"command": "x", "load": "y"}
+        assert markdown(doc).startswith(f"# probe: {doc['probe']}")
