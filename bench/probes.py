@@ -45,7 +45,6 @@ from bench.segmentation import (
     train_all,
     validation_frames,
     with_steps,
-    with_window,
 )
 from models.atomic import atomic_write_text
 from models.classmap import ClassMap
@@ -53,6 +52,7 @@ from models.concordance import IGNORE_ID
 from models.dataset import FrameRef
 from models.inference import Predictor, combine
 from models.sequence import Sequence, find_sequences
+from models.training import with_window
 
 OUT = RESULTS / "probes"
 CURVE_DRIVES = (4, 8, 16)  # and all training drives

@@ -36,13 +36,13 @@ from bench.segmentation import (
     train_all,
     validation_frames,
     with_steps,
-    with_window,
 )
 from models.atomic import atomic_write_text
 from models.classmap import ClassMap
 from models.dataset import FrameRef
 from models.inference import Predictor
 from models.sequence import Sequence, find_sequences
+from models.training import with_window
 
 OUT = RESULTS / "temporal-gain.json"
 

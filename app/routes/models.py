@@ -2,19 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Query
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
-from sqlalchemy.orm import Session
 
-from app.auth import Principal
 from app.db.tables import ModelVersion
-from app.deps import Admin, ModelId, ProjectId, SessionDep, StoreDep, visible_project
+from app.deps import Admin, ModelId, ProjectId, SessionDep, StoreDep
+from app.enums import ModelRole
 from app.problems import not_found
-from app.routes.frames import OCTET, blob_response
+from app.responses import OCTET, blob_response
 from app.schemas import ModelVersionOut
+from app.scoping import visible_model, visible_project
 
 router = APIRouter(tags=["models"])
 
@@ -35,19 +35,12 @@ def model_out(m: ModelVersion) -> ModelVersionOut:
     )
 
 
-def visible_model(session: Session, principal: Principal, model_id: int) -> ModelVersion:
-    m = session.get(ModelVersion, model_id)
-    if m is None or not principal.can_see(m.project_id):
-        raise not_found("model version", model_id)
-    return m
-
-
 @router.get("/projects/{project_id}/models", response_model=list[ModelVersionOut])
 def list_models(
     project_id: ProjectId,
     session: SessionDep,
     principal: Admin,
-    role: Annotated[Literal["teacher", "student"] | None, Query()] = None,
+    role: Annotated[ModelRole | None, Query()] = None,
     promoted: Annotated[bool | None, Query()] = None,
 ) -> list[ModelVersionOut]:
     visible_project(session, principal, project_id)

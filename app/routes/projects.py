@@ -9,9 +9,11 @@ from sqlalchemy import func, select, update
 
 from app.db.audit import record
 from app.db.tables import FrameRow, Project, SequenceRow, utcnow
-from app.deps import Admin, Annotator, ProjectId, SessionDep, visible_project
+from app.deps import Admin, Annotator, ProjectId, SessionDep, SettingsDep
+from app.enums import Split
 from app.problems import Problem, conflict
 from app.schemas import ProjectCreate, ProjectOut, ProjectSettings, SplitRequest, SplitResult
+from app.scoping import visible_project
 from models.classmap import ClassMap
 from models.errors import DataError
 
@@ -40,11 +42,6 @@ def project_out(p: Project) -> ProjectOut:
     )
 
 
-def project_class_map(p: Project) -> ClassMap:
-    """The project's class map, parsed from the YAML stored with it."""
-    return ClassMap.from_yaml_text(p.class_map_yaml, name=p.class_map_name)
-
-
 CLEARABLE = frozenset({"retrain_after_n_accepted", "retrain_cron", "retrain_params"})
 
 
@@ -69,7 +66,10 @@ def _apply_settings(p: Project, body: ProjectSettings) -> None:
     response_model_by_alias=True,
     summary="Create a project (global admin)",
 )
-def create_project(body: ProjectCreate, session: SessionDep, principal: Admin) -> ProjectOut:
+def create_project(
+    body: ProjectCreate, session: SessionDep, settings: SettingsDep, principal: Admin
+) -> ProjectOut:
+    """A new project; lambda and theta default to the CLI's (``CONCORD_CONCORDANCE_*``)."""
     if not principal.is_global:
         raise Problem(403, "forbidden", "only a global admin key may create projects")
     if body.class_map == "custom":
@@ -103,6 +103,8 @@ def create_project(body: ProjectCreate, session: SessionDep, principal: Admin) -
         class_map_name=cmap_name,
         class_map_yaml=yaml_text,
         task_type=body.task_type,
+        lambda_=settings.concordance_lambda,
+        theta=settings.concordance_theta,
         retrain_params={},
         review_settings={},
     )
@@ -193,7 +195,7 @@ def set_split(
                     FrameRow.sequence_id == s.id,
                     FrameRow.index < cut,
                     FrameRow.label_blob.is_(None),
-                    FrameRow.split != "validation",
+                    FrameRow.split != Split.VALIDATION,
                 )
             )
             if unlabeled_head is not None:
@@ -204,10 +206,10 @@ def set_split(
                     field="labeled_percent",
                 )
             base = update(FrameRow).where(
-                FrameRow.sequence_id == s.id, FrameRow.split != "validation"
+                FrameRow.sequence_id == s.id, FrameRow.split != Split.VALIDATION
             )
-            session.execute(base.where(FrameRow.index < cut).values(split="labeled"))
-            session.execute(base.where(FrameRow.index >= cut).values(split="unlabeled"))
+            session.execute(base.where(FrameRow.index < cut).values(split=Split.LABELED.value))
+            session.execute(base.where(FrameRow.index >= cut).values(split=Split.UNLABELED.value))
     for fs in body.frames or []:
         frame = session.scalar(
             select(FrameRow)
@@ -225,7 +227,7 @@ def set_split(
                 f"frame {fs.index} of sequence {fs.sequence_id} is not in project {project_id}",
                 field="frames",
             )
-        if fs.split in ("labeled", "validation") and frame.label_blob is None:
+        if fs.split in (Split.LABELED, Split.VALIDATION) and frame.label_blob is None:
             raise Problem(
                 422,
                 "unlabeled-frame",
@@ -241,7 +243,7 @@ def set_split(
         .where(SequenceRow.project_id == project_id)
         .group_by(FrameRow.split)
     ).all()
-    counts = {"labeled": 0, "unlabeled": 0, "validation": 0} | {s: int(n) for s, n in rows}
+    counts = {str(s): 0 for s in Split} | {s: int(n) for s, n in rows}
     record(
         session,
         principal.key_id,
