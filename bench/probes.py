@@ -58,7 +58,7 @@ OUT = RESULTS / "probes"
 CURVE_DRIVES = (4, 8, 16)  # and all training drives
 LEAD_FLOOR = 0.6
 CURVE_FLOOR = 0.08
-UNLABELED_STRIDE = 2
+UNLABELED_STRIDE = 4
 
 
 def _setup(scale: Scale, work: Path) -> dict[str, Any]:
@@ -228,7 +228,7 @@ def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
         "unlabeled_frames_scored": len(unl),
         "note": f"S_20 = drives_{n_lab} (D^l), oracle = every training drive; the oracle's D^u "
         "score is on frames it trained on, so the room is measured on validation; D^u is "
-        f"scored on every {UNLABELED_STRIDE}nd frame ({len(unl)} scans)",
+        f"scored on every {UNLABELED_STRIDE}th frame ({len(unl)} scans)",
         "seconds": round(time.perf_counter() - t0, 1),
     }
 
