@@ -1231,9 +1231,8 @@ def pool_replicates(reps: list[Replicate], seeds: tuple[int, ...], cm: ClassMap)
         gap=("student_concordance", "supervised_20", "oracle"),
     )
     m = doc["miou"]
-    doc["gap_closure"] = round(
-        _gap_closure(m["student_concordance"], m["supervised_20"], m["oracle"]), 4
-    )
+    # from the unrounded pooled means (the same value as the interval's centre)
+    doc["gap_closure"] = doc["ci"]["gap_closure"][0]
     doc["gap_closure_per_seed"] = [d["gap_closure"] for d in docs]
     wins = sum(d["miou"]["student_concordance"] > d["miou"]["student_ensemble"] for d in docs)
     doc["seeds_student_concordance_beats_student_ensemble"] = f"{wins}/{len(docs)}"
