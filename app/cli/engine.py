@@ -18,6 +18,14 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from app.cli.errors import fail, one_line_errors
+from app.cli.runs import (
+    RUN_FILE,
+    STUDENT_FILE,
+    ProgressBar,
+    explicit_epochs,
+    labeled_by_name,
+    load_run,
+)
 
 if TYPE_CHECKING:
     from models.classmap import ClassMap
@@ -25,9 +33,6 @@ if TYPE_CHECKING:
     from models.inference import Predictor
     from models.theta_choice import ThetaChoice
     from models.training import Progress, TrainConfig
-
-RUN_FILE = "run.json"
-STUDENT_FILE = "student.pt"
 
 DeviceOpt = Annotated[
     str | None, typer.Option("--device", help="auto, cpu or cuda (default: CONCORD_DEVICE).")
@@ -46,7 +51,16 @@ ClassMapOpt = Annotated[
 ]
 ValOpt = Annotated[
     Path | None,
-    typer.Option("--val", help="Labeled validation dataset: records val mIoU in checkpoints."),
+    typer.Option(
+        "--val",
+        help="Labeled validation dataset: records val mIoU (detection: val mAP) in checkpoints.",
+    ),
+]
+TaskOpt = Annotated[
+    str,
+    typer.Option(
+        "--task", help="segmentation (point labels) or detection (3D boxes, docs/DETECTION.md)."
+    ),
 ]
 
 
@@ -96,30 +110,6 @@ def _setup_torch() -> None:
     from app.settings import get_settings
 
     torch.set_num_threads(max(1, get_settings().torch_threads))
-
-
-def _explicit_epochs(cfg: TrainConfig, epochs: int | None) -> TrainConfig:
-    """``--epochs`` wins over a step budget of the config file (``steps:``)."""
-    return cfg if epochs is None else cfg.model_copy(update={"steps": None})
-
-
-class _Bar:
-    """tqdm bar fed by the training progress callback."""
-
-    def __init__(self, desc: str) -> None:
-        self.desc = desc
-        self.bar: Any = None
-
-    def __call__(self, epoch: int, step: int, total: int, loss: float) -> None:
-        from tqdm import tqdm
-
-        if self.bar is None:
-            self.bar = tqdm(total=total, desc=self.desc, unit="step", leave=True)
-            self.bar.update(step - 1)
-        self.bar.update(1)
-        self.bar.set_postfix(epoch=epoch + 1, loss=f"{loss:.3f}")
-        if step >= total:
-            self.bar.close()
 
 
 def _folder_val_refs(val: Path | None) -> list[FrameRef] | None:
@@ -182,13 +172,26 @@ def train_teachers_cmd(
     config: ConfigOpt = None,
     class_map: ClassMapOpt = None,
     val: ValOpt = None,
+    task: TaskOpt = "segmentation",
 ) -> None:
     """Train one teacher per temporal range on the labeled split of DATA."""
+    from app.cli import detection
     from models.classmap import ClassMap
     from models.sequence import find_sequences
     from models.splits import AbsentClassWarning, make_split, parse_frame_list
     from models.training import load_train_config, with_window
 
+    if detection.check_task(task):
+        if class_map is not None:
+            raise fail("--class-map: detection uses the box classes (Car, Truck, ...)")
+        _setup_torch()
+        over = {"epochs": epochs, "seed": seed, "device": _settings_device(device)}
+        fr = parse_frame_list(frames) if frames else None
+        ranges_ = parse_ranges(ranges)
+        detection.train_teachers(
+            data, out, ranges_, labeled_fraction, fr, past_only, over, config, val
+        )
+        return
     _setup_torch()
     cm = ClassMap.resolve(class_map)
     seqs = find_sequences(data)
@@ -217,7 +220,7 @@ def train_teachers_cmd(
             seed=seed,
             device=_settings_device(device),
         )
-        cfg = _explicit_epochs(cfg, epochs)
+        cfg = explicit_epochs(cfg, epochs)
         path = out / f"teacher-p{cfg.network.past}-f{cfg.network.future}.pt"
         metrics = _fit(
             cfg,
@@ -226,7 +229,7 @@ def train_teachers_cmd(
             path,
             val_refs,
             split.to_json(),
-            _Bar(f"teacher {cfg.network.window_name}"),
+            ProgressBar(f"teacher {cfg.network.window_name}"),
         )
         teachers.append(
             {
@@ -240,23 +243,6 @@ def train_teachers_cmd(
     run = {"teachers": teachers, "split": split.to_json(), "data": str(data)}
     atomic_write_text(out / RUN_FILE, json.dumps(run, indent=2))
     typer.echo(f"wrote {len(teachers)} teachers to {out}")
-
-
-def _load_run(run_dir: Path) -> dict[str, Any]:
-    p = run_dir / RUN_FILE
-    try:
-        run: dict[str, Any] = json.loads(p.read_text("utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"{p}: not a teacher run folder (no {RUN_FILE})") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{p}: unreadable run file: {exc}") from exc
-    if not run.get("teachers"):
-        raise ValueError(f"{p}: lists no teachers")
-    return run
-
-
-def _labeled_by_name(split: dict[str, Any]) -> dict[str, set[int]]:
-    return {Path(k).name: set(v) for k, v in (split.get("labeled") or {}).items()}
 
 
 @one_line_errors
@@ -295,12 +281,29 @@ def pseudo_label_cmd(
         typer.Option("--val", help="Labeled validation dataset for --target-precision (not D^l)."),
     ] = None,
     device: DeviceOpt = None,
+    task: TaskOpt = "segmentation",
 ) -> None:
     """Pseudo-label every unlabeled frame of DATA with the teachers of a run."""
+    from app.cli import detection
     from app.settings import get_settings
     from models.inference import METHODS, Predictor, pseudo_label_dataset
     from models.sequence import find_sequences
 
+    if detection.check_task(task):
+        if views != 1 or target_precision is not None or val is not None:
+            raise fail("--views, --target-precision and --val are not built for detection")
+        _setup_torch()
+        s = get_settings()
+        detection.pseudo_label(
+            data,
+            teachers,
+            out,
+            s.concordance_lambda if lam is None else lam,
+            s.concordance_theta if theta is None else theta,
+            method,
+            _settings_device(device),
+        )
+        return
     if method not in METHODS:
         raise fail(f"--method {method!r}: choose from {', '.join(METHODS)}")
     if target_precision is not None and theta is not None:
@@ -309,7 +312,7 @@ def pseudo_label_cmd(
         raise fail("--target-precision and --val go together (theta is chosen on --val)")
     _setup_torch()
     s = get_settings()
-    run = _load_run(teachers)
+    run = load_run(teachers)
     dev = _settings_device(device)
     preds = [Predictor.load(teachers / t["file"], dev, views) for t in run["teachers"]]
     lam = s.concordance_lambda if lam is None else lam
@@ -323,7 +326,7 @@ def pseudo_label_cmd(
             f"theta {choice.theta:g} chosen on {choice.frames} validation frames: precision "
             f"{choice.precision:.3f} at coverage {choice.coverage:.3f}{met}"
         )
-    labeled = _labeled_by_name(run.get("split", {}))
+    labeled = labeled_by_name(run.get("split", {}))
     frames = {
         seq.root: [i for i in range(len(seq)) if i not in labeled.get(seq.name, set())]
         for seq in find_sequences(data)
@@ -408,8 +411,10 @@ def train_student_cmd(
             "previous round's student.pt); same layer sizes, any window.",
         ),
     ] = None,
+    task: TaskOpt = "segmentation",
 ) -> None:
     """Train an online student on the labeled frames (c = 1) plus the pseudo-labels (c)."""
+    from app.cli import detection
     from models.dataset import FrameRef
     from models.inference import PseudoLabelPaths
     from models.sequence import find_sequences
@@ -419,6 +424,7 @@ def train_student_cmd(
         raise fail(f"--window {window!r}: a student sees no future frames (use -M:0)")
     if init is not None and not init.is_file():
         raise fail(f"--init {init}: no such checkpoint")
+    is_detection = detection.check_task(task)
     _setup_torch()
     mpath = pseudo_labels / "manifest.json"
     try:
@@ -427,10 +433,18 @@ def train_student_cmd(
         raise fail(f"{mpath}: not a pseudo-label folder (no manifest.json)") from None
     except (OSError, json.JSONDecodeError) as exc:
         raise fail(f"{mpath}: unreadable manifest: {exc}") from None
+    if is_detection:
+        if init is not None:
+            raise fail("--init is not built for detection")
+        over = {"epochs": epochs, "seed": seed, "device": _settings_device(device)}
+        detection.train_student(data, pseudo_labels, manifest, out, past, over, config, val)
+        return
+    if manifest.get("task") == "detection":
+        raise fail(f"{pseudo_labels}: box pseudo-labels: train the student with --task detection")
     from models.classmap import ClassMap
 
     cm = ClassMap.from_yaml_text(manifest["classmap_yaml"], path=str(mpath))
-    labeled = _labeled_by_name({"labeled": manifest.get("labeled", {})})
+    labeled = labeled_by_name({"labeled": manifest.get("labeled", {})})
     pl_frames = {k: set(v) for k, v in manifest.get("frames", {}).items()}
     refs: list[FrameRef] = []
     for seq in find_sequences(data):
@@ -452,7 +466,7 @@ def train_student_cmd(
         seed=seed,
         device=_settings_device(device),
     )
-    cfg = _explicit_epochs(cfg, epochs)
+    cfg = explicit_epochs(cfg, epochs)
     out.mkdir(parents=True, exist_ok=True)
     split = {
         "labeled": manifest.get("labeled", {}),
@@ -461,7 +475,7 @@ def train_student_cmd(
         **({"init": str(init)} if init is not None else {}),
     }
     path = out / STUDENT_FILE
-    bar = _Bar(f"student {cfg.network.window_name}")
+    bar = ProgressBar(f"student {cfg.network.window_name}")
     metrics = _fit(cfg, refs, cm, path, _folder_val_refs(val), split, bar, init)
     extra = f", val mIoU {metrics['val_miou']:.3f}" if metrics.get("val_miou") is not None else ""
     typer.echo(f"wrote {path} ({len(refs)} frames{extra})")
@@ -475,13 +489,20 @@ def predict_cmd(
     model: Annotated[Path, typer.Option("--model", help="Checkpoint (e.g. RUN/student.pt).")],
     out: Annotated[Path, typer.Option("--out", help="Output folder.")],
     device: DeviceOpt = None,
+    task: TaskOpt = "segmentation",
 ) -> None:
-    """Predict labels with a checkpoint; writes predictions/NNNNNN.label (raw ids)."""
+    """Predict labels with a checkpoint; writes predictions/NNNNNN.label (raw ids), or with
+    --task detection boxes/NNNNNN.txt (and label_2/ where the sequence has calib.txt)."""
+    from app.cli import detection
     from models.formats.pointfile import POINT_SUFFIXES, read_scan
     from models.formats.semantickitti import write_label
     from models.inference import Predictor
     from models.sequence import find_sequences
 
+    if detection.check_task(task):
+        _setup_torch()
+        detection.predict(source, model, out, _settings_device(device))
+        return
     _setup_torch()
     pred = Predictor.load(model, _settings_device(device))
     cm = pred.classmap

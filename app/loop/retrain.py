@@ -46,6 +46,23 @@ def count_due(new_reviewed: int, retrain_after: int | None) -> bool:
     return bool(retrain_after) and retrain_after is not None and new_reviewed >= retrain_after
 
 
+def reviewed_since_last_retrain(db: Session, project_id: int) -> tuple[int, dt.datetime | None]:
+    """What the count trigger counts: accepted + corrected decisions since the newest
+    retraining job was created (or ever), and that job's creation time (``None``: none)."""
+    last = db.scalar(
+        select(func.max(Job.created_at)).where(
+            Job.project_id == project_id, Job.type == JobType.RETRAIN
+        )
+    )
+    q = select(func.count(ReviewItem.id)).where(
+        ReviewItem.project_id == project_id,
+        ReviewItem.decision.in_((Decision.ACCEPT, Decision.CORRECT)),
+    )
+    if last is not None:
+        q = q.where(ReviewItem.decided_at > last)
+    return int(db.scalar(q) or 0), last
+
+
 def retrain_due(db: Session, project_id: int, now: dt.datetime | None = None) -> str | None:
     """Why a retraining of ``project_id`` is due now (``"count"``/``"cron"``), else ``None``."""
     now = now or utcnow()
@@ -54,14 +71,8 @@ def retrain_due(db: Session, project_id: int, now: dt.datetime | None = None) ->
         return None
     is_retrain = (Job.project_id == project_id) & (Job.type == JobType.RETRAIN)
     if project.retrain_after_n_accepted:
-        last = db.scalar(select(func.max(Job.created_at)).where(is_retrain))
-        q = select(func.count(ReviewItem.id)).where(
-            ReviewItem.project_id == project_id,
-            ReviewItem.decision.in_((Decision.ACCEPT, Decision.CORRECT)),
-        )
-        if last is not None:
-            q = q.where(ReviewItem.decided_at > last)
-        if count_due(int(db.scalar(q) or 0), project.retrain_after_n_accepted):
+        reviewed, _ = reviewed_since_last_retrain(db, project_id)
+        if count_due(reviewed, project.retrain_after_n_accepted):
             return "count"
     if project.retrain_cron:
         history = db.execute(
