@@ -43,7 +43,7 @@ def test_both_probes_run_and_share_their_models(tmp_path: Path) -> None:
     assert curve["labeled_drives"] == 8 and isinstance(curve["floor_met"], bool)
     assert set(lead["lead_unlabeled"]) == {"teacher_1", "teacher_2", "teacher_3"}
     nc = lead["net_correction_concordance"]
-    assert nc["net"] == round(nc["fixed"] - nc["broken"], 4)
+    assert abs(nc["net"] - (nc["fixed"] - nc["broken"])) <= 1e-4  # each rounded to 4 places
     for doc in (curve, lead):
         doc |= {"command": "x", "load": "y"}
         assert markdown(doc).startswith(f"# probe: {doc['probe']}")
