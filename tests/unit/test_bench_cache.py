@@ -54,7 +54,9 @@ def test_data_key_follows_training_and_validation_data_only(tmp_path: Path) -> N
     assert data_key(more_test) == key  # test data reaches no training: models stay valid
     longer = ensure_data(tmp_path, dataclasses.replace(small, frames=4))
     assert data_key(longer) != key
-    other_val = ensure_data(tmp_path, dataclasses.replace(small, val_sequences=2))
+    other_val = ensure_data(
+        tmp_path, dataclasses.replace(small, val_sequences=small.val_sequences + 1)
+    )
     assert data_key(other_val) != key
 
 
