@@ -48,6 +48,7 @@ from app.enums import JobStatus
 from app.loop.enqueue import Sender, try_send_chunk
 from app.loop.jobs import (
     PROGRESS_MIN_INTERVAL_S,
+    TAKEOVER_HEARTBEATS,
     TRANSIENT_ERRORS,
     JobContext,
     JobDeferredError,
@@ -192,28 +193,56 @@ class ChunkContext(JobContext):
 
 
 def claim_chunk(chunk_id: int, settings: Settings, worker: str) -> tuple[JobInfo, ChunkInfo] | None:
-    """Move a queued chunk of a running job to running; ``None`` when there is nothing to
-    do (a duplicate message, a finished chunk, a cancelled or finished job)."""
-    with session_scope(settings.database_url) as s:
-        ch = s.get(JobChunk, chunk_id, with_for_update=True)
-        if ch is None or ch.status != JobStatus.QUEUED:
-            return None
-        job = s.get(Job, ch.job_id)
-        if job is None or job.status != JobStatus.RUNNING:
-            ch.status = JobStatus.CANCELLED.value
-            ch.finished_at = utcnow()
-            return None
-        now = utcnow()
-        ch.status = JobStatus.RUNNING.value
-        ch.attempts += 1
-        ch.worker = worker
-        ch.done = 0  # a re-run counts its frames again
-        ch.started_at = ch.started_at or now
-        ch.heartbeat_at = now
-        ch.error = None
-        info = JobInfo(job.id, job.project_id, job.type, dict(job.params or {}), job.attempts)
-        chunk = ChunkInfo(ch.id, ch.index, [int(f) for f in ch.frame_ids], ch.attempts, worker)
-        return info, chunk
+    """Move a queued chunk of a running job to running, or take over a running chunk whose
+    owner stopped beating (a message re-delivered after its pool child was killed);
+    ``None`` when there is nothing to do (a duplicate message for a live owner, a finished
+    chunk, a cancelled or finished job).
+
+    As :func:`app.loop.jobs.claim`: a running chunk is taken over once it has been silent
+    for :data:`TAKEOVER_HEARTBEATS` heartbeat intervals (waiting at most that long), and the
+    message is dropped as soon as a newer heartbeat shows its owner alive. The chunk row is
+    locked for the check and the claim; the new attempt number makes the old owner's
+    writes match nothing.
+    """
+    silence = TAKEOVER_HEARTBEATS * settings.heartbeat_interval_s
+    first_beat: dt.datetime | None = None
+    while True:
+        with session_scope(settings.database_url) as s:
+            ch = s.get(JobChunk, chunk_id, with_for_update=True)
+            if ch is None or ch.status not in (JobStatus.QUEUED, JobStatus.RUNNING):
+                return None
+            job = s.get(Job, ch.job_id)
+            if job is None or job.status != JobStatus.RUNNING:
+                if ch.status == JobStatus.QUEUED:
+                    ch.status = JobStatus.CANCELLED.value
+                    ch.finished_at = utcnow()
+                return None
+            now = utcnow()
+            beat = ch.heartbeat_at or ch.started_at or now
+            silent = (now - beat).total_seconds()
+            if ch.status == JobStatus.QUEUED or silent > silence:
+                if ch.status == JobStatus.RUNNING:
+                    log.warning(
+                        "job %s chunk %s: no heartbeat for %.1fs; attempt %s takes it over",
+                        job.id, ch.index, silent, ch.attempts + 1,
+                    )  # fmt: skip
+                ch.status = JobStatus.RUNNING.value
+                ch.attempts += 1
+                ch.worker = worker
+                ch.done = 0  # a re-run counts its frames again
+                ch.started_at = ch.started_at or now
+                ch.heartbeat_at = now
+                ch.error = None
+                info = JobInfo(
+                    job.id, job.project_id, job.type, dict(job.params or {}), job.attempts
+                )
+                frames = [int(f) for f in ch.frame_ids]
+                return info, ChunkInfo(ch.id, ch.index, frames, ch.attempts, worker)
+        if first_beat is None:
+            first_beat = beat
+        elif beat != first_beat:
+            return None  # the owner beat since this message arrived: it is alive
+        time.sleep(min(max(silence - silent, 0.0) + 0.05, silence))
 
 
 def finalise(job_id: int, settings: Settings, finaliser: Finaliser) -> bool:

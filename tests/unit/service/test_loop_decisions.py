@@ -37,7 +37,14 @@ from app.db.tables import (
 )
 from app.enums import Decision, JobStatus, JobType, Split
 from app.loop import review
-from app.loop.chunks import ChunkContext, fan_out, finalise, run_chunk, split_chunks
+from app.loop.chunks import (
+    ChunkContext,
+    claim_chunk,
+    fan_out,
+    finalise,
+    run_chunk,
+    split_chunks,
+)
 from app.loop.enqueue import CHUNK_TASKS, JOB_TASKS, job_queue
 from app.loop.errors import ConflictError, InvalidError
 from app.loop.export import plan_export, project_sequences
@@ -507,6 +514,53 @@ def test_a_fanned_out_job_finishes_once_after_its_last_chunk(settings: Settings)
     with session_scope(settings.database_url) as db:
         workers = db.scalars(select(JobChunk.worker).order_by(JobChunk.index)).all()
     assert workers == ["w1", "w2", "w1"]
+
+
+def test_a_redelivered_chunk_message_takes_over_a_chunk_whose_owner_died(
+    settings: Settings,
+) -> None:
+    """Worker w1's pool child was SIGKILLed holding a chunk; its message comes back at once.
+    The claim waits until the chunk missed TAKEOVER_HEARTBEATS beats and takes it over
+    (attempt 2), instead of dropping the message and waiting for the reconciler."""
+    settings = settings.model_copy(update={"heartbeat_interval_s": 0.2})
+    _jid, sent = _fanned_out(settings, frames=2, chunk=2)
+    chunk_id = sent.sent[0][1]
+    first = claim_chunk(chunk_id, settings, "w1")
+    assert first is not None and first[1].attempt == 1
+    t0 = time.monotonic()
+    again = claim_chunk(chunk_id, settings, "w2")
+    waited = time.monotonic() - t0
+    assert again is not None and again[1].attempt == 2 and again[1].worker == "w2"
+    assert TAKEOVER_HEARTBEATS * 0.2 <= waited < 5.0
+    with session_scope(settings.database_url) as db:
+        row = db.get(JobChunk, chunk_id)
+        assert row is not None and row.worker == "w2" and row.attempts == 2
+
+
+def test_a_duplicate_chunk_message_of_a_live_owner_is_dropped(settings: Settings) -> None:
+    settings = settings.model_copy(update={"heartbeat_interval_s": 0.2})
+    _jid, sent = _fanned_out(settings, frames=2, chunk=2)
+    chunk_id = sent.sent[0][1]
+    assert claim_chunk(chunk_id, settings, "w1") is not None
+    stop = threading.Event()
+
+    def beat() -> None:  # the live owner's heartbeat thread
+        while not stop.wait(0.1):
+            with session_scope(settings.database_url) as db:
+                db.execute(
+                    update(JobChunk).where(JobChunk.id == chunk_id).values(heartbeat_at=utcnow())
+                )
+
+    beating = threading.Thread(target=beat, daemon=True)
+    beating.start()
+    try:
+        assert claim_chunk(chunk_id, settings, "w2") is None
+    finally:
+        stop.set()
+        beating.join()
+    with session_scope(settings.database_url) as db:
+        row = db.get(JobChunk, chunk_id)
+        assert row is not None and row.worker == "w1" and row.attempts == 1
 
 
 def test_cancelling_a_fanned_out_job_stops_its_chunks(settings: Settings) -> None:
