@@ -47,6 +47,7 @@ from app.db.tables import (
     ReviewItem,
     SequenceRow,
 )
+from app.enums import LIVE_REVIEW_ITEM
 from app.storage import BlobNotFoundError, BlobStore, sha256_file
 
 BLOB_ID = re.compile(r"^[0-9a-f]{64}$")
@@ -277,9 +278,10 @@ def check_review(session: Session, report: Report, now: dt.datetime) -> None:
                 "review-state", subject, f"review_status {frame.review_status} without items"
             )
             continue
-        open_items = [i.id for i in items if i.status != "decided"]
-        if len(open_items) > 1:
-            report.add("review-state", subject, f"{len(open_items)} undecided items {open_items}")
+        # superseded items are closed: only open/claimed ones count as live
+        live = [i.id for i in items if i.status in LIVE_REVIEW_ITEM]
+        if len(live) > 1:
+            report.add("review-state", subject, f"{len(live)} live items {live}")
         newest = items[-1]
         want = (
             "pending" if newest.status != "decided" else DECIDED_STATUS.get(newest.decision or "")

@@ -10,12 +10,17 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from sqlalchemy import select, update
 
+from app.db.labelsets import create_label_set, write_label_set_frame
 from app.db.session import dispose_all, session_scope
 from app.db.tables import FrameRow, Job, LabelSet, ReviewItem, SequenceRow
+from app.enums import Split
+from app.loop.review import PriorityWeights, review_stats, upsert_review_item
 from app.storage import BlobStore
+from models.sequence import Sequence
 from tests.integration.api.archives import copy_sequence
 from tests.integration.api.conftest import Api, add_pseudo_labels
 from tests.support.servers import CONCORD, REPO
@@ -41,7 +46,33 @@ def world(api: Api, synth_seq: Path, tmp_path_factory: pytest.TempPathFactory) -
     return {"pid": pid, "sid": sid, "item0": items[0], "item2": items[2]}
 
 
-def test_a_clean_store_passes(api: Api, world: dict[str, int]) -> None:
+def test_a_clean_store_passes(api: Api, world: dict[str, int], synth_seq: Path) -> None:
+    # A newer pseudo-label of frame 3 (through the service's upsert) supersedes its first
+    # item: the frame then has a superseded and an open item, which is consistent.
+    store = BlobStore(api.server.storage_dir)
+    with session_scope(api.server.database_url) as s:
+        frame = s.scalars(
+            select(FrameRow).where(FrameRow.sequence_id == world["sid"], FrameRow.index == 3)
+        ).one()
+        frame.split = Split.UNLABELED  # pseudo-labeled frames are in D^u
+        labels = Sequence(synth_seq).labels(3)
+        assert labels is not None
+        n = len(labels)
+        newer = create_label_set(s, world["pid"], "pseudo", params={"theta": 0.5})
+        lsf = write_label_set_frame(
+            s, store, newer.id, frame.id, labels, np.full(n, 0.9, np.float32),
+            np.full(n, 2, np.uint8), theta=0.5, n_teachers=2,
+        )  # fmt: skip
+        conf, votes = np.full(n, 0.9, np.float32), np.full(n, 2, np.uint8)
+        stats = review_stats(np.ones(n, np.int64), conf, votes, 2, 0.5, np.full(20, 0.05))
+        item = upsert_review_item(
+            s, world["pid"], frame.id, lsf.id, stats, PriorityWeights(), n_teachers=2
+        )
+        assert item is not None
+        states = sorted(i.status for i in s.scalars(select(ReviewItem).where(
+            ReviewItem.frame_id == frame.id)))  # fmt: skip
+    dispose_all()
+    assert states == ["open", "superseded"]
     out = admin_check(api, "--grace", "0")
     assert out.returncode == 0, out.stdout + out.stderr
     assert out.stdout.strip().splitlines()[-1].endswith(": 0 problems"), out.stdout
