@@ -69,9 +69,13 @@ def tiny_network(num_classes: int = 20, past: int = 0, future: int = 0) -> Netwo
     )
 
 
-def tiny_teachers(root: Path, ranges: tuple[int, ...] = (1, 2)) -> tuple[Path, list[Path]]:
+def tiny_teachers(
+    root: Path, ranges: tuple[int, ...] = (1, 2), epochs: int = 2
+) -> tuple[Path, list[Path]]:
     """A 5-frame sequence under ``root`` and one tiny teacher ``T_{-n:n}`` per range, trained
-    for 2 epochs on frames 0-1 (frame 2 validates); returns the sequence and checkpoints."""
+    for ``epochs`` on frames 0-1 (frame 2 validates); returns the sequence and checkpoints.
+    Two epochs give a working network, not a useful one; a test that needs teachers that
+    label some points right asks for more."""
     from models.checkpoint import save_checkpoint
     from models.classmap import ClassMap
     from models.dataset import FrameRef
@@ -80,7 +84,7 @@ def tiny_teachers(root: Path, ranges: tuple[int, ...] = (1, 2)) -> tuple[Path, l
     seq = make_sequence(root / "sequences" / "00", frames=5, points=500)
     paths = []
     for n in ranges:
-        cfg = TrainConfig(network=tiny_network(past=n, future=n), epochs=2, device="cpu")
+        cfg = TrainConfig(network=tiny_network(past=n, future=n), epochs=epochs, device="cpu")
         refs = [FrameRef(seq, 0), FrameRef(seq, 1)]
         ckpt = train(cfg, refs, ClassMap.builtin(), val=[FrameRef(seq, 2)])
         save_checkpoint(root / f"t{n}.pt", ckpt)

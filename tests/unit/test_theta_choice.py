@@ -52,7 +52,9 @@ def test_choice_is_the_lowest_theta_that_reaches_the_target(
 
 @pytest.fixture(scope="module")
 def teachers(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Predictor]]:
-    seq, paths = tiny_teachers(tmp_path_factory.mktemp("theta"))
+    # 30 epochs: teachers that label a fifth of the points right, so a precision target
+    # between theta 0's and the best is a real choice (2 epochs can label none right)
+    seq, paths = tiny_teachers(tmp_path_factory.mktemp("theta"), epochs=30)
     return seq, [Predictor.load(p, device="cpu") for p in paths]
 
 
