@@ -46,6 +46,7 @@ from sqlalchemy import select
 from app.db.labelsets import create_label_set, write_label_set_frame
 from app.db.session import dispose_all, session_scope
 from app.db.tables import FrameRow
+from app.enums import Split
 from app.loop.review import PriorityWeights, review_stats, upsert_review_item
 from app.storage import BlobStore
 from bench.client import tar_sequence
@@ -85,6 +86,7 @@ def seed_review(db_url: str, store: BlobStore, project_id: int, sequence_id: int
         frames = s.scalars(select(FrameRow).where(FrameRow.sequence_id == sequence_id)).all()
         for f in frames:
             assert f.label_blob is not None
+            f.split = Split.UNLABELED  # the review queue holds frames of D^u only
             gt = store.get_raw(f.label_blob, "<u4") & np.uint32(0xFFFF)
             conf = rng.beta(4, 2, f.point_count).astype(np.float32)
             noisy = rng.random(f.point_count) < 0.1
