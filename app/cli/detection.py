@@ -28,6 +28,7 @@ from app.cli.runs import (
     explicit_epochs,
     labeled_by_name,
     load_run,
+    student_frames,
 )
 
 TASKS = ("segmentation", "detection")
@@ -156,22 +157,18 @@ def train_student(
 ) -> None:  # fmt: skip
     """A past-only detector on the labeled frames' boxes plus the box pseudo-labels."""
     from models.detection_training import DetectionRef, detection_classmap
-    from models.sequence import find_sequences
     from models.training import load_train_config, with_window
 
     if manifest.get("task") != "detection":
         raise fail(f"{pl_dir}: not a box pseudo-label folder (pseudo-label --task detection)")
     theta = manifest.get("theta")
-    labeled = labeled_by_name({"labeled": manifest.get("labeled", {})})
-    pl_frames = {k: set(v) for k, v in manifest.get("frames", {}).items()}
     refs: list[DetectionRef] = []
-    for seq in find_sequences(data):
-        for i in range(len(seq)):
-            if i in labeled.get(seq.name, set()):
-                refs.append(DetectionRef(seq.root, i))
-            elif i in pl_frames.get(seq.name, set()):
-                path = pl_dir / "sequences" / seq.name / "boxes" / f"{seq.frame_names[i]}.txt"
-                refs.append(DetectionRef(seq.root, i, path, 0.0 if theta is None else theta))
+    for seq, i, pseudo in student_frames(data, manifest):
+        if not pseudo:
+            refs.append(DetectionRef(seq.root, i))
+            continue
+        path = pl_dir / "sequences" / seq.name / "boxes" / f"{seq.frame_names[i]}.txt"
+        refs.append(DetectionRef(seq.root, i, path, 0.0 if theta is None else theta))
     if not refs:
         raise fail(f"{data}: no frame is labeled or pseudo-labeled by {pl_dir}")
     base = load_train_config(config, detection_classmap().num_classes)

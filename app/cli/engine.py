@@ -25,6 +25,7 @@ from app.cli.runs import (
     explicit_epochs,
     labeled_by_name,
     load_run,
+    student_frames,
 )
 
 if TYPE_CHECKING:
@@ -417,7 +418,6 @@ def train_student_cmd(
     from app.cli import detection
     from models.dataset import FrameRef
     from models.inference import PseudoLabelPaths
-    from models.sequence import find_sequences
 
     past, future = parse_window(window)
     if future != 0:
@@ -444,16 +444,13 @@ def train_student_cmd(
     from models.classmap import ClassMap
 
     cm = ClassMap.from_yaml_text(manifest["classmap_yaml"], path=str(mpath))
-    labeled = labeled_by_name({"labeled": manifest.get("labeled", {})})
-    pl_frames = {k: set(v) for k, v in manifest.get("frames", {}).items()}
     refs: list[FrameRef] = []
-    for seq in find_sequences(data):
-        for i in range(len(seq)):
-            if i in labeled.get(seq.name, set()):
-                refs.append(FrameRef(seq.root, i))
-            elif i in pl_frames.get(seq.name, set()):
-                p = PseudoLabelPaths.of(pseudo_labels, seq.name, seq.frame_names[i])
-                refs.append(FrameRef(seq.root, i, labels=p.labels, confidence=p.confidence))
+    for seq, i, pseudo in student_frames(data, manifest):
+        if not pseudo:
+            refs.append(FrameRef(seq.root, i))
+            continue
+        p = PseudoLabelPaths.of(pseudo_labels, seq.name, seq.frame_names[i])
+        refs.append(FrameRef(seq.root, i, labels=p.labels, confidence=p.confidence))
     if not refs:
         raise fail(f"{data}: no frame is labeled or pseudo-labeled by {pseudo_labels}")
     from models.training import load_train_config, with_window

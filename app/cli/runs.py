@@ -5,10 +5,12 @@ import this module, so neither imports the other's internals)."""
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from models.sequence import Sequence
     from models.training import TrainConfig
 
 RUN_FILE = "run.json"
@@ -56,3 +58,19 @@ def load_run(run_dir: Path) -> dict[str, Any]:
 def labeled_by_name(split: dict[str, Any]) -> dict[str, set[int]]:
     """The labeled frame indices of a saved split, by sequence folder name."""
     return {Path(k).name: set(v) for k, v in (split.get("labeled") or {}).items()}
+
+
+def student_frames(data: Path, manifest: dict[str, Any]) -> Iterator[tuple[Sequence, int, bool]]:
+    """``(sequence, index, pseudo)`` for every frame of ``data`` a student trains on, in
+    folder order: the labeled frames the pseudo-label ``manifest`` records (``pseudo``
+    False) and the frames it pseudo-labeled (True)."""
+    from models.sequence import find_sequences
+
+    labeled = labeled_by_name({"labeled": manifest.get("labeled", {})})
+    pseudo = {k: set(v) for k, v in manifest.get("frames", {}).items()}
+    for seq in find_sequences(data):
+        for i in range(len(seq)):
+            if i in labeled.get(seq.name, set()):
+                yield seq, i, False
+            elif i in pseudo.get(seq.name, set()):
+                yield seq, i, True
