@@ -59,6 +59,7 @@ CURVE_DRIVES = (4, 8, 16)  # and all training drives
 LEAD_FLOOR = 0.6
 CURVE_FLOOR = 0.08
 UNLABELED_STRIDE = 4
+FIT_FRAMES = 60  # training frames the learning curve scores each model on (fit_miou)
 
 
 def _setup(scale: Scale, work: Path) -> dict[str, Any]:
@@ -102,21 +103,31 @@ def learning_curve(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
     jobs = curve_jobs(scale, ctx)
     ckpts = train_all(jobs, ctx["val"], work, processes)
     val_frames = frames_of(ctx["data"]["val"])
-    rows = []
+    rows: list[dict[str, Any]] = []
     for j in jobs:
         pred = Predictor(ckpts[j.name], device="cpu")
+        res = evaluate_frames(pred, val_frames, ctx["cm"])
+        loss = ckpts[j.name].metrics["loss"]
+        # mean loss of the epoch that ends half-way: how far from converged the run ended
+        half = round(float(loss[len(loss) // 2 - 1]), 4) if len(loss) > 1 else None
         rows.append(
             {
                 "drives": int(j.name.split("_")[1]),
                 "frames": len(j.refs),
-                "val_miou": round(float(evaluate_frames(pred, val_frames, ctx["cm"])["miou"]), 4),
-                "final_loss": round(float(ckpts[j.name].metrics["loss"][-1]), 4),
+                "val_miou": round(float(res["miou"]), 4),
+                "fit_miou": round(fit_miou(pred, j.refs, ctx["cm"]), 4),
+                "final_loss": round(float(loss[-1]), 4),
+                "loss_at_half": half,
                 "train_seconds": round(float(ckpts[j.name].metrics["bench_train_seconds"]), 1),
+                "val_iou": {k: round(float(v), 4) for k, v in res["iou"].items()},
             }
         )
     n_lab = len(ctx["info"].get("labeled_drives", []))
     at = {r["drives"]: r["val_miou"] for r in rows}
     gain = at[len(ctx["train"])] - at.get(n_lab, float("nan"))
+    by: dict[int, dict[str, float]] = {r["drives"]: r["val_iou"] for r in rows}
+    lo, hi = by.get(n_lab, {}), by[len(ctx["train"])]
+    class_gain = {k: round(hi[k] - lo[k], 4) for k in hi if k in lo}
     return {
         "probe": "learning-curve",
         "model": "S_{0:0}, seed 0, every frame of the first N drives (labeled drives first)",
@@ -125,10 +136,21 @@ def learning_curve(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
         "rows": rows,
         "labeled_drives": n_lab,
         "gain_20_to_100": round(gain, 4),
+        "class_gain_20_to_100": class_gain,
         "floor": CURVE_FLOOR,
         "floor_met": bool(gain >= CURVE_FLOOR),
         "seconds": round(time.perf_counter() - t0, 1),
     }
+
+
+def fit_miou(pred: Predictor, refs: list[FrameRef], cm: ClassMap, n: int = FIT_FRAMES) -> float:
+    """mIoU of a model on (at most ``n`` evenly spaced of) the frames it trained on: near
+    its validation mIoU, the model under-fits (more labels cannot help a model that does
+    not fit the ones it has); far above, it over-fits its drives."""
+    pick = np.linspace(0, len(refs) - 1, min(n, len(refs))).round().astype(int)
+    seqs = {refs[i].sequence: Sequence(refs[i].sequence) for i in pick}
+    frames = [(seqs[refs[i].sequence], refs[i].index) for i in pick]
+    return float(evaluate_frames(pred, frames, cm)["miou"])
 
 
 def net_correction(s20: np.ndarray, pl: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -261,17 +283,20 @@ def markdown(doc: dict[str, Any]) -> str:
         lines += [
             f"S_{{0:0}} at {doc['steps']} steps, scored on {doc['scored_on']}.",
             "",
-            "| training drives | frames | val mIoU | final loss | train s |",
-            "|---|---|---|---|---|",
+            "| training drives | frames | val mIoU | mIoU on own training frames | loss at "
+            "half / final | train s |",
+            "|---|---|---|---|---|---|",
             *[
-                f"| {r['drives']} | {r['frames']} | {r['val_miou']:.4f} | {r['final_loss']:.3f} "
-                f"| {r['train_seconds']} |"
+                f"| {r['drives']} | {r['frames']} | {r['val_miou']:.4f} | "
+                f"{_num(r.get('fit_miou'))} | {_num(r.get('loss_at_half'), 3)} / "
+                f"{r['final_loss']:.3f} | {r['train_seconds']} |"
                 for r in doc["rows"]
             ],
             "",
             f"Gain from the {doc['labeled_drives']} labeled drives (20 %) to all: "
             f"**{doc['gain_20_to_100']:+.4f}** (floor +{doc['floor']}: "
             f"{'met' if doc['floor_met'] else 'NOT met'}).",
+            *_class_rows(doc),
         ]
     else:
         lines += [
@@ -299,6 +324,33 @@ def markdown(doc: dict[str, Any]) -> str:
             doc["note"] + ".",
         ]
     return "\n".join(lines) + "\n"
+
+
+def _num(v: float | None, places: int = 4) -> str:
+    return "-" if v is None else f"{v:.{places}f}"
+
+
+def _class_rows(doc: dict[str, Any]) -> list[str]:
+    """Validation IoU per class and training-drive count, with the D^l / D^u points."""
+    rows = [r for r in doc["rows"] if "val_iou" in r]
+    if not rows:
+        return []
+    pts = doc.get("class_points", {})
+    head = " | ".join(f"{r['drives']} drives" for r in rows)
+    out = [
+        "",
+        "Validation IoU per class (points of the class in D^l / D^u):",
+        "",
+        f"| class | D^l / D^u points | {head} | gain 20 -> 100 % |",
+        "|---|---|" + "---|" * len(rows) + "---|",
+    ]
+    for k in rows[-1]["val_iou"]:
+        lab = pts.get("labeled", {}).get(k, "?")
+        unl = pts.get("unlabeled", {}).get(k, "?")
+        ious = " | ".join(f"{r['val_iou'].get(k, float('nan')):.3f}" for r in rows)
+        gain = doc.get("class_gain_20_to_100", {}).get(k)
+        out.append(f"| {k} | {lab} / {unl} | {ious} | {_num(gain, 3)} |")
+    return out
 
 
 def main() -> None:

@@ -41,6 +41,12 @@ def test_both_probes_run_and_share_their_models(tmp_path: Path) -> None:
         lead = teacher_lead(TINY, tmp_path, processes=1)
     assert [r["drives"] for r in curve["rows"]] == [4, 8, 16]
     assert curve["labeled_drives"] == 8 and isinstance(curve["floor_met"], bool)
+    for r in curve["rows"]:
+        assert 0.0 <= r["fit_miou"] <= 1.0 and set(r["val_iou"]) == set(curve["rows"][0]["val_iou"])
+    # the per-class gain is the 16-drive (all) model's IoU minus the 8-drive (labeled) one's
+    rows = {r["drives"]: r["val_iou"] for r in curve["rows"]}
+    some = next(iter(curve["class_gain_20_to_100"]))
+    assert curve["class_gain_20_to_100"][some] == round(rows[16][some] - rows[8][some], 4)
     assert set(lead["lead_unlabeled"]) == {"teacher_1", "teacher_2", "teacher_3"}
     nc = lead["net_correction_concordance"]
     assert abs(nc["net"] - (nc["fixed"] - nc["broken"])) <= 1e-4  # each rounded to 4 places
