@@ -42,6 +42,7 @@ from bench.segmentation import (
     frames_of,
     gt_labels,
     protocol_split,
+    seed_suffix,
     train_all,
     validation_frames,
     with_steps,
@@ -79,28 +80,42 @@ def drive_order(train: list[Sequence], labeled: list[str], seed: int) -> list[Se
     return first + [rest[i] for i in perm]
 
 
-def curve_jobs(scale: Scale, ctx: dict[str, Any]) -> list[Job]:
-    """S_{0:0} on 4, 8, 16, the labeled (8 of 40) and all drives (names ``drives_N``)."""
+def curve_jobs(
+    scale: Scale, ctx: dict[str, Any], seed: int = 0, sizes: tuple[int, ...] | None = None
+) -> list[Job]:
+    """S_{0:0} of ``seed`` on 4, 8, 16, the labeled (8 of 40) and all drives, or on the
+    drive counts ``sizes`` (names ``drives_N`` plus ``seed_suffix(seed)``)."""
     cm, train = ctx["cm"], ctx["train"]
     order = drive_order(train, ctx["info"].get("labeled_drives", []), scale.seed)
-    base = base_config(scale, cm.num_classes)
+    base = base_config(scale, cm.num_classes).model_copy(update={"seed": seed})
     key = data_key(ctx["data"])
     jobs = []
     n_labeled = len(ctx["info"].get("labeled_drives", []))
-    sizes = sorted({*(n for n in CURVE_DRIVES if n < len(train)), n_labeled, len(train)})
-    for n in sizes:
+    every = {*(n for n in CURVE_DRIVES if n < len(train)), n_labeled, len(train)}
+    for n in sorted(every if sizes is None else set(sizes)):
         drives = order[:n]
         refs = [FrameRef(q.root, i) for q in drives for i in range(len(q))]
         if n == n_labeled:  # exactly D^l, so the teacher-lead probe's S_20 is this model
             refs = list(ctx["split"].labeled)
-        jobs.append(Job(f"drives_{n}", with_steps(base, refs, scale.steps), refs, key))
+        name = f"drives_{n}{seed_suffix(seed)}"
+        jobs.append(Job(name, with_steps(base, refs, scale.steps), refs, key))
     return jobs
 
 
-def learning_curve(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
+def learning_curve(
+    scale: Scale,
+    work: Path,
+    processes: int,
+    seed: int = 0,
+    sizes: tuple[int, ...] | None = None,
+) -> dict[str, Any]:
+    """S_{0:0} of ``seed`` on the curve's drive counts (``sizes``: those only; they must
+    hold the labeled count and all drives), scored on every validation frame."""
     ctx = _setup(scale, work)
     t0 = time.perf_counter()
-    jobs = curve_jobs(scale, ctx)
+    jobs = curve_jobs(scale, ctx, seed, sizes)
+    # a cached rerun only evaluates: its seconds and load are not the trainings'
+    cached = [j.name for j in jobs if (work / f"{j.name}.pt").is_file()]
     ckpts = train_all(jobs, ctx["val"], work, processes)
     val_frames = frames_of(ctx["data"]["val"])
     rows: list[dict[str, Any]] = []
@@ -130,7 +145,7 @@ def learning_curve(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
     class_gain = {k: round(hi[k] - lo[k], 4) for k in hi if k in lo}
     return {
         "probe": "learning-curve",
-        "model": "S_{0:0}, seed 0, every frame of the first N drives (labeled drives first)",
+        "model": f"S_{{0:0}}, seed {seed}, every frame of the first N drives (labeled first)",
         "steps": scale.steps,
         "scored_on": f"every frame of the {scale.val_sequences} validation drives",
         "rows": rows,
@@ -140,6 +155,7 @@ def learning_curve(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
         "floor": CURVE_FLOOR,
         "floor_met": bool(gain >= CURVE_FLOOR),
         "seconds": round(time.perf_counter() - t0, 1),
+        "from_cache": cached,
     }
 
 
@@ -360,15 +376,32 @@ def main() -> None:
     ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
     ap.add_argument("--processes", type=int, default=2)
     ap.add_argument("--work", type=Path, default=Path("bench/cache/probes"))
+    ap.add_argument(
+        "--model-seed", type=int, default=0, help="learning-curve: seed of the S_{0:0} models"
+    )
+    ap.add_argument(
+        "--drives",
+        type=lambda v: tuple(int(x) for x in v.split(",")),
+        default=None,
+        help="learning-curve: only these drive counts, e.g. 8,40 (the labeled count and all)",
+    )
     args = ap.parse_args()
+    if args.probe == "teacher-lead" and (args.model_seed or args.drives):
+        ap.error("--model-seed and --drives apply to learning-curve only")
     torch.set_num_threads(1)
     scale = dataclasses.replace(FULL, steps=args.steps, seed=args.world_seed)
     work = args.work / f"world-{args.world_seed}-steps-{args.steps}"
-    run = learning_curve if args.probe == "learning-curve" else teacher_lead
     load0 = os.getloadavg()[0]
-    doc = run(scale, work, args.processes)
+    if args.probe == "learning-curve":
+        doc = learning_curve(scale, work, args.processes, args.model_seed, args.drives)
+    else:
+        doc = teacher_lead(scale, work, args.processes)
+    extra = (f" --model-seed {args.model_seed}" if args.model_seed else "") + (
+        f" --drives {','.join(map(str, args.drives))}" if args.drives else ""
+    )
     doc["command"] = (
-        f"python -m bench.probes {args.probe} --steps {args.steps} --world-seed {args.world_seed}"
+        f"python -m bench.probes {args.probe} --steps {args.steps} "
+        f"--world-seed {args.world_seed}{extra}"
     )
     doc["load"] = (
         f"2 cores, load average {load0:.1f} at the start and {os.getloadavg()[0]:.1f} at the end"
@@ -382,7 +415,7 @@ def main() -> None:
         args.probe
         if args.world_seed == DEFAULT_WORLD_SEED
         else f"{args.probe}-world-{args.world_seed}"
-    )
+    ) + (f"-seed{args.model_seed}" if args.model_seed else "")
     atomic_write_text(OUT / f"{name}.json", json.dumps(doc, indent=2) + "\n")
     atomic_write_text(OUT / f"{name}.md", markdown(doc))
     print(json.dumps(doc, indent=2))

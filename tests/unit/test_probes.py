@@ -50,6 +50,11 @@ def test_both_probes_run_and_share_their_models(tmp_path: Path) -> None:
     assert set(lead["lead_unlabeled"]) == {"teacher_1", "teacher_2", "teacher_3"}
     nc = lead["net_correction_concordance"]
     assert abs(nc["net"] - (nc["fixed"] - nc["broken"])) <= 1e-4  # each rounded to 4 places
+    # another seed on the two counts the floor compares: its own models, the same rows
+    other = learning_curve(TINY, tmp_path, processes=1, seed=1, sizes=(8, 16))
+    assert [r["drives"] for r in other["rows"]] == [8, 16] and other["from_cache"] == []
+    assert (tmp_path / "drives_8_seed1.pt").is_file()
+    assert "seed 1" in other["model"] and "gain_20_to_100" in other
     for doc in (curve, lead):
         doc |= {"command": "x", "load": "y"}
         assert markdown(doc).startswith(f"# probe: {doc['probe']}")
