@@ -416,6 +416,8 @@ def main() -> None:
         if args.world_seed == DEFAULT_WORLD_SEED
         else f"{args.probe}-world-{args.world_seed}"
     ) + (f"-seed{args.model_seed}" if args.model_seed else "")
+    if args.steps != FULL.steps:  # the benchmark's budget keeps the plain name
+        name += f"-steps-{args.steps}"
     atomic_write_text(OUT / f"{name}.json", json.dumps(doc, indent=2) + "\n")
     atomic_write_text(OUT / f"{name}.md", markdown(doc))
     print(json.dumps(doc, indent=2))
