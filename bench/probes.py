@@ -1,5 +1,6 @@
-"""``python -m bench.probes learning-curve|teacher-lead [--steps N] [--world-seed N]``:
-cheap probes of the benchmark's world before a full ``make bench`` (docs/benchmark.md).
+"""``python -m bench.probes learning-curve|teacher-lead|curve-interval [--steps N]
+[--world-seed N]``: cheap probes of the benchmark's world before a full ``make bench``
+(docs/benchmark.md).
 
 - ``learning-curve``: S_{0:0} trained on every frame of 4, 8, 16 and all training drives
   (the labeled drives first, so 8 of 40 is D^l), equal steps, scored on the validation
@@ -10,7 +11,12 @@ cheap probes of the benchmark's world before a full ``make bench`` (docs/benchma
   and the (unthresholded) concordance pseudo-labels get right, minus the reverse - the
   ceiling of any student recipe that learns from them.
 
-Both use the full benchmark's world, split, networks and step budget
+- ``curve-interval``: the learning curve's floor number (S_20 against all drives) pooled
+  over the model seeds ``--seeds`` (default 0,1), with a 95 % bootstrap interval over the
+  validation drives and the seeds; ``learning-curve --model-seed N --drives 8,40`` trains
+  another seed's two models alone.
+
+All use the full benchmark's world, split, networks and step budget
 (``bench.segmentation.FULL``) and share one training cache (the 8- and 40-drive models
 are S_20 and the oracle). Results: ``bench/results/probes/<probe>.{json,md}``.
 """
@@ -28,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bench.intervals import bootstrap, miou_of
 from bench.segmentation import (
     DEFAULT_WORLD_SEED,
     FULL,
@@ -38,6 +45,7 @@ from bench.segmentation import (
     data_key,
     drive_class_counts,
     ensure_data,
+    evaluate_drives,
     evaluate_frames,
     frames_of,
     gt_labels,
@@ -154,6 +162,56 @@ def learning_curve(
         "class_gain_20_to_100": class_gain,
         "floor": CURVE_FLOOR,
         "floor_met": bool(gain >= CURVE_FLOOR),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "from_cache": cached,
+    }
+
+
+def curve_interval(
+    scale: Scale, work: Path, processes: int, seeds: tuple[int, ...] = (0, 1)
+) -> dict[str, Any]:
+    """The learning curve's floor number, S_{0:0} on D^l (S_20) against all drives, for
+    every model seed in ``seeds``, with a 95 % bootstrap interval over the validation
+    drives and the seeds (bench.intervals, paired). Models come from (or go to) the
+    learning curve's cache."""
+    ctx = _setup(scale, work)
+    t0 = time.perf_counter()
+    cm = ctx["cm"]
+    n_lab, n_all = len(ctx["info"].get("labeled_drives", [])), len(ctx["train"])
+    jobs = {s: curve_jobs(scale, ctx, s, (n_lab, n_all)) for s in seeds}
+    cached = [j.name for js in jobs.values() for j in js if (work / f"{j.name}.pt").is_file()]
+    ckpts = train_all([j for js in jobs.values() for j in js], ctx["val"], work, processes)
+    conf: dict[str, np.ndarray] = {}
+    for model, k in (("supervised_20", 0), ("all_drives", 1)):
+        conf[model] = np.stack(
+            [
+                evaluate_drives(
+                    Predictor(ckpts[jobs[s][k].name], device="cpu"), ctx["data"]["val"], cm
+                )
+                for s in seeds
+            ]
+        )
+    b = bootstrap(conf, cm.ignore, differences=[("all_drives", "supervised_20")])
+    gain = b["difference"]["all_drives - supervised_20"]
+    per_seed = {
+        str(s): round(
+            miou_of(conf["all_drives"][i].sum(0), cm.ignore)
+            - miou_of(conf["supervised_20"][i].sum(0), cm.ignore),
+            4,
+        )
+        for i, s in enumerate(seeds)
+    }
+    return {
+        "probe": "curve-interval",
+        "steps": scale.steps,
+        "seeds": list(seeds),
+        "scored_on": f"every frame of the {scale.val_sequences} validation drives",
+        "miou": b["miou"],
+        "gain_20_to_100": gain,
+        "gain_per_seed": per_seed,
+        "floor": CURVE_FLOOR,
+        "floor_met": bool(gain[0] >= CURVE_FLOOR),
+        "bootstrap": {"draws": b["draws"], "seeds": b["seeds"], "drives": b["drives"]},
         "seconds": round(time.perf_counter() - t0, 1),
         "from_cache": cached,
     }
@@ -314,6 +372,22 @@ def markdown(doc: dict[str, Any]) -> str:
             f"{'met' if doc['floor_met'] else 'NOT met'}).",
             *_class_rows(doc),
         ]
+    elif doc["probe"] == "curve-interval":
+        g = doc["gain_20_to_100"]
+        lines += [
+            f"S_{{0:0}} at {doc['steps']} steps, seeds {doc['seeds']}, scored on "
+            f"{doc['scored_on']}; 95 % intervals over the validation drives and the seeds "
+            f"({doc['bootstrap']['draws']} paired draws).",
+            "",
+            "| model | val mIoU [95 % interval] |",
+            "|---|---|",
+            *[f"| {m} | {v[0]:.4f} [{v[1]:.4f}, {v[2]:.4f}] |" for m, v in doc["miou"].items()],
+            "",
+            f"Gain from the labeled drives (20 %) to all: **{g[0]:+.4f}** [{g[1]:+.4f}, "
+            f"{g[2]:+.4f}] (per seed "
+            + ", ".join(f"{k}: {v:+.4f}" for k, v in doc["gain_per_seed"].items())
+            + f"; floor +{doc['floor']}: {'met' if doc['floor_met'] else 'NOT met'}).",
+        ]
     else:
         lines += [
             f"At {doc['steps']} steps. mIoU on D^u: "
@@ -371,7 +445,7 @@ def _class_rows(doc: dict[str, Any]) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("probe", choices=("learning-curve", "teacher-lead"))
+    ap.add_argument("probe", choices=("learning-curve", "teacher-lead", "curve-interval"))
     ap.add_argument("--steps", type=int, default=FULL.steps)
     ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
     ap.add_argument("--processes", type=int, default=2)
@@ -385,8 +459,14 @@ def main() -> None:
         default=None,
         help="learning-curve: only these drive counts, e.g. 8,40 (the labeled count and all)",
     )
+    ap.add_argument(
+        "--seeds",
+        type=lambda v: tuple(int(x) for x in v.split(",")),
+        default=(0, 1),
+        help="curve-interval: the model seeds pooled",
+    )
     args = ap.parse_args()
-    if args.probe == "teacher-lead" and (args.model_seed or args.drives):
+    if args.probe != "learning-curve" and (args.model_seed or args.drives):
         ap.error("--model-seed and --drives apply to learning-curve only")
     torch.set_num_threads(1)
     scale = dataclasses.replace(FULL, steps=args.steps, seed=args.world_seed)
@@ -394,11 +474,15 @@ def main() -> None:
     load0 = os.getloadavg()[0]
     if args.probe == "learning-curve":
         doc = learning_curve(scale, work, args.processes, args.model_seed, args.drives)
+    elif args.probe == "curve-interval":
+        doc = curve_interval(scale, work, args.processes, args.seeds)
     else:
         doc = teacher_lead(scale, work, args.processes)
     extra = (f" --model-seed {args.model_seed}" if args.model_seed else "") + (
         f" --drives {','.join(map(str, args.drives))}" if args.drives else ""
     )
+    if args.probe == "curve-interval":
+        extra += f" --seeds {','.join(map(str, args.seeds))}"
     doc["command"] = (
         f"python -m bench.probes {args.probe} --steps {args.steps} "
         f"--world-seed {args.world_seed}{extra}"

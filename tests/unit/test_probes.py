@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.probes import learning_curve, markdown, net_correction, teacher_lead
+from bench.probes import curve_interval, learning_curve, markdown, net_correction, teacher_lead
 from bench.segmentation import FULL
 
 TINY = dataclasses.replace(
@@ -55,6 +55,18 @@ def test_both_probes_run_and_share_their_models(tmp_path: Path) -> None:
     assert [r["drives"] for r in other["rows"]] == [8, 16] and other["from_cache"] == []
     assert (tmp_path / "drives_8_seed1.pt").is_file()
     assert "seed 1" in other["model"] and "gain_20_to_100" in other
-    for doc in (curve, lead):
+    # both seeds' S_20 and all-drive models are cached now: the interval only evaluates
+    ci = curve_interval(TINY, tmp_path, processes=1, seeds=(0, 1))
+    assert sorted(ci["from_cache"]) == [
+        "drives_16",
+        "drives_16_seed1",
+        "drives_8",
+        "drives_8_seed1",
+    ]
+    gain, lo, hi = ci["gain_20_to_100"]
+    assert lo <= gain <= hi and set(ci["gain_per_seed"]) == {"0", "1"}
+    pooled = ci["miou"]["all_drives"][0] - ci["miou"]["supervised_20"][0]
+    assert abs(gain - pooled) <= 1e-4  # the pooled means' difference, each rounded
+    for doc in (curve, lead, ci):
         doc |= {"command": "x", "load": "y"}
         assert markdown(doc).startswith(f"# probe: {doc['probe']}")
