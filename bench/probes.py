@@ -24,6 +24,7 @@ are S_20 and the oracle). Results: ``bench/results/probes/<probe>.{json,md}``.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
@@ -56,6 +57,7 @@ from bench.segmentation import (
     with_steps,
 )
 from models.atomic import atomic_write_text
+from models.calibration_metrics import expected_calibration_error
 from models.classmap import ClassMap
 from models.concordance import IGNORE_ID
 from models.dataset import FrameRef
@@ -68,6 +70,7 @@ CURVE_DRIVES = (4, 8, 16)  # and all training drives
 LEAD_FLOOR = 0.6
 CURVE_FLOOR = 0.08
 UNLABELED_STRIDE = 4
+ECE_BINS, ECE_GOAL = 15, 0.05  # the issue's calibration goal for c
 FIT_FRAMES = 60  # training frames the learning curve scores each model on (fit_miou)
 
 
@@ -283,11 +286,21 @@ def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
     # pseudo-labels (lambda 0.1), all against the ground truth
     conc = [preds[t.name] for t in teachers]
     names = [*(t.name for t in teachers), s20_job.name, oracle_job.name]
-    labels: dict[str, list[np.ndarray]] = {n: [] for n in [*names, "concordance", "gt"]}
+    # the same teachers without their validation temperatures, for the ECE before scaling
+    raw = [copy.copy(p) for p in conc]
+    for r in raw:
+        r.temperature = 1.0
+    keys = [*names, "concordance", "gt", "c", "concordance_raw", "c_raw"]
+    labels: dict[str, list[np.ndarray]] = {n: [] for n in keys}
     for q, i in unl:
         w = q.window(i, 3, 3)
         probs = np.stack([t.predict_window(w) for t in conc])
-        labels["concordance"].append(combine(probs, "concordance", 0.1, None).label)
+        pl_i = combine(probs, "concordance", 0.1, None)
+        labels["concordance"].append(pl_i.label)
+        labels["c"].append(pl_i.confidence)
+        pl_raw = combine(np.stack([r.predict_window(w) for r in raw]), "concordance", 0.1, None)
+        labels["concordance_raw"].append(pl_raw.label)
+        labels["c_raw"].append(pl_raw.confidence)
         for k, t in enumerate(teachers):
             labels[t.name].append(probs[k].argmax(1))
         for n in (s20_job.name, oracle_job.name):
@@ -318,6 +331,12 @@ def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
         },
         "concordance_pseudo_label_miou_unlabeled": round(pl_miou, 4),
         "net_correction_concordance": net_correction(s20, pl, gt),
+        "ece_unlabeled": {
+            "calibrated_teachers": round(_ece(flat["c"], pl, gt), 4),
+            "raw_teachers": round(_ece(flat["c_raw"], flat["concordance_raw"], gt), 4),
+            "bins": ECE_BINS,
+            "goal": ECE_GOAL,
+        },
         "net_correction_per_teacher": {
             t.name: net_correction(s20, t_all[k], gt) for k, t in enumerate(teachers)
         },
@@ -327,6 +346,14 @@ def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
         f"scored on every {UNLABELED_STRIDE}th frame ({len(unl)} scans)",
         "seconds": round(time.perf_counter() - t0, 1),
     }
+
+
+def _ece(conf: np.ndarray, label: np.ndarray, gt: np.ndarray) -> float:
+    """ECE (ECE_BINS bins) of the (P,) concordance confidence against the correctness of
+    the (P,) pseudo-labels, over the points with a non-ignored ground truth."""
+    keep = gt != IGNORE_ID
+    ok = label[keep] == gt[keep]
+    return expected_calibration_error(np.clip(conf[keep], 0, 1), ok, ECE_BINS)
 
 
 def split_class_points(
@@ -410,6 +437,17 @@ def markdown(doc: dict[str, Any]) -> str:
             f"{doc['net_correction_concordance']['net']:+.4f} (fixed "
             f"{doc['net_correction_concordance']['fixed']:.4f}, broken "
             f"{doc['net_correction_concordance']['broken']:.4f} of the D^u points).",
+            *(
+                [
+                    "",
+                    f"ECE ({doc['ece_unlabeled']['bins']} bins) of the concordance confidence "
+                    f"c on D^u: {doc['ece_unlabeled']['calibrated_teachers']:.4f} with the "
+                    f"temperature-scaled teachers, {doc['ece_unlabeled']['raw_teachers']:.4f} "
+                    f"with the raw ones (goal <= {doc['ece_unlabeled']['goal']}).",
+                ]
+                if "ece_unlabeled" in doc
+                else []
+            ),
             "",
             doc["note"] + ".",
         ]

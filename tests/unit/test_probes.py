@@ -48,6 +48,8 @@ def test_both_probes_run_and_share_their_models(tmp_path: Path) -> None:
     some = next(iter(curve["class_gain_20_to_100"]))
     assert curve["class_gain_20_to_100"][some] == round(rows[16][some] - rows[8][some], 4)
     assert set(lead["lead_unlabeled"]) == {"teacher_1", "teacher_2", "teacher_3"}
+    ece = lead["ece_unlabeled"]
+    assert 0.0 <= ece["calibrated_teachers"] <= 1.0 and 0.0 <= ece["raw_teachers"] <= 1.0
     nc = lead["net_correction_concordance"]
     assert abs(nc["net"] - (nc["fixed"] - nc["broken"])) <= 1e-4  # each rounded to 4 places
     # another seed on the two counts the floor compares: its own models, the same rows
