@@ -408,6 +408,13 @@ class JobParams(TrainingParams):
     sequence_id: IdField | None = Field(None, description="pseudo_label/export: one sequence only")
     model_version_id: IdField | None = Field(None, description="evaluate: this model version")
     min_confidence: float | None = Field(None, ge=0.0, le=1.0, description="export filter")
+    chunk_frames: int | None = Field(
+        None,
+        ge=1,
+        le=1_000_000,
+        description="pseudo_label/evaluate/export: frames per chunk of this job "
+        "(default CONCORD_CHUNK_FRAMES)",
+    )
 
 
 class JobCreate(BaseModel):
@@ -422,6 +429,8 @@ class Progress(BaseModel):
     done: int = 0
     total: int = 0
     eta_s: float | None = None
+    chunks: int | None = Field(None, description="fanned-out job: its chunks (null otherwise)")
+    chunks_done: int | None = Field(None, description="fanned-out job: chunks finished")
 
 
 class JobOut(BaseModel):

@@ -10,7 +10,7 @@ from typing import Any
 from celery import Task
 from celery.exceptions import SoftTimeLimitExceeded
 
-from app.loop.chunks import ChunkContext, Finaliser, run_chunk
+from app.loop.chunks import ChunkKind, run_chunk
 from app.loop.enqueue import CHUNK_TASKS, job_queue
 from app.loop.jobs import JobContext, JobInfo, run_job
 from app.settings import get_settings
@@ -37,9 +37,7 @@ class ChunkTask(Task):  # type: ignore[misc]
     abstract = True
     job_type: str = ""
 
-    def run_chunk(
-        self, chunk_id: int, body: Callable[[ChunkContext], dict[str, Any]], fin: Finaliser
-    ) -> None:
+    def run_chunk(self, chunk_id: int, kind: ChunkKind) -> None:
         settings = get_settings()
         queue = job_queue(self.job_type, settings)
 
@@ -47,18 +45,19 @@ class ChunkTask(Task):  # type: ignore[misc]
             self.apply_async(args=[cid], countdown=delay, queue=queue)
 
         worker = str(getattr(self.request, "hostname", "") or "")
-        run_chunk(chunk_id, body, fin, settings, retry_later, worker, (SoftTimeLimitExceeded,))
+        run_chunk(
+            chunk_id, kind.body, kind.finish, settings, retry_later, worker,
+            (SoftTimeLimitExceeded,), kind.after,
+        )  # fmt: skip
 
 
-def chunk_task(
-    app: Any, job_type: str, body: Callable[[ChunkContext], dict[str, Any]], fin: Finaliser
-) -> Any:
+def chunk_task(app: Any, job_type: str, kind: ChunkKind) -> Any:
     """Register the chunk task of ``job_type`` (its name from ``CHUNK_TASKS``)."""
 
     @app.task(name=CHUNK_TASKS[job_type], base=ChunkTask, bind=True)  # type: ignore[index]
     def _task(self: ChunkTask, chunk_id: int) -> None:
         self.job_type = job_type
-        self.run_chunk(chunk_id, body, fin)
+        self.run_chunk(chunk_id, kind)
 
     return _task
 

@@ -12,7 +12,7 @@ from app.db.tables import Job
 from app.enums import JobType
 from app.loop.chunks import finalise
 from app.loop.enqueue import FINALISE_TASK, JOB_TASKS
-from app.loop.job_bodies import BODIES, CHUNK_BODIES
+from app.loop.job_bodies import BODIES, CHUNK_KINDS
 from app.settings import get_settings
 from worker.base import chunk_task, job_task
 from worker.celery_app import celery_app
@@ -22,8 +22,7 @@ TASKS = {
     for job_type, body in BODIES.items()
 }
 CHUNK_TASKS = {
-    job_type: chunk_task(celery_app, job_type, body, fin)
-    for job_type, (body, fin) in CHUNK_BODIES.items()
+    job_type: chunk_task(celery_app, job_type, kind) for job_type, kind in CHUNK_KINDS.items()
 }
 
 
@@ -33,6 +32,7 @@ def finalise_task(job_id: int) -> bool:
     settings = get_settings()
     with session_scope(settings.database_url) as db:
         job_type = db.scalar(select(Job.type).where(Job.id == job_id))
-    if job_type is None or JobType(job_type) not in CHUNK_BODIES:
+    if job_type is None or JobType(job_type) not in CHUNK_KINDS:
         return False
-    return finalise(job_id, settings, CHUNK_BODIES[JobType(job_type)][1])
+    kind = CHUNK_KINDS[JobType(job_type)]
+    return finalise(job_id, settings, kind.finish, kind.after)

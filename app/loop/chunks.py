@@ -1,10 +1,13 @@
 """Fanning one job out over many workers: chunk rows claimed from the database.
 
-A fanned-out job's parent task plans the work (for a pseudo-label job: the label set,
-theta and the frames of ``D^u``), writes one :class:`~app.db.tables.JobChunk` row per
-``CONCORD_CHUNK_FRAMES`` frames in one transaction and sends one message per chunk; then
-it returns without finishing the job (:class:`JobDeferredError`). Any worker on the
-job's queue takes a chunk.
+A fanned-out job's parent task plans the work (pseudo_label: the label set, theta and the
+frames of ``D^u``; evaluate: the models and the validation frames' ground truth; export:
+every frame's archive entry and the manifest), writes one :class:`~app.db.tables.JobChunk`
+row per ``CONCORD_CHUNK_FRAMES`` frames (or the job's ``chunk_frames``) and the plan
+(``jobs.plan``) in one transaction and sends one message per chunk; then it returns
+without finishing the job (:class:`JobDeferredError`). Any worker on the job's queue takes
+a chunk. A job type fans out through one :class:`ChunkKind`: a plain chunk body and a
+finaliser in :mod:`app.loop.job_bodies`; the machinery here is the same for every kind.
 
 Why rows and not a Celery chord: the database stays the one source of truth. A chord's
 state lives in the result backend (the service runs without one) and a chord whose
@@ -61,8 +64,10 @@ from app.settings import Settings
 
 log = logging.getLogger("concord.worker")
 
-# (session, job, chunk results in chunk order) -> the job's result
-Finaliser = Callable[[Session, JobInfo, list[dict[str, Any]]], dict[str, Any]]
+# (session, job, chunk results in chunk order, settings) -> the job's result
+Finaliser = Callable[[Session, JobInfo, list[dict[str, Any]], Settings], dict[str, Any]]
+# (settings, chunk results) -> None, run once the finaliser committed (scratch removal)
+AfterFinalise = Callable[[Settings, list[dict[str, Any]]], None]
 
 
 def split_chunks(items: Sequence[int], size: int) -> list[list[int]]:
@@ -71,9 +76,13 @@ def split_chunks(items: Sequence[int], size: int) -> list[list[int]]:
     return [list(items[i : i + n]) for i in range(0, len(items), n)]
 
 
-def create_chunks(db: Session, job_id: int, frame_ids: Sequence[int], size: int) -> list[int]:
-    """The job's chunk rows (created once: a re-run keeps the existing ones); their ids of
-    chunks still to do, in order. Not committed."""
+def create_chunks(
+    db: Session, job_id: int, frame_ids: Sequence[int], size: int,
+    plan: dict[str, Any] | None = None,
+) -> list[int]:  # fmt: skip
+    """The job's chunk rows (created once: a re-run keeps the existing ones, and the plan
+    they were made with) and ``plan`` into the job row; the ids of chunks still to do, in
+    order. Not committed."""
     rows = db.scalars(select(JobChunk).where(JobChunk.job_id == job_id)).all()
     if not rows:
         now = utcnow()
@@ -89,19 +98,38 @@ def create_chunks(db: Session, job_id: int, frame_ids: Sequence[int], size: int)
             for i, part in enumerate(split_chunks(frame_ids, size))
         ]
         db.add_all(rows)
+        if plan is not None:
+            db.execute(update(Job).where(Job.id == job_id).values(plan=plan))
         db.flush()
     todo = [r for r in rows if r.status in (JobStatus.QUEUED, JobStatus.RUNNING)]
     return [int(r.id) for r in sorted(todo, key=lambda r: r.index)]
 
 
-def fan_out(ctx: JobContext, frame_ids: Sequence[int], sender: Sender | None = None) -> NoReturn:
-    """Write the job's chunk rows of ``CONCORD_CHUNK_FRAMES`` frames (one transaction),
-    send one message per chunk and end the parent task (:class:`JobDeferredError`). A
-    message that fails to send leaves its row ``queued`` for the reconciler."""
+def chunk_size(job: JobInfo, settings: Settings) -> int:
+    """Frames per chunk: the job's ``chunk_frames`` param, else ``CONCORD_CHUNK_FRAMES``."""
+    return max(1, int(job.params.get("chunk_frames") or settings.chunk_frames))
+
+
+def job_plan(db: Session, job_id: int) -> dict[str, Any]:
+    """The plan :func:`fan_out` stored with the job's chunks (``{}`` when none)."""
+    return dict(db.scalar(select(Job.plan).where(Job.id == job_id)) or {})
+
+
+def fan_out(
+    ctx: JobContext,
+    frame_ids: Sequence[int],
+    sender: Sender | None = None,
+    plan: dict[str, Any] | None = None,
+) -> NoReturn:
+    """Write the job's chunk rows of :func:`chunk_size` frames and its ``plan`` (JSON: what
+    every chunk and the finaliser read back, :func:`job_plan`) in one transaction, send one
+    message per chunk and end the parent task (:class:`JobDeferredError`). A message that
+    fails to send leaves its row ``queued`` for the reconciler."""
     ctx.check()
     with ctx.session() as db:
-        ids = create_chunks(db, ctx.job.id, frame_ids, ctx.settings.chunk_frames)
-        prog = job_progress(db, ctx.job.id, "pseudo_label", utcnow())
+        size = chunk_size(ctx.job, ctx.settings)
+        ids = create_chunks(db, ctx.job.id, frame_ids, size, plan)
+        prog = job_progress(db, ctx.job.id, ctx.job.type, utcnow())
         db.execute(
             update(Job)
             .where(Job.id == ctx.job.id, Job.status == JobStatus.RUNNING)
@@ -181,6 +209,11 @@ class ChunkContext(JobContext):
             self.check()
         self.sum_progress(stage)
 
+    def plan(self) -> dict[str, Any]:
+        """The job's plan, as the parent stored it with the chunks (:func:`job_plan`)."""
+        with self.session() as s:
+            return job_plan(s, self.job.id)
+
     def sum_progress(self, stage: str) -> None:
         """Write the job's progress: the sum over its chunks."""
         with self.session() as s:
@@ -190,6 +223,16 @@ class ChunkContext(JobContext):
                 .where(Job.id == self.job.id, Job.status == JobStatus.RUNNING)
                 .values(progress=prog, heartbeat_at=utcnow())
             )
+
+
+@dataclass(frozen=True)
+class ChunkKind:
+    """A fanned-out job type: the body of one chunk, the finaliser of the job, and what to
+    do once the finaliser committed (``after``: e.g. remove the chunks' scratch blobs)."""
+
+    body: Callable[[ChunkContext], dict[str, Any]]
+    finish: Finaliser
+    after: AfterFinalise | None = None
 
 
 def claim_chunk(chunk_id: int, settings: Settings, worker: str) -> tuple[JobInfo, ChunkInfo] | None:
@@ -245,9 +288,13 @@ def claim_chunk(chunk_id: int, settings: Settings, worker: str) -> tuple[JobInfo
         time.sleep(min(max(silence - silent, 0.0) + 0.05, silence))
 
 
-def finalise(job_id: int, settings: Settings, finaliser: Finaliser) -> bool:
+def finalise(
+    job_id: int, settings: Settings, finaliser: Finaliser, after: AfterFinalise | None = None
+) -> bool:
     """Finish the job once every chunk succeeded: ``finaliser``'s writes and the job's
-    ``succeeded`` commit together, exactly once; ``False`` when not (yet) this caller's."""
+    ``succeeded`` commit together, exactly once; then ``after`` (not transactional: a
+    finaliser whose worker dies between the commit and ``after`` leaves its scratch).
+    ``False`` when not (yet) this caller's."""
     with session_scope(settings.database_url) as s:
         job = s.get(Job, job_id)
         if job is None or job.status != JobStatus.RUNNING:
@@ -270,10 +317,13 @@ def finalise(job_id: int, settings: Settings, finaliser: Finaliser) -> bool:
         results = s.scalars(
             select(JobChunk.result).where(JobChunk.job_id == job_id).order_by(JobChunk.index)
         ).all()
-        result = finaliser(s, info, [dict(r or {}) for r in results])
+        chunks = [dict(r or {}) for r in results]
+        result = finaliser(s, info, chunks, settings)
         prog = {**job_progress(s, job_id, "done", utcnow()), "eta_s": 0.0}
         s.execute(update(Job).where(Job.id == job_id).values(result=result, progress=prog))
     log.info("job %s finalised: job %s succeeded", job_id, job_id)
+    if after is not None:
+        after(settings, chunks)
     return True
 
 
@@ -304,10 +354,11 @@ def run_chunk(
     retry_later: Callable[[int, float], None],
     worker: str = "",
     time_limit_errors: tuple[type[BaseException], ...] = (),
+    after: AfterFinalise | None = None,
 ) -> Outcome:
     """Claim chunk ``chunk_id``, run ``body`` with heartbeats, record its result and, when
-    it was the last chunk, run the finaliser. A transient error puts the chunk back to
-    ``queued`` and calls ``retry_later(chunk_id, delay)``."""
+    it was the last chunk, run the finaliser (then ``after``). A transient error puts the
+    chunk back to ``queued`` and calls ``retry_later(chunk_id, delay)``."""
     claimed = claim_chunk(int(chunk_id), settings, worker)
     if claimed is None:
         log.info("chunk %s: not queued or its job not running; skipping", chunk_id)
@@ -354,5 +405,5 @@ def run_chunk(
     finally:
         stop.set()
         beat.join(timeout=5)
-    finalise(info.id, settings, finaliser)
+    finalise(info.id, settings, finaliser, after)
     return Outcome("succeeded", info)

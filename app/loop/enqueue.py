@@ -24,13 +24,18 @@ JOB_TASKS: dict[JobType, tuple[str, str]] = {
     JobType.TRAIN_TEACHERS: ("concord.train_teachers", "training"),
     JobType.TRAIN_STUDENT: ("concord.train_student", "training"),
     JobType.RETRAIN: ("concord.retrain", "training"),
-    JobType.EVALUATE: ("concord.evaluate", "training"),
     JobType.PSEUDO_LABEL: ("concord.pseudo_label", "inference"),
     JobType.EXPORT: ("concord.export", "inference"),
+    # forward passes over frames, fanned out like pseudo-labeling: every inference worker
+    JobType.EVALUATE: ("concord.evaluate", "inference"),
 }
 # Fanned-out job types (app.loop.chunks): the task of one chunk (argument: the chunk id),
 # on the job's queue, and the finaliser the reconciler re-sends (argument: the job id).
-CHUNK_TASKS: dict[JobType, str] = {JobType.PSEUDO_LABEL: "concord.pseudo_label_chunk"}
+CHUNK_TASKS: dict[JobType, str] = {
+    JobType.PSEUDO_LABEL: "concord.pseudo_label_chunk",
+    JobType.EVALUATE: "concord.evaluate_chunk",
+    JobType.EXPORT: "concord.export_chunk",
+}
 FINALISE_TASK = "concord.finalise_job"
 # Beat's periodic tasks, on the control queue.
 RECONCILE_TASK = "concord.reconcile"

@@ -22,9 +22,9 @@ import json
 import re
 import zipfile
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 from sqlalchemy import select
@@ -48,6 +48,7 @@ class ExportFrame:
     confidence_blob: str | None
     votes_blob: str | None
     meta: dict[str, Any]
+    frame_id: int = 0
 
 
 @dataclass(frozen=True)
@@ -134,14 +135,16 @@ def plan_export(
                         "model_version_id": ls.model_version_id,
                         "mean_confidence": lsf.mean_confidence,
                     },
+                    f.id,
                 )
             elif include_labeled and f.label_blob is not None:
                 entry = ExportFrame(
-                    folders[s.id], f.name, f.point_count, "human", f.label_blob, None, None, {}
-                )
+                    folders[s.id], f.name, f.point_count, "human", f.label_blob, None, None, {},
+                    f.id,
+                )  # fmt: skip
             else:
                 entry = ExportFrame(
-                    folders[s.id], f.name, f.point_count, "none", None, None, None, {}
+                    folders[s.id], f.name, f.point_count, "none", None, None, None, {}, f.id
                 )
             counts[entry.source] += 1
             plan.append(entry)
@@ -223,53 +226,179 @@ def _member(name: str, method: int = zipfile.ZIP_DEFLATED) -> zipfile.ZipInfo:
     return info
 
 
+def archive_dirs(frames: list[ExportFrame]) -> list[str]:
+    """The archive's explicit directory entries (``validate_submission.py`` looks for
+    ``sequences/SS/predictions/``), in order, without the trailing slash."""
+    dirs = ["sequences"]
+    for folder in dict.fromkeys(e.folder for e in frames):
+        dirs += [f"sequences/{folder}", f"sequences/{folder}/predictions"]
+        dirs += [f"sequences/{folder}/confidence"]
+        if any(e.votes_blob for e in frames if e.folder == folder):
+            dirs.append(f"sequences/{folder}/votes")
+    return dirs
+
+
+def frame_files(store: BlobStore, e: ExportFrame, min_conf: float) -> list[tuple[str, bytes]]:
+    """The members of one frame, in archive order: ``(name, bytes)`` of its ``.label``
+    (raw uint32 ids), confidence ``.npy`` (float32) and, when pseudo-labeled, votes."""
+    base = f"sequences/{e.folder}"
+    if e.label_blob is not None:
+        labels = filtered_labels(store, e.label_blob, e.confidence_blob, min_conf)
+    else:
+        labels = np.zeros(e.points, dtype="<u4").tobytes()
+    out = [(f"{base}/predictions/{e.name}.label", labels)]
+    if e.confidence_blob is not None:
+        conf = store.get_bytes(e.confidence_blob)
+    else:
+        fill = 1.0 if e.source == "human" else 0.0
+        conf = _npy(np.full(e.points, fill, dtype=np.float32))
+    out.append((f"{base}/confidence/{e.name}.npy", conf))
+    if e.votes_blob is not None:
+        out.append((f"{base}/votes/{e.name}.npy", store.get_bytes(e.votes_blob)))
+    return out
+
+
+def frame_record(e: ExportFrame) -> dict[str, Any]:
+    """The frame's entry in the manifest's ``frames``."""
+    return {"sequence": e.folder, "frame": e.name, "points": e.points, "source": e.source, **e.meta}
+
+
+def manifest_bytes(manifest: dict[str, Any], files: list[dict[str, Any]]) -> bytes:
+    return json.dumps({**manifest, "frames": files}, indent=1).encode()
+
+
 def stream_zip(store: BlobStore, plan: ExportPlan, compression: str = "stored") -> Iterator[bytes]:
     """Yield the archive of ``plan`` member by member (memory: one frame at a time);
     ``compression``: ``stored`` or ``deflate`` (``CONCORD_EXPORT_COMPRESSION``)."""
     sink = _Sink()
     files: list[dict[str, Any]] = []
-    min_conf = plan.min_confidence
     method = COMPRESSION[compression]
 
     def put(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
         zf.writestr(_member(name, method), data, compresslevel=1)
 
     with zipfile.ZipFile(sink, "w") as zf:
-        # validate_submission.py looks for explicit directory entries ("sequences/SS/predictions/").
-        dirs = ["sequences"]
-        for folder in dict.fromkeys(e.folder for e in plan.frames):
-            dirs += [f"sequences/{folder}", f"sequences/{folder}/predictions"]
-            dirs += [f"sequences/{folder}/confidence"]
-            if any(e.votes_blob for e in plan.frames if e.folder == folder):
-                dirs.append(f"sequences/{folder}/votes")
-        for d in dirs:
+        for d in archive_dirs(plan.frames):
             zf.writestr(_member(d + "/"), b"")
         yield sink.take()
         for e in plan.frames:
-            base = f"sequences/{e.folder}"
-            if e.label_blob is not None:
-                labels = filtered_labels(store, e.label_blob, e.confidence_blob, min_conf)
-            else:
-                labels = np.zeros(e.points, dtype="<u4").tobytes()
-            put(zf, f"{base}/predictions/{e.name}.label", labels)
-            if e.confidence_blob is not None:
-                conf = store.get_bytes(e.confidence_blob)
-            else:
-                fill = 1.0 if e.source == "human" else 0.0
-                conf = _npy(np.full(e.points, fill, dtype=np.float32))
-            put(zf, f"{base}/confidence/{e.name}.npy", conf)
-            if e.votes_blob is not None:
-                put(zf, f"{base}/votes/{e.name}.npy", store.get_bytes(e.votes_blob))
-            files.append(
-                {
-                    "sequence": e.folder,
-                    "frame": e.name,
-                    "points": e.points,
-                    "source": e.source,
-                    **e.meta,
-                }
-            )
+            for name, data in frame_files(store, e, plan.min_confidence):
+                put(zf, name, data)
+            files.append(frame_record(e))
             yield sink.take()
-        manifest = {**plan.manifest, "frames": files}
-        put(zf, "manifest.json", json.dumps(manifest, indent=1).encode())
+        put(zf, "manifest.json", manifest_bytes(plan.manifest, files))
+    yield sink.take()
+
+
+# ---------------------------------------------------------------------------- parts
+# An export job's chunks each write the members of their frames as one *part* blob; the
+# finaliser splices the parts, in chunk order, into one archive with the same bytes as
+# stream_zip. A zip member (local header, data, data descriptor: the sink is unseekable)
+# does not depend on where it lies in the archive; only the central directory does, and the
+# finaliser writes that from the parts' member records with their offsets moved.
+# Part layout: PART_MAGIC, the members' bytes, the JSON header, its length (8 bytes, big
+# endian). The header names the job and chunk, so two jobs never share (and delete) a part.
+PART_MAGIC = b"concord-export-part\n"
+
+
+def _info_state(info: zipfile.ZipInfo) -> dict[str, Any]:
+    """A member record as JSON (every ``ZipInfo`` slot; bytes as hex)."""
+    out: dict[str, Any] = {}
+    for slot in zipfile.ZipInfo.__slots__:
+        if not hasattr(info, slot):
+            continue
+        v = getattr(info, slot)
+        out[slot] = {"hex": v.hex()} if isinstance(v, bytes) else v
+    return out
+
+
+def _info_from(state: dict[str, Any]) -> zipfile.ZipInfo:
+    info = zipfile.ZipInfo()
+    for slot, v in state.items():
+        if isinstance(v, dict):
+            v = bytes.fromhex(v["hex"])
+        elif slot == "date_time":
+            v = tuple(v)
+        setattr(info, slot, v)
+    return info
+
+
+def encode_part(
+    store: BlobStore,
+    frames: list[ExportFrame],
+    min_conf: float,
+    compression: str,
+    tag: dict[str, Any],
+    progress: Callable[[int], None] | None = None,
+) -> Iterator[bytes]:
+    """Yield the part blob of ``frames``: their members exactly as :func:`stream_zip`
+    writes them, and the header (member records with offsets from the part's first member,
+    the frames' manifest entries, ``tag``). ``progress(frames done)`` after each frame."""
+    sink = _Sink()
+    method = COMPRESSION[compression]
+    files = []
+    yield PART_MAGIC
+    zf = zipfile.ZipFile(sink, "w")
+    for i, e in enumerate(frames):
+        for name, data in frame_files(store, e, min_conf):
+            zf.writestr(_member(name, method), data, compresslevel=1)
+        files.append(frame_record(e))
+        yield sink.take()
+        if progress is not None:
+            progress(i + 1)
+    head = {
+        "tag": tag,
+        "size": zf.start_dir,
+        "members": [_info_state(i) for i in zf.filelist],
+        "files": files,
+    }
+    zf.close()  # its central directory is not part of the part
+    sink.take()
+    blob = json.dumps(head).encode()
+    yield blob + len(blob).to_bytes(8, "big")
+
+
+def _part_header(fh: IO[bytes]) -> dict[str, Any]:
+    fh.seek(-8, io.SEEK_END)
+    n = int.from_bytes(fh.read(8), "big")
+    fh.seek(-8 - n, io.SEEK_END)
+    head: dict[str, Any] = json.loads(fh.read(n))
+    return head
+
+
+def assemble_zip(
+    store: BlobStore, plan: ExportPlan, parts: list[str], compression: str = "stored"
+) -> Iterator[bytes]:
+    """Yield the archive of ``plan`` from the part blobs of its frames (in order), the same
+    bytes as :func:`stream_zip` of ``plan`` (memory: one read buffer)."""
+    sink = _Sink()
+    files: list[dict[str, Any]] = []
+    with zipfile.ZipFile(sink, "w") as zf:
+        for d in archive_dirs(plan.frames):
+            zf.writestr(_member(d + "/"), b"")
+        yield sink.take()
+        out = zf.fp
+        assert out is not None
+        for part in parts:
+            with store.open(part) as fh:
+                head = _part_header(fh)
+                fh.seek(len(PART_MAGIC))
+                base, left = out.tell(), int(head["size"])
+                while left > 0:
+                    buf = fh.read(min(left, 1 << 20))
+                    if not buf:
+                        raise ValueError(f"export part {part[:12]} is truncated")
+                    out.write(buf)
+                    left -= len(buf)
+                    yield sink.take()
+            for state in head["members"]:
+                info = _info_from(state)
+                info.header_offset += base
+                zf.filelist.append(info)
+                zf.NameToInfo[info.filename] = info
+            zf.start_dir = out.tell()  # where the next member (and the directory) goes
+            files += head["files"]
+        method = COMPRESSION[compression]
+        zf.writestr(_member("manifest.json", method), manifest_bytes(plan.manifest, files),
+                    compresslevel=1)  # fmt: skip
     yield sink.take()

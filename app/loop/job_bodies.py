@@ -10,8 +10,10 @@ pseudo-label job loses at most the chunks its worker held, which the reconciler 
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import shutil
-from collections.abc import Callable
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -21,10 +23,17 @@ from sqlalchemy.orm import Session
 from app.db.labelsets import latest_complete_pseudo_set
 from app.db.tables import FrameRow, LabelSetFrame, ModelVersion
 from app.enums import JobType, ModelRole, ReviewStatus, Split
-from app.loop.chunks import ChunkContext, Finaliser, fan_out
-from app.loop.export import plan_export, project_sequences, stream_zip
+from app.loop.chunks import ChunkContext, ChunkKind, fan_out, job_plan
+from app.loop.export import (
+    ExportFrame,
+    ExportPlan,
+    assemble_zip,
+    encode_part,
+    plan_export,
+    project_sequences,
+)
 from app.loop.jobs import JobContext, JobFailedError, JobInfo
-from app.loop.materialize import ProjectView, blob_path, materialize
+from app.loop.materialize import FrameInfo, ProjectView, SequenceView, blob_path, materialize
 from app.loop.project import ProjectConf, job_store, project_conf, with_view, work_dir
 from app.loop.pseudo_label import (
     finish_labeling,
@@ -37,6 +46,7 @@ from app.loop.pseudo_label import (
 )
 from app.loop.retrain import promote
 from app.loop.training import human_refs, train_and_register, validation_refs
+from app.settings import Settings
 from app.storage import BlobStore
 from models.checkpoint import Checkpoint, load_checkpoint
 from models.dataset import FrameRef
@@ -169,40 +179,20 @@ def train_student_step(
     return mv, warm_id
 
 
-def evaluate_models(
-    ctx: JobContext, conf: ProjectConf, view: ProjectView, mv_ids: list[int]
-) -> dict[str, Any]:
-    """Official-style mIoU of each model version on the validation split, stored in its
-    metrics as ``eval_miou``."""
-    from models.metrics import SegmentationEvaluator
-
-    store = job_store(ctx)
-    val = [(seq, f) for seq, f in view.frames(Split.VALIDATION) if f.label_blob]
-    if not val:
-        raise JobFailedError("no validation frames with labels: set a validation split first")
+@contextlib.contextmanager
+def chunk_frames(ctx: ChunkContext) -> Iterator[list[tuple[SequenceView, FrameInfo]]]:
+    """The chunk's frames (those still in the project), in a view of their sequences only
+    (``job-<id>-chunk-<i>`` in the work folder, removed afterwards), by sequence and index."""
+    wanted = set(ctx.chunk.frame_ids)
     with ctx.session() as db:
-        mvs = db.scalars(select(ModelVersion).where(ModelVersion.id.in_(mv_ids))).all()
-        blobs = {int(m.id): str(m.checkpoint_blob) for m in mvs if m.checkpoint_blob}
-    out: dict[str, Any] = {}
-    total = len(val) * len(blobs)
-    done = 0
-    for mv_id, blob in blobs.items():
-        net = predictor(store, blob, ctx.settings.device)
-        ev = SegmentationEvaluator(conf.classmap.num_classes, conf.classmap.ignore)
-        for seq, f in val:
-            sequence = Sequence(seq.root)
-            probs = net.predict_probs(sequence, sequence.frame_names.index(f.name))
-            gt = conf.classmap.to_train(store.get_raw(str(f.label_blob), "<u4").astype(np.uint32))
-            ev.add(probs.argmax(1), gt)
-            done += 1
-            ctx.progress("evaluate", done, total)
-        res = ev.result(conf.classmap)
-        out[str(mv_id)] = {"miou": res["miou"], "iou": res["iou"], "scans": res["scans"]}
+        seqs = db.scalars(select(FrameRow.sequence_id).where(FrameRow.id.in_(wanted))).all()
+    work = work_dir(ctx).with_name(f"job-{ctx.job.id}-chunk-{ctx.chunk.index}")
+    try:
         with ctx.session() as db:
-            mv = db.get(ModelVersion, mv_id)
-            if mv is not None:
-                mv.metrics = {**mv.metrics, "eval_miou": res["miou"], "eval_job": ctx.job.id}
-    return out
+            view = materialize(db, job_store(ctx), ctx.job.project_id, work, sorted(set(seqs)))
+        yield [(s, f) for s, f in view.frames() if f.frame_id in wanted]
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------- bodies
@@ -230,22 +220,17 @@ def pseudo_label_chunk(ctx: ChunkContext) -> dict[str, Any]:
     """One chunk of a pseudo-label job: its frames, labeled with the job's plan, over a view
     of their sequences; the records :func:`finish_pseudo_label` opens review items from.
     A frame that left ``D^u`` since the plan (a reviewer labeled it) is skipped."""
-    wanted = set(ctx.chunk.frame_ids)
     with ctx.session() as db:
         conf = project_conf(db, ctx.job.project_id)
         plan = labeling_plan(db, ctx.job.id)
-        seqs = db.scalars(select(FrameRow.sequence_id).where(FrameRow.id.in_(wanted))).all()
-    work = work_dir(ctx).with_name(f"job-{ctx.job.id}-chunk-{ctx.chunk.index}")
-    try:
-        with ctx.session() as db:
-            view = materialize(db, job_store(ctx), ctx.job.project_id, work, sorted(set(seqs)))
-        frames = [(s, f) for s, f in view.frames(Split.UNLABELED) if f.frame_id in wanted]
-        return {"frames": label_frames(ctx, conf, plan, frames)}
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+    with chunk_frames(ctx) as frames:
+        todo = [(s, f) for s, f in frames if f.split == Split.UNLABELED]
+        return {"frames": label_frames(ctx, conf, plan, todo)}
 
 
-def finish_pseudo_label(db: Session, job: JobInfo, chunks: list[dict[str, Any]]) -> dict[str, Any]:
+def finish_pseudo_label(
+    db: Session, job: JobInfo, chunks: list[dict[str, Any]], _settings: Settings
+) -> dict[str, Any]:
     """The finaliser: open the review items of every chunk's frames; the job's result."""
     conf = project_conf(db, job.project_id)
     frames = [fr for c in chunks for fr in c.get("frames", [])]
@@ -262,17 +247,86 @@ def train_student(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dict
 
 @with_view
 def evaluate(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dict[str, Any]:
-    """Evaluate one model version (param) or every promoted one on the validation split."""
+    """Evaluate one model version (param) or every promoted one on the validation split:
+    the plan (each model's checkpoint, each frame's ground-truth blob) is fixed here, the
+    frames go out in chunks (:func:`evaluate_chunk`: per-frame confusion counts on any
+    inference worker) and :func:`finish_evaluate` sums them into the metrics once."""
     mv = ctx.job.params.get("model_version_id")
-    if mv is None:
-        with ctx.session() as db:
-            q = select(ModelVersion.id).where(
-                ModelVersion.project_id == ctx.job.project_id, ModelVersion.promoted.is_(True)
-            )
-            ids = [int(i) for i in db.scalars(q).all()]
-    else:
-        ids = [int(mv)]
-    return {"models": evaluate_models(ctx, conf, view, ids)}
+    with ctx.session() as db:
+        q = select(ModelVersion.id, ModelVersion.checkpoint_blob).where(
+            ModelVersion.project_id == ctx.job.project_id,
+            ModelVersion.checkpoint_blob.is_not(None),
+        )
+        if mv is None:
+            q = q.where(ModelVersion.promoted.is_(True))
+        else:
+            q = q.where(ModelVersion.id == int(mv))
+        models = {str(i): str(b) for i, b in db.execute(q.order_by(ModelVersion.id)).all()}
+    val = [f for _seq, f in view.frames(Split.VALIDATION) if f.label_blob]
+    if not val:
+        raise JobFailedError("no validation frames with labels: set a validation split first")
+    if not models:
+        return {"models": {}}
+    plan = {"models": models, "labels": {str(f.frame_id): f.label_blob for f in val}}
+    fan_out(ctx, [f.frame_id for f in val], plan=plan)
+
+
+def evaluate_chunk(ctx: ChunkContext) -> dict[str, Any]:
+    """One chunk of an evaluate job: per model, the ``(K, K)`` confusion counts (training
+    ids) of the chunk's frames against the ground truth the plan fixed, with its point and
+    scan counts. Integer counts: the finaliser's sum over chunks is exactly the count over
+    all frames at once, whatever the chunking. Models come from this process's cache."""
+    from models.metrics import confusion_matrix
+
+    store = job_store(ctx)
+    plan = ctx.plan()
+    with ctx.session() as db:
+        conf = project_conf(db, ctx.job.project_id)
+    k = conf.classmap.num_classes
+    nets = {mv: predictor(store, blob, ctx.settings.device) for mv, blob in plan["models"].items()}
+    counts = {mv: np.zeros((k, k), dtype=np.int64) for mv in nets}
+    points = scans = 0
+    with chunk_frames(ctx) as frames:
+        for i, (seq, f) in enumerate(frames):
+            ctx.progress("evaluate", i, len(frames))
+            sequence = Sequence(seq.root)
+            index = sequence.frame_names.index(f.name)
+            raw = store.get_raw(str(plan["labels"][str(f.frame_id)]), "<u4").astype(np.uint32)
+            gt = conf.classmap.to_train(raw)
+            for mv, net in nets.items():
+                counts[mv] += confusion_matrix(net.predict_probs(sequence, index).argmax(1), gt, k)
+            points += int(gt.size)
+            scans += 1
+        ctx.progress("evaluate", len(frames), len(frames))
+    return {
+        "models": {mv: c.tolist() for mv, c in counts.items()},
+        "points": points,
+        "scans": scans,
+    }
+
+
+def finish_evaluate(
+    db: Session, job: JobInfo, chunks: list[dict[str, Any]], _settings: Settings
+) -> dict[str, Any]:
+    """The finaliser: sum the chunks' confusion counts per model into the official-style
+    mIoU (``models.metrics.SegmentationEvaluator``), stored in each model version's
+    metrics as ``eval_miou``; the job's result."""
+    from models.metrics import SegmentationEvaluator
+
+    conf = project_conf(db, job.project_id)
+    out: dict[str, Any] = {}
+    for mv in job_plan(db, job.id)["models"]:
+        ev = SegmentationEvaluator(conf.classmap.num_classes, conf.classmap.ignore)
+        for c in chunks:
+            ev.conf += np.asarray(c["models"][mv], dtype=np.int64)
+            ev.points += int(c["points"])
+            ev.scans += int(c["scans"])
+        res = ev.result(conf.classmap)
+        out[mv] = {"miou": res["miou"], "iou": res["iou"], "scans": res["scans"]}
+        row = db.get(ModelVersion, int(mv))
+        if row is not None:
+            row.metrics = {**row.metrics, "eval_miou": res["miou"], "eval_job": job.id}
+    return {"models": out}
 
 
 @with_view
@@ -298,7 +352,9 @@ def retrain(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dict[str, 
 
 def export(ctx: JobContext) -> dict[str, Any]:
     """The latest complete pseudo-label set as the exporter's zip (the HTTP zip with
-    ``label_set_id`` of that set), stored as a blob."""
+    ``label_set_id`` of that set), stored as a blob. The plan (every frame's entry, the
+    manifest, the compression) is fixed here; chunks (:func:`export_chunk`, any inference
+    worker) write their frames' members and :func:`finish_export` splices them once."""
     store = job_store(ctx)
     ls_id = _latest_label_set(ctx)
     if ls_id is None:
@@ -310,14 +366,25 @@ def export(ctx: JobContext) -> dict[str, Any]:
         if seq_filter:
             seqs = [s for s in seqs if s.id == int(seq_filter)]
         plan = plan_export(db, seqs, ctx.job.project_id, None, ls_id, min_conf, True)
-    total = len(plan.frames) + 2  # directory entries, the frames, the manifest
+    stored = {
+        "label_set_id": ls_id,
+        "compression": ctx.settings.export_compression,
+        "min_confidence": plan.min_confidence,
+        "manifest": plan.manifest,
+        "frames": [dataclasses.asdict(e) for e in plan.frames],
+    }
+    if not plan.frames:
+        blob = store.put_chunks(assemble_zip(store, plan, [], str(stored["compression"])))
+        return _export_result(blob, ls_id, plan)
+    fan_out(ctx, [e.frame_id for e in plan.frames], plan=stored)
 
-    def chunks() -> Any:
-        for i, chunk in enumerate(stream_zip(store, plan, ctx.settings.export_compression)):
-            ctx.progress("export", min(i + 1, total), total)
-            yield chunk
 
-    blob = store.put_chunks(chunks())
+def _export_plan(stored: dict[str, Any]) -> ExportPlan:
+    frames = [ExportFrame(**e) for e in stored["frames"]]
+    return ExportPlan(frames, dict(stored["manifest"]), float(stored["min_confidence"]))
+
+
+def _export_result(blob: str, ls_id: int, plan: ExportPlan) -> dict[str, Any]:
     sources = plan.sources()
     return {
         "blob": blob,
@@ -328,9 +395,50 @@ def export(ctx: JobContext) -> dict[str, Any]:
     }
 
 
-# Fanned-out job types: the body of one chunk and the finaliser of the job.
-CHUNK_BODIES: dict[JobType, tuple[Callable[[ChunkContext], dict[str, Any]], Finaliser]] = {
-    JobType.PSEUDO_LABEL: (pseudo_label_chunk, finish_pseudo_label),
+def export_chunk(ctx: ChunkContext) -> dict[str, Any]:
+    """One chunk of an export job: the archive members of its frames as one part blob
+    (``app.loop.export.encode_part``); a re-run writes the same blob."""
+    store = job_store(ctx)
+    stored = ctx.plan()
+    plan = _export_plan(stored)
+    by_id = {e.frame_id: e for e in plan.frames}
+    frames = [by_id[f] for f in ctx.chunk.frame_ids]
+    tag = {"job": ctx.job.id, "chunk": ctx.chunk.index}
+
+    def progress(done: int) -> None:
+        ctx.progress("export", done, len(frames))
+
+    part = encode_part(
+        store, frames, plan.min_confidence, str(stored["compression"]), tag, progress
+    )
+    return {"part": store.put_chunks(part)}
+
+
+def finish_export(
+    db: Session, job: JobInfo, chunks: list[dict[str, Any]], settings: Settings
+) -> dict[str, Any]:
+    """The finaliser: splice the chunks' parts into the archive blob; the job's result."""
+    store = BlobStore(settings.blob_dir)
+    stored = job_plan(db, job.id)
+    plan = _export_plan(stored)
+    parts = [str(c["part"]) for c in chunks]
+    blob = store.put_chunks(assemble_zip(store, plan, parts, str(stored["compression"])))
+    return _export_result(blob, int(stored["label_set_id"]), plan)
+
+
+def drop_export_parts(settings: Settings, chunks: list[dict[str, Any]]) -> None:
+    """After the archive committed: its parts are scratch (each names its job and chunk,
+    so no other job's archive needs them)."""
+    store = BlobStore(settings.blob_dir)
+    for c in chunks:
+        store.delete(str(c["part"]))
+
+
+# Fanned-out job types: the body of one chunk, the finaliser of the job, the clean-up.
+CHUNK_KINDS: dict[JobType, ChunkKind] = {
+    JobType.PSEUDO_LABEL: ChunkKind(pseudo_label_chunk, finish_pseudo_label),
+    JobType.EVALUATE: ChunkKind(evaluate_chunk, finish_evaluate),
+    JobType.EXPORT: ChunkKind(export_chunk, finish_export, drop_export_parts),
 }
 
 BODIES = {

@@ -12,6 +12,8 @@ files: the label set is found by job id, frames upsert by ``(label set, frame)``
 
 from __future__ import annotations
 
+import logging
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +43,8 @@ from models.inference import Predictor, teacher_probs
 from models.sequence import Sequence
 from models.theta_choice import choose_theta
 
+log = logging.getLogger("concord.worker")
+
 # Loaded networks of this process, by checkpoint blob id: a model is loaded once and
 # reused for every frame and every later job (checkpoints are immutable blobs).
 _PREDICTORS: dict[str, Predictor] = {}
@@ -54,6 +58,8 @@ def predictor(store: BlobStore, blob_id: str, device: str) -> Predictor:
         if len(_PREDICTORS) >= _MAX_CACHED:
             _PREDICTORS.pop(next(iter(_PREDICTORS)))
         hit = _PREDICTORS[blob_id] = Predictor.load(store.path(blob_id), device=device)
+        # one line per load: the fan-out tests count them per worker process
+        log.info("model %s loaded in process %d", blob_id[:12], os.getpid())
     return hit
 
 

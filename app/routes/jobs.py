@@ -37,6 +37,8 @@ def job_out(job: Job) -> JobOut:
             done=int(prog.get("done", 0)),
             total=int(prog.get("total", 0)),
             eta_s=prog.get("eta_s"),
+            chunks=prog.get("chunks"),
+            chunks_done=prog.get("chunks_done"),
         ),
         attempts=job.attempts,
         error=job.error,

@@ -490,7 +490,9 @@ def test_a_fanned_out_job_finishes_once_after_its_last_chunk(settings: Settings)
     assert job.status == JobStatus.RUNNING and job.progress["total"] == 5
     calls: list[list[dict[str, object]]] = []
 
-    def fin(db: Session, job: JobInfo, chunks: list[dict[str, object]]) -> dict[str, object]:
+    def fin(
+        db: Session, job: JobInfo, chunks: list[dict[str, object]], _s: Settings
+    ) -> dict[str, object]:
         calls.append(chunks)
         return {"frames": sum(len(c["ids"]) for c in chunks)}  # type: ignore[arg-type]
 
@@ -567,7 +569,9 @@ def test_cancelling_a_fanned_out_job_stops_its_chunks(settings: Settings) -> Non
     jid, sent = _fanned_out(settings, frames=4, chunk=1)
     ids = [i for _t, i, _q in sent.sent]
 
-    def fin(db: Session, job: JobInfo, chunks: list[dict[str, object]]) -> dict[str, object]:
+    def fin(
+        db: Session, job: JobInfo, chunks: list[dict[str, object]], _s: Settings
+    ) -> dict[str, object]:
         raise AssertionError("a cancelled job is never finalised")
 
     def cancel_then_report(ctx: ChunkContext) -> dict[str, object]:
@@ -593,7 +597,9 @@ def test_a_failed_chunk_fails_its_job(settings: Settings) -> None:
     def bad(ctx: ChunkContext) -> dict[str, object]:
         raise ValueError("frame 7 has no points")
 
-    def fin(db: Session, job: JobInfo, chunks: list[dict[str, object]]) -> dict[str, object]:
+    def fin(
+        db: Session, job: JobInfo, chunks: list[dict[str, object]], _s: Settings
+    ) -> dict[str, object]:
         raise AssertionError("a failed job is never finalised")
 
     out = run_chunk(sent.sent[0][1], bad, fin, settings, lambda c, d: None)
