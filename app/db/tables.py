@@ -248,6 +248,8 @@ class JobChunk(Base):
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
     index: Mapped[int] = mapped_column(Integer)
     frame_ids: Mapped[list[Any]] = mapped_column(JSON)
+    # its frames' part of the job's plan (app.loop.chunks.fan_out)
+    plan: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     status: Mapped[str] = mapped_column(
         _enum(JOB_STATUSES, "job_chunk_status"), default=JobStatus.QUEUED.value
     )

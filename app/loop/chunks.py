@@ -39,7 +39,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NoReturn
 
 from sqlalchemy import exists, func, select, update
@@ -76,13 +76,17 @@ def split_chunks(items: Sequence[int], size: int) -> list[list[int]]:
     return [list(items[i : i + n]) for i in range(0, len(items), n)]
 
 
+# frame ids of one chunk -> that chunk's part of the plan (JSON)
+ChunkPlanner = Callable[[list[int]], dict[str, Any]]
+
+
 def create_chunks(
     db: Session, job_id: int, frame_ids: Sequence[int], size: int,
-    plan: dict[str, Any] | None = None,
+    plan: dict[str, Any] | None = None, chunk_plan: ChunkPlanner | None = None,
 ) -> list[int]:  # fmt: skip
     """The job's chunk rows (created once: a re-run keeps the existing ones, and the plan
-    they were made with) and ``plan`` into the job row; the ids of chunks still to do, in
-    order. Not committed."""
+    they were made with), each with ``chunk_plan(its frame ids)``, and ``plan`` into the
+    job row; the ids of chunks still to do, in order. Not committed."""
     rows = db.scalars(select(JobChunk).where(JobChunk.job_id == job_id)).all()
     if not rows:
         now = utcnow()
@@ -94,6 +98,7 @@ def create_chunks(
                 status=JobStatus.QUEUED.value,
                 total=len(part),
                 heartbeat_at=now,
+                plan=chunk_plan(part) if chunk_plan is not None else None,
             )
             for i, part in enumerate(split_chunks(frame_ids, size))
         ]
@@ -115,20 +120,29 @@ def job_plan(db: Session, job_id: int) -> dict[str, Any]:
     return dict(db.scalar(select(Job.plan).where(Job.id == job_id)) or {})
 
 
+def chunk_plans(db: Session, job_id: int) -> list[dict[str, Any]]:
+    """Every chunk's part of the plan, in chunk order (for a finaliser)."""
+    q = select(JobChunk.plan).where(JobChunk.job_id == job_id).order_by(JobChunk.index)
+    return [dict(p or {}) for p in db.scalars(q).all()]
+
+
 def fan_out(
     ctx: JobContext,
     frame_ids: Sequence[int],
     sender: Sender | None = None,
     plan: dict[str, Any] | None = None,
+    chunk_plan: ChunkPlanner | None = None,
 ) -> NoReturn:
-    """Write the job's chunk rows of :func:`chunk_size` frames and its ``plan`` (JSON: what
-    every chunk and the finaliser read back, :func:`job_plan`) in one transaction, send one
-    message per chunk and end the parent task (:class:`JobDeferredError`). A message that
-    fails to send leaves its row ``queued`` for the reconciler."""
+    """Write the job's chunk rows of :func:`chunk_size` frames and the plan in one
+    transaction, send one message per chunk and end the parent task
+    (:class:`JobDeferredError`). The plan is JSON: ``plan`` what every chunk and the
+    finaliser read (:func:`job_plan`), ``chunk_plan(frame ids)`` a chunk's own part
+    (``ctx.chunk.plan``; all of them: :func:`chunk_plans`), so a chunk never reads every
+    frame's. A message that fails to send leaves its row ``queued`` for the reconciler."""
     ctx.check()
     with ctx.session() as db:
         size = chunk_size(ctx.job, ctx.settings)
-        ids = create_chunks(db, ctx.job.id, frame_ids, size, plan)
+        ids = create_chunks(db, ctx.job.id, frame_ids, size, plan, chunk_plan)
         prog = job_progress(db, ctx.job.id, ctx.job.type, utcnow())
         db.execute(
             update(Job)
@@ -179,6 +193,7 @@ class ChunkInfo:
     frame_ids: list[int]
     attempt: int
     worker: str
+    plan: dict[str, Any] = field(default_factory=dict)  # its part of the job's plan
 
 
 class ChunkContext(JobContext):
@@ -280,7 +295,8 @@ def claim_chunk(chunk_id: int, settings: Settings, worker: str) -> tuple[JobInfo
                     job.id, job.project_id, job.type, dict(job.params or {}), job.attempts
                 )
                 frames = [int(f) for f in ch.frame_ids]
-                return info, ChunkInfo(ch.id, ch.index, frames, ch.attempts, worker)
+                chunk = ChunkInfo(ch.id, ch.index, frames, ch.attempts, worker, dict(ch.plan or {}))
+                return info, chunk
         if first_beat is None:
             first_beat = beat
         elif beat != first_beat:

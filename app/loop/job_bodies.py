@@ -5,7 +5,11 @@ Idempotency (a job or a chunk may run twice: reconciler, redelivery, retry): mod
 versions are upserted by ``(job, role, window)``, the label set of a job is found by its
 job id, label set frames by ``(label set, frame)`` and review items by label set frame;
 blobs are content-addressed. A re-run therefore leaves the same rows and files; a killed
-pseudo-label job loses at most the chunks its worker held, which the reconciler re-sends.
+fanned-out job loses at most the chunks its worker held, which the reconciler re-sends.
+
+Fanned out over the inference workers (:data:`CHUNK_KINDS`, :mod:`app.loop.chunks`):
+``pseudo_label``, ``evaluate`` and ``export``; each has a parent body that plans, a chunk
+body over some frames and a finaliser that runs once.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from sqlalchemy.orm import Session
 from app.db.labelsets import latest_complete_pseudo_set
 from app.db.tables import FrameRow, LabelSetFrame, ModelVersion
 from app.enums import JobType, ModelRole, ReviewStatus, Split
-from app.loop.chunks import ChunkContext, ChunkKind, fan_out, job_plan
+from app.loop.chunks import ChunkContext, ChunkKind, chunk_plans, fan_out, job_plan
 from app.loop.export import (
     ExportFrame,
     ExportPlan,
@@ -267,8 +271,13 @@ def evaluate(ctx: JobContext, conf: ProjectConf, view: ProjectView) -> dict[str,
         raise JobFailedError("no validation frames with labels: set a validation split first")
     if not models:
         return {"models": {}}
-    plan = {"models": models, "labels": {str(f.frame_id): f.label_blob for f in val}}
-    fan_out(ctx, [f.frame_id for f in val], plan=plan)
+    labels = {f.frame_id: f.label_blob for f in val}
+    fan_out(
+        ctx,
+        [f.frame_id for f in val],
+        plan={"models": models},
+        chunk_plan=lambda ids: {"labels": {str(i): labels[i] for i in ids}},
+    )
 
 
 def evaluate_chunk(ctx: ChunkContext) -> dict[str, Any]:
@@ -279,11 +288,11 @@ def evaluate_chunk(ctx: ChunkContext) -> dict[str, Any]:
     from models.metrics import confusion_matrix
 
     store = job_store(ctx)
-    plan = ctx.plan()
+    models, labels = ctx.plan()["models"], ctx.chunk.plan["labels"]
     with ctx.session() as db:
         conf = project_conf(db, ctx.job.project_id)
     k = conf.classmap.num_classes
-    nets = {mv: predictor(store, blob, ctx.settings.device) for mv, blob in plan["models"].items()}
+    nets = {mv: predictor(store, blob, ctx.settings.device) for mv, blob in models.items()}
     counts = {mv: np.zeros((k, k), dtype=np.int64) for mv in nets}
     points = scans = 0
     with chunk_frames(ctx) as frames:
@@ -291,7 +300,7 @@ def evaluate_chunk(ctx: ChunkContext) -> dict[str, Any]:
             ctx.progress("evaluate", i, len(frames))
             sequence = Sequence(seq.root)
             index = sequence.frame_names.index(f.name)
-            raw = store.get_raw(str(plan["labels"][str(f.frame_id)]), "<u4").astype(np.uint32)
+            raw = store.get_raw(str(labels[str(f.frame_id)]), "<u4").astype(np.uint32)
             gt = conf.classmap.to_train(raw)
             for mv, net in nets.items():
                 counts[mv] += confusion_matrix(net.predict_probs(sequence, index).argmax(1), gt, k)
@@ -371,16 +380,22 @@ def export(ctx: JobContext) -> dict[str, Any]:
         "compression": ctx.settings.export_compression,
         "min_confidence": plan.min_confidence,
         "manifest": plan.manifest,
-        "frames": [dataclasses.asdict(e) for e in plan.frames],
     }
     if not plan.frames:
-        blob = store.put_chunks(assemble_zip(store, plan, [], str(stored["compression"])))
+        blob = store.put_chunks(assemble_zip(store, plan, [], ctx.settings.export_compression))
         return _export_result(blob, ls_id, plan)
-    fan_out(ctx, [e.frame_id for e in plan.frames], plan=stored)
+    entries = {e.frame_id: dataclasses.asdict(e) for e in plan.frames}
+    fan_out(
+        ctx,
+        [e.frame_id for e in plan.frames],
+        plan=stored,
+        chunk_plan=lambda ids: {"frames": [entries[i] for i in ids]},
+    )
 
 
-def _export_plan(stored: dict[str, Any]) -> ExportPlan:
-    frames = [ExportFrame(**e) for e in stored["frames"]]
+def _export_plan(stored: dict[str, Any], parts: list[dict[str, Any]]) -> ExportPlan:
+    """The export plan from the job's plan and its chunks' frame entries (in order)."""
+    frames = [ExportFrame(**e) for p in parts for e in p.get("frames", [])]
     return ExportPlan(frames, dict(stored["manifest"]), float(stored["min_confidence"]))
 
 
@@ -400,9 +415,8 @@ def export_chunk(ctx: ChunkContext) -> dict[str, Any]:
     (``app.loop.export.encode_part``); a re-run writes the same blob."""
     store = job_store(ctx)
     stored = ctx.plan()
-    plan = _export_plan(stored)
-    by_id = {e.frame_id: e for e in plan.frames}
-    frames = [by_id[f] for f in ctx.chunk.frame_ids]
+    plan = _export_plan(stored, [ctx.chunk.plan])
+    frames = plan.frames
     tag = {"job": ctx.job.id, "chunk": ctx.chunk.index}
 
     def progress(done: int) -> None:
@@ -420,7 +434,7 @@ def finish_export(
     """The finaliser: splice the chunks' parts into the archive blob; the job's result."""
     store = BlobStore(settings.blob_dir)
     stored = job_plan(db, job.id)
-    plan = _export_plan(stored)
+    plan = _export_plan(stored, chunk_plans(db, job.id))
     parts = [str(c["part"]) for c in chunks]
     blob = store.put_chunks(assemble_zip(store, plan, parts, str(stored["compression"])))
     return _export_result(blob, int(stored["label_set_id"]), plan)
