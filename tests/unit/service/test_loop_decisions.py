@@ -39,9 +39,11 @@ from app.enums import Decision, JobStatus, JobType, Split
 from app.loop import review
 from app.loop.chunks import (
     ChunkContext,
+    chunk_plans,
     claim_chunk,
     fan_out,
     finalise,
+    job_plan,
     run_chunk,
     split_chunks,
 )
@@ -607,6 +609,28 @@ def test_a_failed_chunk_fails_its_job(settings: Settings) -> None:
     job = _job(settings, jid)
     assert job.status == JobStatus.FAILED and "chunk 0: ValueError" in (job.error or "")
     assert run_chunk(sent.sent[1][1], bad, fin, settings, lambda c, d: None).kind == "skipped"
+
+
+def test_a_jobs_chunk_frames_and_plans_reach_its_chunks(settings: Settings) -> None:
+    """The job's ``chunk_frames`` wins over CONCORD_CHUNK_FRAMES; the shared plan lands in
+    the job row and each chunk's part in its own row, read back at claim time."""
+    with session_scope(settings.database_url) as db:
+        job, _ = create_job_row(db, _project(db).id, JobType.EVALUATE, {"chunk_frames": 2})
+        jid = int(job.id)
+    sent = SentMessages()
+
+    def parent(ctx: JobContext) -> dict[str, object]:
+        fan_out(ctx, [5, 6, 7], sent, {"models": {"1": "b"}}, lambda ids: {"ids": ids})
+
+    assert run_job(jid, parent, settings, lambda j, d: None).kind == "deferred"
+    assert [t for t, _i, _q in sent.sent] == [CHUNK_TASKS[JobType.EVALUATE]] * 2
+    assert {q for _t, _i, q in sent.sent} == {settings.queue_inference}
+    with session_scope(settings.database_url) as db:
+        assert job_plan(db, jid) == {"models": {"1": "b"}}
+        assert chunk_plans(db, jid) == [{"ids": [5, 6]}, {"ids": [7]}]
+    claimed = claim_chunk(sent.sent[1][1], settings, "w1")
+    assert claimed is not None and claimed[1].plan == {"ids": [7]}
+    assert _job(settings, jid).progress["stage"] == "evaluate"
 
 
 def test_chunks_split_in_order() -> None:
