@@ -12,7 +12,8 @@ Invariants:
 * every blob a row refers to exists, and its sha256 is its id (``missing-blob``,
   ``corrupt-blob``);
 * every stored blob is referred to by a row (``orphan-blob``; a job result refers to the
-  blobs it names, e.g. an export's zip);
+  blobs it names, e.g. an export's zip, and a chunk of a queued or running job to those
+  of its result, e.g. an export chunk's part; a finished job's parts are scratch);
 * a frame's scan holds ``16 * point_count`` bytes and has points, its human label
   ``4 * point_count`` (``frame-size``, ``empty-frame``); a sequence's frames are indexed
   ``0..frame_count-1`` (``sequence-frames``);
@@ -41,13 +42,14 @@ from sqlalchemy.orm import Session
 from app.db.tables import (
     FrameRow,
     Job,
+    JobChunk,
     LabelSet,
     LabelSetFrame,
     ModelVersion,
     ReviewItem,
     SequenceRow,
 )
-from app.enums import LIVE_REVIEW_ITEM
+from app.enums import ACTIVE_JOB, LIVE_REVIEW_ITEM
 from app.storage import BlobNotFoundError, BlobStore, sha256_file
 
 BLOB_ID = re.compile(r"^[0-9a-f]{64}$")
@@ -135,6 +137,14 @@ def referenced_blobs(session: Session) -> dict[str, str]:
     for jid, result in session.execute(select(Job.id, Job.result)):
         for blob in _blob_ids(result or {}):
             note(blob, f"job {jid}")
+    live_chunks = (
+        select(JobChunk.job_id, JobChunk.index, JobChunk.result)
+        .join(Job, Job.id == JobChunk.job_id)
+        .where(Job.status.in_(ACTIVE_JOB))
+    )
+    for jid, index, result in session.execute(live_chunks):
+        for blob in _blob_ids(result or {}):
+            note(blob, f"job {jid} chunk {index}")
     return refs
 
 

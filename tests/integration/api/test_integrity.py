@@ -16,7 +16,7 @@ from sqlalchemy import select, update
 
 from app.db.labelsets import create_label_set, write_label_set_frame
 from app.db.session import dispose_all, session_scope
-from app.db.tables import FrameRow, Job, LabelSet, ReviewItem, SequenceRow
+from app.db.tables import FrameRow, Job, JobChunk, LabelSet, ReviewItem, SequenceRow
 from app.enums import Split
 from app.loop.review import PriorityWeights, review_stats, upsert_review_item
 from app.storage import BlobStore
@@ -89,6 +89,10 @@ def test_each_broken_invariant_is_reported_and_the_safe_ones_repaired(
     young = store.put_bytes(b"an upload in flight")  # inside the grace period: left alone
     exported = store.put_bytes(b"an export's zip")
     os.utime(store.path(exported), (old, old))
+    # an export chunk's part: kept while its job runs, scratch once the job was cancelled
+    live_part, dead_part = store.put_bytes(b"part of a running export"), store.put_bytes(b"x")
+    for blob in (live_part, dead_part):
+        os.utime(store.path(blob), (old, old))
     with session_scope(api.server.database_url) as s:
         frames = {
             f.index: f for f in s.scalars(select(FrameRow).where(FrameRow.sequence_id == sid))
@@ -109,8 +113,13 @@ def test_each_broken_invariant_is_reported_and_the_safe_ones_repaired(
         export = Job(
             project_id=world["pid"], type="export", status="succeeded", result={"blob": exported}
         )
-        s.add_all([job, export])
+        running = Job(project_id=world["pid"], type="export", status="running")
+        cancelled = Job(project_id=world["pid"], type="export", status="cancelled")
+        s.add_all([job, export, running, cancelled])
         s.flush()
+        for owner, part in ((running, live_part), (cancelled, dead_part)):
+            s.add(JobChunk(job_id=owner.id, index=0, frame_ids=[1], status="succeeded",
+                           total=1, result={"part": part}))  # fmt: skip
         first_set = s.scalar(
             select(LabelSet.id).where(LabelSet.project_id == world["pid"]).order_by(LabelSet.id)
         )
@@ -142,6 +151,7 @@ def test_each_broken_invariant_is_reported_and_the_safe_ones_repaired(
     assert any("frame 0: review_status accepted" in ln for ln in review), out.stdout
     assert any("frame 5: review_status pending without items" in ln for ln in review), out.stdout
     assert young not in out.stdout and exported not in out.stdout
+    assert live_part not in out.stdout and f"orphan-blob: {dead_part}" in out.stdout
     assert str(api.server.data_dir) not in out.stdout + out.stderr
 
     fixed = admin_check(api, "--repair")
@@ -149,6 +159,7 @@ def test_each_broken_invariant_is_reported_and_the_safe_ones_repaired(
     assert f"repaired orphan-blob: {orphan}" in fixed.stdout
     assert f"repaired stale-lease: review item {world['item2']}" in fixed.stdout
     assert not store.exists(orphan) and store.exists(young) and store.exists(exported)
+    assert store.exists(live_part) and not store.exists(dead_part)
     with session_scope(api.server.database_url) as s:
         item = s.get(ReviewItem, world["item2"])
         assert item is not None and item.status == "open" and item.lease_expires_at is None
