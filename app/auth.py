@@ -8,15 +8,18 @@ a key without one is a global admin (annotator keys are always scoped).
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import hmac
 import re
 import secrets
 from dataclasses import dataclass
+from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import Select, bindparam, select
 from sqlalchemy.orm import Session
 
+from app.db.session import first_precompiled
 from app.db.tables import ApiKey, Project, utcnow
 
 ROLE_RANK = {"annotator": 1, "admin": 2}
@@ -77,17 +80,27 @@ def create_key(
     return row, key
 
 
+def _key_query(prefix: str = "") -> Select[int, str, int | None, str, dt.datetime | None]:
+    """The key's columns by prefix (bound as ``prefix``)."""
+    cols = (ApiKey.id, ApiKey.role, ApiKey.project_id, ApiKey.key_hash, ApiKey.revoked_at)
+    return select(*cols).where(ApiKey.prefix == bindparam("prefix", prefix))
+
+
 def authenticate(session: Session, key: str) -> Principal | None:
     """The principal for ``key``, or ``None`` when it is malformed, unknown or revoked."""
     m = KEY_RE.match(key)
     if m is None:
         return None
-    row = session.scalar(select(ApiKey).where(ApiKey.prefix == m.group(1)))
-    if row is None or row.revoked_at is not None:
+    row: Any
+    if session.get_bind().dialect.name == "postgresql":  # every request runs this
+        row = first_precompiled(session, "auth.key", _key_query, {"prefix": m.group(1)})
+    else:
+        row = session.execute(_key_query(m.group(1))).mappings().first()
+    if row is None or row["revoked_at"] is not None:
         return None
-    if not hmac.compare_digest(row.key_hash, hash_key(key)):
+    if not hmac.compare_digest(row["key_hash"], hash_key(key)):
         return None
-    return Principal(key_id=row.id, role=row.role, project_id=row.project_id)
+    return Principal(key_id=row["id"], role=row["role"], project_id=row["project_id"])
 
 
 def revoke_key(session: Session, key_id: int) -> ApiKey | None:

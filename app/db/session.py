@@ -11,15 +11,20 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
+from psycopg.rows import dict_row
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.sql.elements import ClauseElement
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+# Connections per process and server database (opened as needed, then kept).
+POOL_SIZE = 15
 
 _lock = threading.Lock()
 _engines: dict[tuple[int, str], Engine] = {}
@@ -66,7 +71,10 @@ def create_db_engine(url: str) -> Engine:
     if u.drivername in ("postgresql", "postgres"):
         # Production driver is psycopg 3; a bare postgresql:// URL would pick psycopg2.
         u = u.set(drivername="postgresql+psycopg")
-    return create_engine(u, pool_pre_ping=True, pool_size=5, max_overflow=10)
+    # 15 connections kept, none opened and closed past them: with many concurrent requests
+    # an overflow connection is closed as soon as it is returned and opened again for the
+    # next, and each new PostgreSQL backend costs milliseconds of CPU (fork, catalog caches).
+    return create_engine(u, pool_pre_ping=True, pool_size=POOL_SIZE, max_overflow=0)
 
 
 def get_engine(url: str) -> Engine:
@@ -103,6 +111,38 @@ def session_scope(url: str) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+_compiled: dict[str, tuple[str, dict[str, Any]]] = {}
+
+
+def first_precompiled(
+    session: Session, name: str, build: Callable[[], ClauseElement], params: dict[str, Any]
+) -> dict[str, Any] | None:
+    """The first row (column name -> value) of the statement ``build()`` makes, run with
+    ``params`` on PostgreSQL in the session's transaction; ``None`` when there is none.
+
+    For statements every request runs. The statement is compiled once per process under
+    ``name`` (the SQL text in the driver's paramstyle and the constants it binds, enums as
+    their values) and goes to the psycopg cursor directly: building and compiling a
+    SQLAlchemy statement, even one from its compiled cache, and setting up its result
+    cost far more CPU than a short statement takes in PostgreSQL. The values are the
+    driver's (psycopg decodes JSON and timestamps itself). Bound parameters need
+    placeholder values for an ``IN`` list to compile.
+    """
+    dialect = session.get_bind().dialect
+    if dialect.name != "postgresql" or dialect.driver != "psycopg":
+        raise ValueError("first_precompiled is for PostgreSQL sessions on psycopg")
+    if name not in _compiled:
+        c = build().compile(dialect=dialect, compile_kwargs={"render_postcompile": True})
+        consts = {k: v.value if isinstance(v, Enum) else v for k, v in c.params.items()}
+        _compiled[name] = (str(c), consts)
+    sql, consts = _compiled[name]
+    conn: Any = session.connection().connection.driver_connection
+    with conn.cursor(row_factory=dict_row) as cur:
+        cur.execute(sql, {**consts, **params})
+        row: dict[str, Any] | None = cur.fetchone()
+        return row
 
 
 def dispose_all() -> None:

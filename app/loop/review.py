@@ -43,12 +43,27 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import or_, select, update
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Integer,
+    Select,
+    String,
+    bindparam,
+    cast,
+    insert,
+    literal_column,
+    or_,
+    select,
+    update,
+)
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from sqlalchemy.sql.dml import Update
 
 from app.db.audit import record
-from app.db.tables import FrameRow, LabelSetFrame, Project, ReviewItem, utcnow
+from app.db.session import first_precompiled
+from app.db.tables import AuditLog, FrameRow, LabelSetFrame, Project, ReviewItem, utcnow
 from app.enums import LIVE_REVIEW_ITEM, Decision, ReviewItemStatus, ReviewStatus, Split
 from app.loop.errors import ConflictError, InvalidError, NotFoundError
 from app.storage import BlobStore
@@ -301,14 +316,12 @@ def claim(db: Session, item: ReviewItem, key_id: int, lease_s: float) -> ReviewI
     return item
 
 
-def claim_if_free(
-    db: Session, item_id: int, key_id: int, lease_s: float, project_id: int | None
-) -> ReviewItem | None:
-    """:func:`claim` as one conditional ``UPDATE ... RETURNING`` (the hot path of many
-    reviewers): the claimed item when it is live (not decided or superseded) and open,
-    already ``key_id``'s or its lease ran out (and in ``project_id`` when given); ``None``
-    otherwise, and the caller finds out why through :func:`claim`."""
-    now = utcnow()
+def _claim_update(
+    item_id: Any, key_id: Any, until: Any, project_id: Any | None, now: Any
+) -> Update:
+    """The conditional claim: live (not decided or superseded) and open, already
+    ``key_id``'s or its lease ran out (and in ``project_id`` when given). The arguments are
+    values or bound parameters."""
     q = (
         update(ReviewItem)
         .where(ReviewItem.id == item_id, ReviewItem.status.in_(LIVE_REVIEW_ITEM))
@@ -321,20 +334,118 @@ def claim_if_free(
                 ReviewItem.lease_expires_at <= now,
             )
         )
-        .values(
-            status=ReviewItemStatus.CLAIMED.value,
-            claimed_by=key_id,
-            lease_expires_at=now + dt.timedelta(seconds=lease_s),
-        )
-        .returning(ReviewItem)
+        .values(status=ReviewItemStatus.CLAIMED.value, claimed_by=key_id, lease_expires_at=until)
     )
-    if project_id is not None:
-        q = q.where(ReviewItem.project_id == project_id)
+    return q.where(ReviewItem.project_id == project_id) if project_id is not None else q
+
+
+def claim_if_free(
+    db: Session, item_id: int, key_id: int, lease_s: float, project_id: int | None
+) -> ReviewItem | None:
+    """:func:`claim` as one conditional ``UPDATE ... RETURNING``: the claimed item when it
+    is claimable by ``key_id`` (see :func:`_claim_update`); ``None`` otherwise, and the
+    caller finds out why through :func:`claim`."""
+    now = utcnow()
+    until = now + dt.timedelta(seconds=lease_s)
+    q = _claim_update(item_id, key_id, until, project_id, now).returning(ReviewItem)
     opts = {"synchronize_session": False, "populate_existing": True}
     item = db.scalars(q, execution_options=opts).first()
     if item is not None:
         record(db, key_id, "review.claim", "review_item", item.id)
     return item
+
+
+# What a review item's response shows of its frame and label set, beside its own columns.
+ITEM_VIEW_COLUMNS = (
+    FrameRow.sequence_id,
+    FrameRow.index.label("frame_index"),
+    FrameRow.name.label("frame_name"),
+    LabelSetFrame.label_set_id,
+)
+
+
+def item_view(db: Session, item_id: int) -> dict[str, Any] | None:
+    """The review item's columns with :data:`ITEM_VIEW_COLUMNS`, in one joined read."""
+    q = (
+        select(*ReviewItem.__table__.c, *ITEM_VIEW_COLUMNS)
+        .join(FrameRow, FrameRow.id == ReviewItem.frame_id)
+        .join(LabelSetFrame, LabelSetFrame.id == ReviewItem.label_set_frame_id)
+        .where(ReviewItem.id == item_id)
+    )
+    row = db.execute(q).mappings().first()
+    return None if row is None else dict(row)
+
+
+def _claim_view_statement(scoped: bool) -> Select[Any]:
+    """:func:`claim_view`'s PostgreSQL statement over the bound parameters ``item_id``,
+    ``key_id``, ``now``, ``until`` (and ``project_id`` when ``scoped``); their values here
+    are placeholders (compiling the ``IN`` list needs values), a claim passes its own."""
+    at = dt.datetime(2000, 1, 1, tzinfo=dt.UTC)
+    key_id = bindparam("key_id", 0, type_=Integer)
+    now = bindparam("now", at, type_=DateTime(timezone=True))
+    claimed = (
+        _claim_update(
+            bindparam("item_id", 0, type_=Integer),
+            key_id,
+            bindparam("until", at, type_=DateTime(timezone=True)),
+            bindparam("project_id", 0, type_=Integer) if scoped else None,
+            now,
+        )
+        .returning(*ReviewItem.__table__.c)
+        .cte("claimed")
+    )
+    audit = (
+        insert(AuditLog)
+        .from_select(
+            ["actor_key_id", "action", "target_type", "target_id", "details", "at"],
+            select(
+                key_id,
+                literal_column("'review.claim'"),
+                literal_column("'review_item'"),
+                cast(claimed.c.id, String),
+                cast(literal_column("'{}'"), JSON),  # record()'s details: none
+                now,
+            ),
+        )
+        .cte("audit")
+    )
+    return (
+        select(claimed, *ITEM_VIEW_COLUMNS)
+        .add_cte(audit)
+        .join(FrameRow, FrameRow.id == claimed.c.frame_id)
+        .join(LabelSetFrame, LabelSetFrame.id == claimed.c.label_set_frame_id)
+    )
+
+
+def claim_view(
+    db: Session, item_id: int, key_id: int, lease_s: float, project_id: int | None
+) -> dict[str, Any] | None:
+    """:func:`claim_if_free` and :func:`item_view` of the claimed item (the hot path of many
+    reviewers); ``None`` when the item is not claimable by ``key_id``.
+
+    On PostgreSQL it is one statement: the claim's ``UPDATE ... RETURNING`` in a CTE that
+    feeds both the audit row's ``INSERT`` and the joined read, so a claim costs one round
+    trip and no ORM objects. SQLite has no data-modifying CTEs: there it is the ORM claim
+    and the joined read.
+    """
+    if db.get_bind().dialect.name != "postgresql":
+        item = claim_if_free(db, item_id, key_id, lease_s, project_id)
+        if item is None:
+            return None
+        db.flush()
+        return item_view(db, item.id)
+    scoped = project_id is not None
+    now = utcnow()
+    params = {
+        "item_id": item_id,
+        "key_id": key_id,
+        "now": now,
+        "until": now + dt.timedelta(seconds=lease_s),
+        "project_id": project_id,
+    }
+    name = f"review.claim_view.{scoped}"
+    build = lambda: _claim_view_statement(scoped)  # noqa: E731
+    return first_precompiled(db, name, build, params)
 
 
 def release(db: Session, item: ReviewItem, key_id: int, is_admin: bool) -> ReviewItem:

@@ -10,16 +10,17 @@ retraining policy (:mod:`app.loop.retrain`) is checked, so the count trigger fir
 from __future__ import annotations
 
 import logging
-from typing import Annotated
+from collections.abc import Mapping
+from typing import Annotated, Any
 
 from fastapi import APIRouter, File, Path, Query, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
-from sqlalchemy import and_, or_, select
+from sqlalchemy import and_, or_, select, union_all
 
 from app.db.tables import FrameRow, LabelSetFrame, ReviewItem, utcnow
 from app.deps import Annotator, ProjectId, SessionDep, SettingsDep, StoreDep
-from app.enums import LIVE_REVIEW_ITEM, Decision, ReviewItemStatus
+from app.enums import Decision, ReviewItemStatus
 from app.loop import review
 from app.loop.retrain import maybe_schedule_retrain
 from app.problems import invalid, not_found
@@ -33,24 +34,25 @@ router = APIRouter(tags=["review"])
 ItemId = Annotated[int, Path(ge=1, le=MAX_ID, description="Review item id")]
 
 
-def _out(request: Request, item: ReviewItem, frame: FrameRow, lsf: LabelSetFrame) -> ReviewItemOut:
-    base = f"/api/v1/review-items/{item.id}"
+def _out(row: Mapping[str, Any]) -> ReviewItemOut:
+    """The response of one item from its columns and :data:`review.ITEM_VIEW_COLUMNS`."""
+    base = f"/api/v1/review-items/{row['id']}"
     return ReviewItemOut(
-        id=item.id,
-        project_id=item.project_id,
-        frame_id=item.frame_id,
-        sequence_id=frame.sequence_id,
-        frame_index=frame.index,
-        frame_name=frame.name,
-        label_set_id=lsf.label_set_id,
-        priority=item.priority,
-        stats=dict(item.stats or {}),
-        status=item.status,
-        claimed_by=item.claimed_by,
-        lease_expires_at=item.lease_expires_at,
-        decision=item.decision,
-        decided_by=item.decided_by,
-        decided_at=item.decided_at,
+        id=row["id"],
+        project_id=row["project_id"],
+        frame_id=row["frame_id"],
+        sequence_id=row["sequence_id"],
+        frame_index=row["frame_index"],
+        frame_name=row["frame_name"],
+        label_set_id=row["label_set_id"],
+        priority=row["priority"],
+        stats=dict(row["stats"] or {}),
+        status=row["status"],
+        claimed_by=row["claimed_by"],
+        lease_expires_at=row["lease_expires_at"],
+        decision=row["decision"],
+        decided_by=row["decided_by"],
+        decided_at=row["decided_at"],
         links=ReviewLinks(
             scan=f"{base}/scan",
             pseudo_labels=f"{base}/pseudo-labels",
@@ -78,7 +80,6 @@ def _parse_cursor(cursor: str) -> tuple[float, int]:
 @router.get("/projects/{project_id}/review-queue", response_model=ReviewPage)
 def review_queue(
     project_id: ProjectId,
-    request: Request,
     session: SessionDep,
     principal: Annotator,
     cursor: Annotated[
@@ -99,56 +100,69 @@ def review_queue(
     """
     visible_project(session, principal, project_id)
     now = utcnow()
-    q = (
-        select(ReviewItem, FrameRow, LabelSetFrame)
-        .join(FrameRow, ReviewItem.frame_id == FrameRow.id)
-        .join(LabelSetFrame, ReviewItem.label_set_frame_id == LabelSetFrame.id)
-        .where(ReviewItem.project_id == project_id, ReviewItem.status.in_(LIVE_REVIEW_ITEM))
-        .where(
-            or_(
-                ReviewItem.status == ReviewItemStatus.OPEN,
-                ReviewItem.lease_expires_at < now,
-                ReviewItem.claimed_by == principal.key_id,
-            )
-        )
-    )
+    after = []
     if cursor:
         p, i = _parse_cursor(cursor)
-        q = q.where(or_(ReviewItem.priority < p, and_(ReviewItem.priority == p, ReviewItem.id > i)))
-    rows = session.execute(
-        q.order_by(ReviewItem.priority.desc(), ReviewItem.id.asc()).limit(limit + 1)
-    ).all()
-    items = [_out(request, it, fr, lsf) for it, fr, lsf in rows[:limit]]
+        # `priority <= p` repeats what the OR implies so the index range can start at p
+        after = [
+            ReviewItem.priority <= p,
+            or_(ReviewItem.priority < p, and_(ReviewItem.priority == p, ReviewItem.id > i)),
+        ]
+    # Open items and claimed ones this key may see, each walked in the order of
+    # ix_review_items_queue (project, status, priority) and cut at the page size before
+    # the two are merged and joined: one status IN (...) would make the database sort
+    # every live item of the project (and join them all) to return one page.
+    live = (
+        (ReviewItem.status == ReviewItemStatus.OPEN,),
+        (
+            ReviewItem.status == ReviewItemStatus.CLAIMED,
+            or_(ReviewItem.lease_expires_at < now, ReviewItem.claimed_by == principal.key_id),
+        ),
+    )
+    order = (ReviewItem.priority.desc(), ReviewItem.id.asc())
+    branches = [
+        select(ReviewItem.id)
+        .where(ReviewItem.project_id == project_id, *cond, *after)
+        .order_by(*order)
+        .limit(limit + 1)
+        .subquery()
+        for cond in live
+    ]
+    page_ids = union_all(*(select(b.c.id) for b in branches))
+    q = (
+        select(*ReviewItem.__table__.c, *review.ITEM_VIEW_COLUMNS)
+        .join(FrameRow, ReviewItem.frame_id == FrameRow.id)
+        .join(LabelSetFrame, ReviewItem.label_set_frame_id == LabelSetFrame.id)
+        .where(ReviewItem.id.in_(page_ids))
+        .order_by(*order)
+        .limit(limit + 1)
+    )
+    rows = [dict(r) for r in session.execute(q).mappings()]
+    items = [_out(r) for r in rows[:limit]]
     nxt = None
     if len(rows) > limit:
-        last = rows[limit - 1][0]
-        nxt = f"{last.priority!r}:{last.id}"
+        last = rows[limit - 1]
+        nxt = f"{last['priority']!r}:{last['id']}"
     return ReviewPage(items=items, next_cursor=nxt)
 
 
-def _full(request: Request, session: SessionDep, item: ReviewItem) -> ReviewItemOut:
-    # one query for both rows: this is every claim's and decision's response
-    row = session.execute(
-        select(FrameRow, LabelSetFrame)
-        .join(LabelSetFrame, LabelSetFrame.frame_id == FrameRow.id)
-        .where(FrameRow.id == item.frame_id, LabelSetFrame.id == item.label_set_frame_id)
-    ).first()
+def _full(session: SessionDep, item: ReviewItem) -> ReviewItemOut:
+    # one query for the item and its frame's columns: every decision's response
+    session.flush()
+    row = review.item_view(session, item.id)
     if row is None:
         raise not_found("frame of review item", item.id)
-    return _out(request, item, row[0], row[1])
+    return _out(row)
 
 
 @router.get("/review-items/{item_id}", response_model=ReviewItemOut)
-def get_item(
-    item_id: ItemId, request: Request, session: SessionDep, principal: Annotator
-) -> ReviewItemOut:
-    return _full(request, session, visible_review_item(session, principal, item_id))
+def get_item(item_id: ItemId, session: SessionDep, principal: Annotator) -> ReviewItemOut:
+    return _full(session, visible_review_item(session, principal, item_id))
 
 
 @router.post("/review-items/{item_id}/claim", response_model=ReviewItemOut)
 def claim(
     item_id: ItemId,
-    request: Request,
     session: SessionDep,
     settings: SettingsDep,
     principal: Annotator,
@@ -158,21 +172,21 @@ def claim(
     409 while another reviewer's lease is live, or when the item is already decided.
     """
     lease = settings.review_lease_s
-    item = review.claim_if_free(session, item_id, principal.key_id, lease, principal.project_id)
-    if item is None:  # not claimable by this key: the full check names why (404 or 409)
-        item = visible_review_item(session, principal, item_id, lock=True)
-        review.claim(session, item, principal.key_id, lease)
-    return _full(request, session, item)
+    row = review.claim_view(session, item_id, principal.key_id, lease, principal.project_id)
+    if row is not None:
+        return _out(row)
+    # not claimable by this key: the full check names why (404 or 409)
+    item = visible_review_item(session, principal, item_id, lock=True)
+    review.claim(session, item, principal.key_id, lease)
+    return _full(session, item)
 
 
 @router.post("/review-items/{item_id}/release", response_model=ReviewItemOut)
-def release(
-    item_id: ItemId, request: Request, session: SessionDep, principal: Annotator
-) -> ReviewItemOut:
+def release(item_id: ItemId, session: SessionDep, principal: Annotator) -> ReviewItemOut:
     """Give the lease back (only its holder or an admin); releasing an open item is a no-op."""
     item = visible_review_item(session, principal, item_id, lock=True)
     review.release(session, item, principal.key_id, principal.is_admin)
-    return _full(request, session, item)
+    return _full(session, item)
 
 
 def _decide(
@@ -189,7 +203,7 @@ def _decide(
     review.decide(session, store, item, decision, principal.key_id, label, label_name)
     session.commit()
     _check_policy(request, item.project_id)
-    return _full(request, session, item)
+    return _full(session, item)
 
 
 def _check_policy(request: Request, project_id: int) -> None:

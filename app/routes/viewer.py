@@ -118,6 +118,7 @@ class ProjectSummary(BaseModel):
     policy: PolicyState
     server_time: dt.datetime
 
+
 FRAME_MEDIA = "application/x-concord-frame"
 ItemId = Annotated[int, Path(ge=1, le=MAX_ID, description="Review item id")]
 

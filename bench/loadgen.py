@@ -1,0 +1,154 @@
+"""A lean HTTP/1.1 load generator, and CPU accounting per process group.
+
+The service benchmarks run the server, PostgreSQL and the load generator on the same
+cores, so every millisecond the client spends per request is taken from the server.
+``httpx`` costs about 2 ms of CPU a request (URL parsing, header models, its transport
+stack); :class:`RawClient` writes the request line and headers itself and reads the reply
+with C-level buffered reads, about a tenth of that. It speaks only what the benchmarks
+need: keep-alive requests without a body, answers with a ``Content-Length`` or chunked.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import resource
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+
+TCK = os.sysconf("SC_CLK_TCK")
+
+
+class RawClient:
+    """One keep-alive connection; :meth:`request` returns ``(status, body)``."""
+
+    def __init__(self, base_url: str, headers: dict[str, str], timeout: float = 60.0) -> None:
+        u = urlsplit(base_url)
+        self.addr = (u.hostname or "127.0.0.1", u.port or 80)
+        self.timeout = timeout
+        extra = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+        self.head = f"Host: {u.netloc}\r\n{extra}Content-Length: 0\r\n\r\n".encode()
+        self.sock: socket.socket | None = None
+
+    def _connect(self) -> None:
+        self.sock = socket.create_connection(self.addr, timeout=self.timeout)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.rfile = self.sock.makefile("rb", buffering=65536)
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.rfile.close()
+            self.sock.close()
+            self.sock = None
+
+    def request(self, method: str, path: str) -> tuple[int, bytes]:
+        if self.sock is None:
+            self._connect()
+        assert self.sock is not None
+        self.sock.sendall(f"{method} {path} HTTP/1.1\r\n".encode() + self.head)
+        status = int(self.rfile.readline().split(b" ", 2)[1])
+        length, chunked, close = -1, False, False
+        while (line := self.rfile.readline()) not in (b"\r\n", b"\n", b""):
+            name, _, value = line.partition(b":")
+            name = name.strip().lower()
+            if name == b"content-length":
+                length = int(value)
+            elif name == b"transfer-encoding":
+                chunked = b"chunked" in value.lower()
+            elif name == b"connection":
+                close = b"close" in value.lower()
+        if chunked:
+            parts = []
+            while (size := int(self.rfile.readline().split(b";")[0], 16)) > 0:
+                parts.append(self.rfile.read(size))
+                self.rfile.readline()
+            self.rfile.readline()
+            body = b"".join(parts)
+        else:
+            body = self.rfile.read(length) if length >= 0 else self.rfile.read()
+            close = close or length < 0
+        if close:
+            self.close()
+        return status, body
+
+
+def group_cpu_s(match: Callable[[int, str, int], bool]) -> float:
+    """CPU seconds (user + system) used so far by the live processes ``match(pid, comm,
+    pgid)`` selects (from ``/proc/*/stat``; a process that exited is not counted)."""
+    total = 0.0
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                s = f.read()
+        except OSError:
+            continue
+        comm = s[s.index("(") + 1 : s.rindex(")")]
+        fields = s[s.rindex(")") + 2 :].split()
+        if match(int(d), comm, int(fields[2])):
+            total += (int(fields[11]) + int(fields[12])) / TCK
+    return total
+
+
+def reaped_children_cpu_s(pid: int) -> float:
+    """CPU seconds of ``pid``'s children that exited and were reaped (``cutime + cstime``):
+    for the PostgreSQL postmaster, the backends of closed connections."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[13]) + int(fields[14])) / TCK
+
+
+def pct(xs: Iterable[float], q: float) -> float:
+    return round(float(np.percentile(list(xs), q)), 2)
+
+
+def hammer(
+    base: str, headers: dict[str, str], method: str, paths: list[str], clients: int
+) -> dict[str, Any]:
+    """``clients`` threads, each on its own keep-alive connection, send their share of
+    ``paths`` back to back: requests/s, latency percentiles, non-200 count and the load
+    generator's own share of the machine's cores."""
+    lat: list[float] = []
+    errors = [0]
+    lock = threading.Lock()
+
+    def client(part: list[str]) -> None:
+        mine, bad = [], 0
+        c = RawClient(base, headers)
+        try:
+            for p in part:
+                t0 = time.perf_counter()
+                status, _ = c.request(method, p)
+                mine.append(time.perf_counter() - t0)
+                bad += status != 200
+        finally:
+            c.close()
+        with lock:
+            lat.extend(mine)
+            errors[0] += bad
+
+    parts = [paths[k::clients] for k in range(clients)]
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    with cf.ThreadPoolExecutor(clients) as ex:
+        list(ex.map(client, parts))
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    ms = [x * 1e3 for x in lat]
+    return {
+        "requests": len(paths),
+        "clients": clients,
+        "errors": errors[0],
+        "per_s": round(len(paths) / wall, 1),
+        "p50_ms": pct(ms, 50),
+        "p99_ms": pct(ms, 99),
+        "load_generator_cpu_share": round(cpu / (wall * (os.cpu_count() or 1)), 3),
+        "load_generator_cpu_ms_per_request": round(cpu / len(paths) * 1e3, 3),
+    }
