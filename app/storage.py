@@ -18,6 +18,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import IO, Any
 
@@ -114,6 +115,26 @@ class BlobStore:
         target.parent.mkdir(parents=True, exist_ok=True)
         os.replace(path, target)
         return blob_id
+
+    def adopt_many(self, files: dict[Path, str], threads: int = 16) -> None:
+        """:meth:`adopt` for many scratch files (path -> blob id) at once: the fsyncs run
+        concurrently, so the filesystem commits them together instead of each waiting out
+        its own journal commit (about 7 ms a file on the development disk, most of a
+        12-scan upload's store step), then each is renamed into place."""
+        todo = {p: b for p, b in files.items() if not self.path(b).is_file()}
+
+        def sync(path: Path) -> None:
+            with open(path, "rb") as fh:
+                os.fsync(fh.fileno())
+
+        if todo:
+            with ThreadPoolExecutor(min(threads, len(todo))) as pool:
+                list(pool.map(sync, todo))
+        for path, blob_id in todo.items():
+            target = self.path(blob_id)
+            if not target.is_file():
+                target.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(path, target)
 
     def delete(self, blob_id: str) -> bool:
         """Remove a blob (``concord admin check --repair`` of orphans); False if absent."""

@@ -87,7 +87,6 @@ class Limits:
 class Received:
     path: Path
     size: int
-    sha256: str
 
 
 # ---------------------------------------------------------------------------- 1. body
@@ -126,19 +125,20 @@ def too_large(detail: str, **extra: Any) -> Problem:
 
 
 async def receive_body(stream: AsyncIterator[bytes], dest: Path, limit: int) -> Received:
-    """Write the request body to ``dest`` chunk by chunk; 413 once it passes ``limit`` bytes."""
-    digest = hashlib.sha256()
+    """Write the request body to ``dest`` chunk by chunk; 413 once it passes ``limit`` bytes.
+
+    The body is not hashed: the files unpacked from it are (the blob ids), and a sequence is
+    known by those (:func:`content_hash`)."""
     size = 0
     with open(dest, "wb") as fh:
         async for chunk in stream:
             size += len(chunk)
             if size > limit:
                 raise too_large(f"body exceeds the upload limit of {limit} bytes", field="body")
-            digest.update(chunk)
             fh.write(chunk)
     if size == 0:
         raise Problem(422, "empty-body", "the request body is empty; send an archive", field="body")
-    return Received(dest, size, digest.hexdigest())
+    return Received(dest, size)
 
 
 ARCHIVE_SUFFIXES: dict[str, ArchiveKind] = {
@@ -240,6 +240,7 @@ class Member:
 
     name: str  # normalised member path inside the archive
     size: int
+    sha256: str  # of its bytes, taken while unpacking (the blob id it becomes)
 
 
 def _unsafe(raw: str, reason: str) -> Problem:
@@ -314,13 +315,18 @@ class _Budget:
             )
 
 
-def _copy(src: IO[bytes], dest: Path, budget: _Budget, member: str) -> None:
+def _copy(src: IO[bytes], dest: Path, budget: _Budget, member: str) -> str:
+    """Write ``src`` to ``dest`` within the budget; returns the sha256 of the bytes (hashed
+    on the way, so storing them needs no second read)."""
+    digest = hashlib.sha256()
     try:
         dest.parent.mkdir(parents=True, exist_ok=True)
         with open(dest, "wb") as out:
             for chunk in iter(lambda: src.read(CHUNK), b""):
                 budget.take(len(chunk), member)
+                digest.update(chunk)
                 out.write(chunk)
+        return digest.hexdigest()
     except OSError as exc:
         # e.g. a file and a folder of the same name; the reason only, never the scratch path
         reason = f"cannot be unpacked ({exc.strerror or type(exc).__name__})"
@@ -431,8 +437,8 @@ def _unpack_tar(path: Path, dest: Path, limits: Limits, budget: _Budget) -> list
             src = tf.extractfile(info)
             assert src is not None  # regular file
             with _corrupt_names(name):
-                _copy(src, dest / name, budget, name)
-            members.append(Member(name, info.size))
+                sha = _copy(src, dest / name, budget, name)
+            members.append(Member(name, info.size, sha))
     return members
 
 
@@ -470,13 +476,16 @@ def _unpack_zip(path: Path, dest: Path, limits: Limits, budget: _Budget) -> list
                 continue
             _check_extracted_name(info.filename)
             with _corrupt_names(name), zf.open(info) as src:
-                _copy(src, dest / name, budget, name)
-            members.append(Member(name, info.file_size))
+                sha = _copy(src, dest / name, budget, name)
+            members.append(Member(name, info.file_size, sha))
     return members
 
 
-def unpack(received: Received, declared: ArchiveKind | None, dest: Path, limits: Limits) -> Path:
-    """Extract the sequence files of the archive into ``dest``; returns the sequence folder.
+def unpack(
+    received: Received, declared: ArchiveKind | None, dest: Path, limits: Limits
+) -> tuple[Path, dict[str, str]]:
+    """Extract the sequence files of the archive into ``dest``; returns the sequence folder
+    and the sha256 of each file extracted under it (by path relative to that folder).
 
     The archive must hold exactly one SemanticKITTI sequence folder (``velodyne/``, optional
     ``labels/``, ``poses.txt``, ``calib.txt``, ``times.txt``), at its top level or below
@@ -528,7 +537,9 @@ def unpack(received: Received, declared: ArchiveKind | None, dest: Path, limits:
             member=f"{roots[1]}/velodyne/",
             reason="more than one sequence folder",
         )
-    return dest / roots[0] if roots[0] else dest
+    prefix = f"{roots[0]}/" if roots[0] else ""
+    hashes = {m.name[len(prefix) :]: m.sha256 for m in members if m.name.startswith(prefix)}
+    return (dest / roots[0] if roots[0] else dest), hashes
 
 
 # ---------------------------------------------------------------------------- 3. validate
@@ -584,8 +595,11 @@ class StoredSequence:
     created: bool
 
 
-def _file_hashes(root: Path, report: SequenceReport) -> dict[str, str]:
-    """``{relative path: sha256}`` of every sequence file, in a canonical order."""
+def _file_hashes(
+    root: Path, report: SequenceReport, known: dict[str, str] | None = None
+) -> dict[str, str]:
+    """``{relative path: sha256}`` of every sequence file, in a canonical order; a file
+    in ``known`` (hashed while it was unpacked) is not read again."""
     rels = [f"velodyne/{n}.bin" for n in report.frame_names]
     rels += [
         f"labels/{n}.label"
@@ -593,7 +607,8 @@ def _file_hashes(root: Path, report: SequenceReport) -> dict[str, str]:
         if (root / "labels" / f"{n}.label").is_file()
     ]
     rels += [f for f in SEQUENCE_FILES if (root / f).is_file()]
-    return {rel: sha256_file(root / rel) for rel in rels}
+    known = known or {}
+    return {rel: known.get(rel) or sha256_file(root / rel) for rel in rels}
 
 
 def content_hash(hashes: dict[str, str]) -> str:
@@ -637,20 +652,21 @@ def store_sequence(
     report: SequenceReport,
     name: str,
     idempotency_key: str | None,
+    known_hashes: dict[str, str] | None = None,
 ) -> StoredSequence:
     """Insert the validated sequence (or return the one it duplicates) and move its blobs in.
 
     Blobs are content-addressed, so moving them in before the rows commit is harmless: a
     failed insert leaves only blobs identical to ones a retry writes. Frames with a label
     file start in the ``labeled`` split (``D^l``), the others ``unlabeled``.
+    ``known_hashes``: sha256 by path relative to ``root``, taken while unpacking.
     """
-    hashes = _file_hashes(root, report)
+    hashes = _file_hashes(root, report, known_hashes)
     chash = content_hash(hashes)
     existing = find_existing(session, project_id, idempotency_key, chash)
     if existing is not None:
         return StoredSequence(existing, created=False)
-    for rel, h in hashes.items():
-        store.adopt(root / rel, h)
+    store.adopt_many({root / rel: h for rel, h in hashes.items()})
     n = len(report.frame_names)
     poses = report.poses_lidar if report.poses_lidar is not None else np.tile(np.eye(4), (n, 1, 1))
     times = report.times
@@ -710,10 +726,15 @@ def ingest_archive(
     """Unpack, validate and store a received archive; commits. Raises :class:`Problem`."""
     dest = scratch / "x"
     dest.mkdir()
-    root = unpack(req.received, req.declared, dest, req.limits)
+    root, hashes = unpack(req.received, req.declared, dest, req.limits)
     report = validate_unpacked(root, dest, req.class_map)
-    name = req.name or (root.name if root != dest else f"upload-{req.received.sha256[:8]}")
-    stored = store_sequence(session, store, req.project_id, root, report, name, req.idempotency_key)
+    if req.name or root != dest:
+        name = req.name or root.name
+    else:  # a sequence at the archive's top level: named by its content
+        name = f"upload-{content_hash(_file_hashes(root, report, hashes))[:8]}"
+    stored = store_sequence(
+        session, store, req.project_id, root, report, name, req.idempotency_key, hashes
+    )
     if stored.created:
         record(
             session,
