@@ -17,8 +17,6 @@ import argparse
 import json
 import os
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,62 +25,10 @@ import numpy as np
 from app.db.session import dispose_all
 from app.storage import BlobStore
 from bench.client import Api
-from bench.loadgen import group_cpu_s, hammer, reaped_children_cpu_s
+from bench.loadgen import hammer, measured
 from bench.service_speed import RESULTS, claims, load, seed_review_items
 from models.atomic import atomic_write_text
 from tests.support.servers import create_key, postgres_database, start_server
-
-
-def _pg_backends_of(db: str) -> Callable[[int, str, int], bool]:
-    def match(pid: int, comm: str, _pgid: int) -> bool:
-        if not comm.startswith("postgres"):
-            return False
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                return f" {db} ".encode() in f.read().replace(b"\0", b" ")
-        except OSError:
-            return False
-
-    return match
-
-
-def _postmaster() -> int | None:
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/cmdline", "rb") as f:
-                    cmd = f.read().split(b"\0")
-            except OSError:
-                continue
-            if cmd[0].endswith(b"/postgres") and b"-D" in cmd:
-                return int(d)
-    return None
-
-
-def _pg_cpu_s(db: str) -> float:
-    """This database's live backends, plus every backend that exited (the postmaster's
-    reaped children: connections closed by a pool, of any database)."""
-    pm = _postmaster()
-    return group_cpu_s(_pg_backends_of(db)) + (reaped_children_cpu_s(pm) if pm else 0.0)
-
-
-def measured(
-    run: Callable[[], dict[str, Any]], n: int, server_pgid: int, db: str
-) -> dict[str, Any]:
-    """``run()``'s result plus CPU ms per request of the server and of PostgreSQL."""
-    srv = lambda _p, _c, g: g == server_pgid  # noqa: E731
-    a, b, t0 = group_cpu_s(srv), _pg_cpu_s(db), time.perf_counter()
-    out = run()
-    wall = time.perf_counter() - t0
-    a1, b1 = group_cpu_s(srv), _pg_cpu_s(db)
-    out.update(
-        server_cpu_ms_per_request=round((a1 - a) / n * 1e3, 3),
-        postgres_cpu_ms_per_request=round((b1 - b) / n * 1e3, 3),
-        server_cores_busy=round((a1 - a) / wall, 2),
-        postgres_cores_busy=round((b1 - b) / wall, 2),
-        load_average_1m=load(),
-    )
-    return out
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -10,12 +10,16 @@ In one run, on one machine (ratios within the run are what count: the cores are 
 * ``service_vs_cli_pl``: the 1-worker service figure over ``bench.pl_speed`` (the CLI
   pipeline, same checkpoints, one thread) on the same scans;
 * ``claims_per_s``, ``claim_p50_ms``, ``claim_p99_ms``: review claims from ``--clients``
-  concurrent clients over ``--items`` review items (with the load generator's CPU share);
-  ``queue_p99_ms``: the review-queue listing (50 items a page);
+  concurrent keep-alive clients over ``--items`` review items, after a warm-up of 200
+  claims (the load generator is :class:`bench.loadgen.RawClient`, about 0.07 ms of CPU a
+  request where ``httpx`` takes 2 ms; its CPU share is reported, and the server's and
+  PostgreSQL's CPU milliseconds per claim); ``queue_p99_ms``: the review-queue listing
+  (50 items a page), one client;
 * ``ingest_vs_tar_sha``: upload ingest MB/s over ``tar -x`` plus ``sha256sum`` of the same
   archive on the same disk;
-* ``zip_mb_per_s``: the pseudo-label zip download of the label set, and ``zip_methods``:
-  stored against deflate on those real-size label files (server-side MB/s and size);
+* ``zip_mb_per_s``: the pseudo-label zip download of the label set read by the lean client
+  (``zip_mb_per_s_httpx``: read by ``httpx``), and ``zip_methods``: stored against
+  deflate on those real-size label files (server-side MB/s and size);
 * ``concordance_vs_max``: :func:`bench.concordance_speed.run`'s ratio, in the same run.
 
 Teachers are freshly initialised networks registered as promoted model versions: inference
@@ -26,16 +30,13 @@ Writes ``bench/results/service-speed.json`` and ``.md``.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import contextlib
 import io
 import json
 import os
-import resource
 import subprocess
 import tarfile
 import tempfile
-import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -59,6 +60,7 @@ from app.db.tables import (
 from app.loop.export import plan_export, project_sequences, stream_zip
 from app.storage import BlobStore
 from bench.client import Api
+from bench.loadgen import RawClient, hammer, measured
 from models.atomic import atomic_write_text
 from models.checkpoint import Checkpoint
 from models.classmap import ClassMap
@@ -240,51 +242,38 @@ def seed_review_items(db_url: str, project_id: int, scan_blob: str, n: int) -> l
 
 
 def claims(base: str, key: str, ids: list[int], clients: int) -> dict[str, Any]:
-    """Each of ``clients`` threads claims its share of ``ids``; throughput and latency."""
-    lat: list[float] = []
-    lock = threading.Lock()
-    errors = [0]
-
-    def client(part: list[int]) -> None:
-        mine = []
-        with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=60) as c:
-            for i in part:
-                t0 = time.perf_counter()
-                r = c.post(f"/api/v1/review-items/{i}/claim")
-                mine.append(time.perf_counter() - t0)
-                if r.status_code != 200:
-                    errors[0] += 1
-        with lock:
-            lat.extend(mine)
-
-    parts = [ids[k::clients] for k in range(clients)]
-    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-    with cf.ThreadPoolExecutor(clients) as ex:
-        list(ex.map(client, parts))
-    wall = time.perf_counter() - t0
-    r1 = resource.getrusage(resource.RUSAGE_SELF)
-    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    ms = [x * 1e3 for x in lat]
+    """Each of ``clients`` keep-alive clients (:class:`bench.loadgen.RawClient`) claims its
+    share of ``ids``; throughput, latency and the load generator's share of the cores."""
+    paths = [f"/api/v1/review-items/{i}/claim" for i in ids]
+    r = hammer(base, {"X-API-Key": key}, "POST", paths, clients)
     return {
-        "claims": len(ids),
+        "claims": r["requests"],
         "clients": clients,
-        "errors": errors[0],
-        "claims_per_s": round(len(ids) / wall, 1),
-        "claim_p50_ms": pct(ms, 50),
-        "claim_p99_ms": pct(ms, 99),
-        # share of the machine's cores the load generator itself used
-        "load_generator_cpu_share": round(cpu / (wall * (os.cpu_count() or 1)), 3),
+        "errors": r["errors"],
+        "claims_per_s": r["per_s"],
+        "claim_p50_ms": r["p50_ms"],
+        "claim_p99_ms": r["p99_ms"],
+        "load_generator_cpu_share": r["load_generator_cpu_share"],
         "load_average_1m": load(),
     }
 
 
-def queue_listing(api: Api, pid: int, n: int) -> dict[str, Any]:
-    ms = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        api.get(f"/api/v1/projects/{pid}/review-queue", limit=50)
-        ms.append((time.perf_counter() - t0) * 1e3)
-    return {"queue_requests": n, "queue_p50_ms": pct(ms, 50), "queue_p99_ms": pct(ms, 99)}
+def claims_with_cpu(
+    base: str, key: str, ids: list[int], clients: int, server_pgid: int, db_url: str
+) -> dict[str, Any]:
+    """:func:`claims`, with the CPU milliseconds per claim of the server's processes and of
+    this database's PostgreSQL backends (:func:`bench.loadgen.measured`)."""
+    out = measured(lambda: claims(base, key, ids, clients), len(ids), server_pgid,
+                   db_url.rsplit("/", 1)[1])  # fmt: skip
+    return {k: v for k, v in out.items() if "cores_busy" not in k}
+
+
+def queue_listing(base: str, key: str, pid: int, n: int) -> dict[str, Any]:
+    """``n`` listings of the first page (50 items), one after another, by one client."""
+    r = hammer(base, {"X-API-Key": key}, "GET",
+               [f"/api/v1/projects/{pid}/review-queue?limit=50"] * n, 1)  # fmt: skip
+    return {"queue_requests": n, "errors": r["errors"], "queue_p50_ms": r["p50_ms"],
+            "queue_p99_ms": r["p99_ms"], "load_average_1m": load()}  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- zip
@@ -309,16 +298,34 @@ def zip_methods(db_url: str, store: BlobStore, pid: int, ls_id: int) -> dict[str
 
 
 def zip_download(base: str, key: str, sid: int, ls_id: int) -> dict[str, Any]:
-    with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=600) as c:
+    """The label set's zip over HTTP, read by a lean client (as ``curl`` would) and then by
+    ``httpx`` (whose own CPU per MB is several times the server's: on 2 shared cores the
+    client's cost shows in the figure)."""
+    url = f"/api/v1/sequences/{sid}/pseudo-labels.zip?label_set_id={ls_id}"
+    c = RawClient(base, {"X-API-Key": key}, timeout=600)
+    try:
         t0 = time.perf_counter()
-        size = 0
-        with c.stream("GET", f"/api/v1/sequences/{sid}/pseudo-labels.zip",
-                      params={"label_set_id": ls_id}) as r:  # fmt: skip
+        status, body = c.request("GET", url)
+        secs = time.perf_counter() - t0
+    finally:
+        c.close()
+    if status != 200:
+        raise RuntimeError(f"zip download: HTTP {status}")
+    size = len(body)
+    with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=600) as hc:
+        t0 = time.perf_counter()
+        got = 0
+        with hc.stream("GET", url) as r:
             r.raise_for_status()
             for b in r.iter_bytes():
-                size += len(b)
-        secs = time.perf_counter() - t0
-    return {"zip_mb": round(size / MB, 2), "zip_mb_per_s": round(size / MB / secs, 1)}
+                got += len(b)
+        hsecs = time.perf_counter() - t0
+    return {
+        "zip_mb": round(size / MB, 2),
+        "zip_mb_per_s": round(size / MB / secs, 1),
+        "zip_mb_per_s_httpx": round(got / MB / hsecs, 1),
+        "zip_load_average_1m": load(),
+    }
 
 
 # ---------------------------------------------------------------------------- run
@@ -392,19 +399,35 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         scan_blob = store.put_bytes(np.zeros((1, 4), "<f4").tobytes())
         ids = seed_review_items(db_url, pid, scan_blob, args.items)
         dispose_all()
-        doc["queue"] = queue_listing(api, pid, args.queue_requests)
+        doc["queue"] = queue_listing(srv.base_url, key, pid, args.queue_requests)
         doc["queue_p99_ms"] = doc["queue"]["queue_p99_ms"]
+        # warm-up: every pooled connection of both processes opened (and its statements
+        # prepared), as on a server that has been answering for a while
+        claims(srv.base_url, key, ids[-200:], args.clients)
+        c2 = claims_with_cpu(srv.base_url, key, ids[: args.claims], args.clients,
+                             srv.process.pid, db_url)  # fmt: skip
+        doc["claim"] = {"uvicorn_2": c2}
         # the same claims on a second server of one uvicorn process, same database
-        doc["claim"] = {"uvicorn_2": claims(srv.base_url, key, ids[: args.claims],
-                                            args.clients)}  # fmt: skip
         with start_server(work / "srv1", db_url, extra, args=("--no-migrate",)) as one:
+            claims(one.base_url, key, ids[-400:-200], args.clients)
             part = ids[args.claims : 2 * args.claims]
-            doc["claim"]["uvicorn_1"] = claims(one.base_url, key, part, args.clients)
+            doc["claim"]["uvicorn_1"] = claims_with_cpu(
+                one.base_url, key, part, args.clients, one.process.pid, db_url
+            )
         best = max(doc["claim"].values(), key=lambda c: c["claims_per_s"])
         doc["claims_per_s"] = best["claims_per_s"]
         doc["claim_p99_ms"] = best["claim_p99_ms"]
     conc = concordance_speed.run(3, 120_000, 20, args.concordance_repeats)
     doc["concordance_vs_max"] = round(float(conc["ratio"]), 3)
+    c = conc["cases"]["concordance"]
+    doc["concordance"] = {
+        "repeats": args.concordance_repeats,
+        "baseline_median_ms": round(conc["baseline_median_ms"], 2),
+        "median_ms": round(c["median_ms"], 2),
+        "p10_p90_ms": [round(c["p10_ms"], 2), round(c["p90_ms"], 2)],
+        "cpu_ratio": round(float(conc["cpu_ratio"]), 3),
+        "load_average_1m": round(conc["machine"]["load_avg_1min"], 2),
+    }
     doc["load_average_1m_end"] = load()
     return doc
 
@@ -438,6 +461,11 @@ def to_markdown(doc: dict[str, Any]) -> str:
         f"| figure | value | goal |\n|---|---|---|\n{rows}\n\n"
         f"Pseudo-label runs: {json.dumps(doc['pl_runs'])}\n\n"
         f"Review claims: {json.dumps(doc['claim'])}\n\n"
+        f"Review queue: {json.dumps(doc['queue'])}\n\n"
+        f"Zip download: {doc['zip_mb']} MB at {doc['zip_mb_per_s']} MB/s read by a lean client, "
+        f"{doc['zip_mb_per_s_httpx']} MB/s read by httpx (load {doc['zip_load_average_1m']})\n\n"
+        f"Ingest: {json.dumps(doc['ingest'])}\n\n"
+        f"Concordance: {json.dumps(doc['concordance'])}\n\n"
         f"Zip members (server side, this label set; better: **{zm['better']}**):\n\n"
         f"| method | MB | MB/s | delivery s at 1 Gbit/s |\n|---|---|---|---|\n{zrows}\n"
     )
@@ -454,7 +482,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--claims", type=int, default=2_000)
     ap.add_argument("--clients", type=int, default=32)
     ap.add_argument("--queue-requests", type=int, default=200)
-    ap.add_argument("--concordance-repeats", type=int, default=15)
+    ap.add_argument("--concordance-repeats", type=int, default=41)
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="concord-service-bench-") as d:
         doc = run(args, Path(d))
