@@ -77,8 +77,9 @@ SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 
 
-def get_principal(request: Request, session: SessionDep) -> Principal:
-    """The caller of this request, from the API key header; 401 when missing or invalid."""
+def authenticated(request: Request, session: Session, role: str = "annotator") -> Principal:
+    """The caller of this request, from the API key header, holding ``role`` (admin
+    implies annotator): 401 when the key is missing or invalid, 403 without the role."""
     header = request.app.state.settings.api_key_header
     key = request.headers.get(header)
     challenge = {"WWW-Authenticate": f'ApiKey header="{header}"'}
@@ -91,7 +92,14 @@ def get_principal(request: Request, session: SessionDep) -> Principal:
         session.commit()
     if principal is None:
         raise Problem(401, "unauthenticated", "invalid or revoked API key", headers=challenge)
+    if not principal.has_role(role):
+        raise Problem(403, "forbidden", f"this action needs the {role} role")
     return principal
+
+
+def get_principal(request: Request, session: SessionDep) -> Principal:
+    """The caller of this request (any role); see :func:`authenticated`."""
+    return authenticated(request, session)
 
 
 def require(role: str) -> Callable[[Principal], Awaitable[Principal]]:

@@ -18,8 +18,9 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from sqlalchemy import and_, or_, select, union_all
 
+from app.db.session import session_scope
 from app.db.tables import FrameRow, LabelSetFrame, ReviewItem, utcnow
-from app.deps import Annotator, ProjectId, SessionDep, SettingsDep, StoreDep
+from app.deps import Annotator, ProjectId, SessionDep, StoreDep, authenticated
 from app.enums import Decision, ReviewItemStatus
 from app.loop import review
 from app.loop.retrain import maybe_schedule_retrain
@@ -161,24 +162,31 @@ def get_item(item_id: ItemId, session: SessionDep, principal: Annotator) -> Revi
 
 
 @router.post("/review-items/{item_id}/claim", response_model=ReviewItemOut)
-def claim(
-    item_id: ItemId,
-    session: SessionDep,
-    settings: SettingsDep,
-    principal: Annotator,
-) -> ReviewItemOut:
+async def claim(item_id: ItemId, request: Request) -> ReviewItemOut:
     """Take a lease of ``CONCORD_REVIEW_LEASE_S`` seconds (re-claiming extends it).
 
     409 while another reviewer's lease is live, or when the item is already decided.
+    Needs an annotator (or admin) key, as every review action.
     """
-    lease = settings.review_lease_s
-    row = review.claim_view(session, item_id, principal.key_id, lease, principal.project_id)
-    if row is not None:
-        return _out(row)
-    # not claimable by this key: the full check names why (404 or 409)
-    item = visible_review_item(session, principal, item_id, lock=True)
-    review.claim(session, item, principal.key_id, lease)
-    return _full(session, item)
+    # The hot path of many reviewers: one hop to the thread pool for the key check, the
+    # claim and the commit, where the session, key and endpoint dependencies of a plain
+    # function (and its response check) would take four.
+    return await run_in_threadpool(_claim, request, item_id)
+
+
+def _claim(request: Request, item_id: int) -> ReviewItemOut:
+    settings = request.app.state.settings
+    # committed before the response is sent, as SessionDep does
+    with session_scope(settings.database_url) as session:
+        principal = authenticated(request, session, "annotator")
+        lease = settings.review_lease_s
+        row = review.claim_view(session, item_id, principal.key_id, lease, principal.project_id)
+        if row is not None:
+            return _out(row)
+        # not claimable by this key: the full check names why (404 or 409)
+        item = visible_review_item(session, principal, item_id, lock=True)
+        review.claim(session, item, principal.key_id, lease)
+        return _full(session, item)
 
 
 @router.post("/review-items/{item_id}/release", response_model=ReviewItemOut)
