@@ -69,7 +69,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Probes and scrapers expect /healthz, /readyz and /metrics at the root.
     app.include_router(health.router)
     app.include_router(ui.router)  # the review page at /ui (and / redirects there)
-    api = (projects, sequences, frames, pseudo_labels, models, admin, jobs, review, viewer)
+    # Review first: routing tries every route of the routers before the matching one, and
+    # with many reviewers the claims and the queue are the busiest requests (no path of
+    # one router matches another's, so the order changes no answer).
+    api = (review, projects, sequences, frames, pseudo_labels, models, admin, jobs, viewer)
     for module in api:
         app.include_router(module.router, prefix=API_PREFIX)
     app.add_middleware(JsonBodyLimit, limit=settings.max_json_bytes)
