@@ -10,12 +10,14 @@ need: keep-alive requests without a body, answers with a ``Content-Length`` or c
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import os
+import re
 import resource
 import socket
+import subprocess
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from typing import Any
 from urllib.parse import urlsplit
@@ -110,24 +112,39 @@ def pct(xs: Iterable[float], q: float) -> float:
 
 
 def hammer(
-    base: str, headers: dict[str, str], method: str, paths: list[str], clients: int
+    base: str,
+    headers: dict[str, str],
+    method: str,
+    paths: list[str],
+    clients: int,
+    snapshot: Callable[[], Any] | None = None,
 ) -> dict[str, Any]:
     """``clients`` threads, each on its own keep-alive connection, send their share of
     ``paths`` back to back: requests/s, latency percentiles, non-200 count and the load
-    generator's own share of the machine's cores."""
+    generator's own share of the machine's cores.
+
+    All clients connect at once (a ``GET /healthz`` each) before the clock starts; then
+    ``snapshot()``, when given, records what the server looks like with every connection
+    open (``"snapshot"`` in the result, e.g. :func:`connections_by_pid`)."""
     lat: list[float] = []
     errors = [0]
     lock = threading.Lock()
+    ready = threading.Barrier(clients + 1)
 
     def client(part: list[str]) -> None:
         mine, bad = [], 0
         c = RawClient(base, headers)
         try:
+            c.request("GET", "/healthz")
+            ready.wait()
+            ready.wait()  # the snapshot is taken between the two
             for p in part:
                 t0 = time.perf_counter()
                 status, _ = c.request(method, p)
                 mine.append(time.perf_counter() - t0)
                 bad += status != 200
+        except threading.BrokenBarrierError:
+            bad += len(part)
         finally:
             c.close()
         with lock:
@@ -135,23 +152,54 @@ def hammer(
             errors[0] += bad
 
     parts = [paths[k::clients] for k in range(clients)]
-    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-    with cf.ThreadPoolExecutor(clients) as ex:
-        list(ex.map(client, parts))
+    threads = [threading.Thread(target=client, args=(part,)) for part in parts]
+    for th in threads:
+        th.start()
+    try:
+        ready.wait(timeout=120)
+        seen = snapshot() if snapshot is not None else None
+        r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        ready.wait(timeout=120)
+    except threading.BrokenBarrierError:
+        ready.abort()
+        raise
+    finally:
+        for th in threads:
+            th.join()
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     ms = [x * 1e3 for x in lat]
-    return {
+    out: dict[str, Any] = {
         "requests": len(paths),
         "clients": clients,
         "errors": errors[0],
         "per_s": round(len(paths) / wall, 1),
         "p50_ms": pct(ms, 50),
+        "p90_ms": pct(ms, 90),
         "p99_ms": pct(ms, 99),
+        "max_ms": round(max(ms), 2),
         "load_generator_cpu_share": round(cpu / (wall * (os.cpu_count() or 1)), 3),
         "load_generator_cpu_ms_per_request": round(cpu / len(paths) * 1e3, 3),
     }
+    if snapshot is not None:
+        out["snapshot"] = seen
+    return out
+
+
+def connections_by_pid(port: int) -> list[int]:
+    """How many established connections to ``port`` each server process holds, sorted
+    (from ``ss -tnp``; empty when ``ss`` is missing). uvicorn's workers share one
+    listening socket and each accepts every connection pending when it wakes, so a burst
+    of new connections may land unevenly."""
+    try:
+        out = subprocess.run(
+            ["ss", "-tnpH", "state", "established", f"( sport = :{port} )"],
+            capture_output=True, text=True, check=True,
+        ).stdout  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return []
+    return sorted(Counter(re.findall(r"pid=(\d+)", out)).values())
 
 
 def _pg_backends_of(db: str) -> Callable[[int, str, int], bool]:

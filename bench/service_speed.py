@@ -60,7 +60,7 @@ from app.db.tables import (
 from app.loop.export import plan_export, project_sequences, stream_zip
 from app.storage import BlobStore
 from bench.client import Api
-from bench.loadgen import RawClient, hammer, measured
+from bench.loadgen import RawClient, connections_by_pid, hammer, measured
 from models.atomic import atomic_write_text
 from models.checkpoint import Checkpoint
 from models.classmap import ClassMap
@@ -243,16 +243,22 @@ def seed_review_items(db_url: str, project_id: int, scan_blob: str, n: int) -> l
 
 def claims(base: str, key: str, ids: list[int], clients: int) -> dict[str, Any]:
     """Each of ``clients`` keep-alive clients (:class:`bench.loadgen.RawClient`) claims its
-    share of ``ids``; throughput, latency and the load generator's share of the cores."""
+    share of ``ids``; throughput, latency, the load generator's share of the cores and how
+    the clients' connections fell over the server's processes."""
     paths = [f"/api/v1/review-items/{i}/claim" for i in ids]
-    r = hammer(base, {"X-API-Key": key}, "POST", paths, clients)
+    port = int(base.rsplit(":", 1)[1])
+    r = hammer(base, {"X-API-Key": key}, "POST", paths, clients,
+               snapshot=lambda: connections_by_pid(port))  # fmt: skip
     return {
         "claims": r["requests"],
         "clients": clients,
         "errors": r["errors"],
         "claims_per_s": r["per_s"],
         "claim_p50_ms": r["p50_ms"],
+        "claim_p90_ms": r["p90_ms"],
         "claim_p99_ms": r["p99_ms"],
+        "claim_max_ms": r["max_ms"],
+        "connections_per_process": r["snapshot"],
         "load_generator_cpu_share": r["load_generator_cpu_share"],
         "load_average_1m": load(),
     }

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import socket
+from typing import Any
+
 import typer
 
 from app.cli.errors import fail
@@ -41,15 +44,23 @@ def register(cli: typer.Typer) -> None:
             from app.db.session import dispose_all
 
             dispose_all()
-        uvicorn.run(
-            "app.main:app_from_env",
-            factory=True,
-            host=host or settings.host,
-            port=port or settings.port,
-            workers=workers or settings.api_workers,
-            log_level=settings.log_level.lower(),
-            access_log=False,
-        )
+        options: dict[str, Any] = {
+            "factory": True,
+            "host": host or settings.host,
+            "port": port or settings.port,
+            "workers": workers or settings.api_workers,
+            "log_level": settings.log_level.lower(),
+            "access_log": False,
+        }
+        if options["workers"] > 1 and hasattr(socket, "SO_REUSEPORT"):
+            # a listening socket per worker: the kernel spreads connections over them
+            from app.cli.reuseport import ReusePortMultiprocess, reuseport_sockets
+
+            config = uvicorn.Config("app.main:app_from_env", **options)
+            sockets = reuseport_sockets(config.host, config.port, config.workers)
+            ReusePortMultiprocess(config, sockets).run()
+            return
+        uvicorn.run("app.main:app_from_env", **options)
 
     @db.command("upgrade")
     def db_upgrade(revision: str = typer.Argument("head")) -> None:
