@@ -50,6 +50,7 @@ from sqlalchemy import insert, select
 from app.db.session import dispose_all, session_scope
 from app.db.tables import (
     FrameRow,
+    Job,
     JobChunk,
     LabelSet,
     LabelSetFrame,
@@ -190,14 +191,33 @@ def pl_run(
         secs = time.perf_counter() - t0
     assert done["status"] == "succeeded", done
     with session_scope(env["CONCORD_DATABASE_URL"]) as db:
-        by = db.scalars(select(JobChunk.worker).where(JobChunk.job_id == job["id"])).all()
+        rows = db.execute(
+            select(JobChunk.worker, JobChunk.started_at, JobChunk.finished_at).where(
+                JobChunk.job_id == job["id"]
+            )
+        ).all()
+        jrow = db.get_one(Job, job["id"])
+        t_job = (jrow.created_at, jrow.finished_at)
+    by = [r.worker for r in rows]
     frames = int(done["result"]["frames"])
+    # where the job's time went, from the rows' clocks: before the first chunk started,
+    # in chunks (per worker), after the last chunk finished
+    busy = {w: round(sum((r.finished_at - r.started_at).total_seconds() for r in rows
+                         if r.worker == w and r.started_at and r.finished_at), 2)
+            for w in set(by)}  # fmt: skip
+    starts = [r.started_at for r in rows if r.started_at]
+    ends = [r.finished_at for r in rows if r.finished_at]
     return {
         "workers": n,
         "frames": frames,
         "seconds": round(secs, 2),
         "scans_per_s": round(frames / secs, 3),
         "chunks_per_worker": sorted(by.count(w) for w in set(by)),
+        "chunk_seconds_per_worker": sorted(busy.values()),
+        "before_first_chunk_s": round((min(starts) - t_job[0]).total_seconds(), 2),
+        "after_last_chunk_s": round((t_job[1] - max(ends)).total_seconds(), 2)
+        if t_job[1]
+        else None,
         "label_set_id": done["result"]["label_set_id"],
         "load_average_1m": load(),
     }
