@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -119,4 +120,10 @@ def _openapi_with_problems(app: FastAPI, key_header: str = "X-API-Key") -> dict[
 
 def app_from_env() -> FastAPI:
     """Factory for ``uvicorn --factory app.main:app_from_env``."""
-    return create_app(get_settings())
+    app = create_app(get_settings())
+    # What is imported and built by now lives as long as the process. Frozen, the garbage
+    # collector stops walking it in every full collection: those pauses (tens of ms)
+    # stalled every request in flight at once and set the p99 of claims.
+    gc.collect()
+    gc.freeze()
+    return app

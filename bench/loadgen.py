@@ -10,6 +10,7 @@ need: keep-alive requests without a body, answers with a ``Content-Length`` or c
 
 from __future__ import annotations
 
+import gc
 import os
 import re
 import resource
@@ -152,6 +153,10 @@ def hammer(
             errors[0] += bad
 
     parts = [paths[k::clients] for k in range(clients)]
+    # This process's heap (the bench imports torch) out of the collector's way while it
+    # times: a full collection pauses every client thread and would count as server time.
+    gc.collect()
+    gc.freeze()
     threads = [threading.Thread(target=client, args=(part,)) for part in parts]
     for th in threads:
         th.start()
@@ -166,6 +171,7 @@ def hammer(
     finally:
         for th in threads:
             th.join()
+        gc.unfreeze()
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
