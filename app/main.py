@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -69,7 +70,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Probes and scrapers expect /healthz, /readyz and /metrics at the root.
     app.include_router(health.router)
     app.include_router(ui.router)  # the review page at /ui (and / redirects there)
-    api = (projects, sequences, frames, pseudo_labels, models, admin, jobs, review, viewer)
+    # Review first: routing tries every route of the routers before the matching one, and
+    # with many reviewers the claims and the queue are the busiest requests (no path of
+    # one router matches another's, so the order changes no answer).
+    api = (review, projects, sequences, frames, pseudo_labels, models, admin, jobs, viewer)
     for module in api:
         app.include_router(module.router, prefix=API_PREFIX)
     app.add_middleware(JsonBodyLimit, limit=settings.max_json_bytes)
@@ -116,4 +120,10 @@ def _openapi_with_problems(app: FastAPI, key_header: str = "X-API-Key") -> dict[
 
 def app_from_env() -> FastAPI:
     """Factory for ``uvicorn --factory app.main:app_from_env``."""
-    return create_app(get_settings())
+    app = create_app(get_settings())
+    # What is imported and built by now lives as long as the process. Frozen, the garbage
+    # collector stops walking it in every full collection: those pauses (tens of ms)
+    # stalled every request in flight at once and set the p99 of claims.
+    gc.collect()
+    gc.freeze()
+    return app
