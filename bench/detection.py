@@ -29,12 +29,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from models.box_concordance import Boxes, box_iou
@@ -42,7 +46,9 @@ from models.box_metrics import evaluate_boxes
 from models.checkpoint import save_checkpoint
 from models.detection_inference import (
     DetectionPredictor,
+    best_detector,
     fuse,
+    pseudo_boxes,
     pseudo_label_boxes_dataset,
     teacher_detections,
 )
@@ -56,6 +62,7 @@ from models.training import TrainConfig
 
 RESULTS = Path(__file__).resolve().parent / "results"
 THETAS = np.round(np.linspace(0.05, 0.95, 19), 3)
+LAMBDAS = (0.0, 0.05, 0.1, 0.2)  # concordance's candidates, chosen on validation
 METHODS = ("concordance", "ct", "ensemble")
 
 
@@ -77,7 +84,8 @@ class Scale:
     seeds: tuple[int, ...] = (0,)
     labeled_fraction: float = 0.1
     theta: float = 0.3
-    lam: float = 0.1
+    lam: float = 0.1  # not used by the run: theta and lambda are chosen on validation
+    bootstrap: int = 1000
     batch_size: int = 2
     lr: float = 3e-3
     extent: float = 32.0
@@ -88,8 +96,11 @@ class Scale:
 
 QUICK = Scale("detection-quick", 2, 1, 1, 20, 12, 16, 256, steps=80, ranges=(1, 2, 3),
               student_past=1)  # fmt: skip
-FULL = Scale("detection", 6, 1, 4, 40, 30, 32, 512, steps=2000, ranges=(3, 4, 5),
-             student_past=5, seeds=(0, 1, 2))  # fmt: skip
+# Sized from the measured step time (bench/results/detection-probe.json: 0.4-0.7 s per step
+# with one thread on the shared cores) so that the run fits well inside 90 minutes with two
+# models trained at a time: 360 steps = 30 epochs of the 24 labeled frames, 3 of all 240.
+FULL = Scale("detection", 6, 1, 4, 40, 30, 32, 512, steps=360, ranges=(3, 4, 5),
+             student_past=5, seeds=(0, 1), bootstrap=500)  # fmt: skip
 
 
 def network(scale: Scale, past: int, future: int) -> NetworkConfig:
@@ -135,26 +146,68 @@ def all_refs(data: Path) -> list[DetectionRef]:
     return [DetectionRef(s.root, i) for s in find_sequences(data) for i in range(len(s))]
 
 
-def train(name: str, cfg: TrainConfig, refs: list[DetectionRef], work: Path,
-          val: list[DetectionRef] | None = None) -> tuple[DetectionPredictor, float]:
+Frames = tuple[list[BoxArrays], list[BoxArrays]]
+
+
+@dataclass(frozen=True)
+class Job:
+    """One model to train (in a worker process), save and evaluate on the test drives."""
+
+    name: str
+    cfg: TrainConfig
+    refs: list[DetectionRef]
+    work: Path
+    test: Path
+    val: list[DetectionRef] | None = None
+
+
+def fit(job: Job) -> tuple[dict[str, Any], list[Frames]]:
+    """Train, save ``work/models/NAME.pt`` and predict the test drives; returns the
+    training record (seconds, steps, loss per epoch, load) and the test frames."""
+    torch.set_num_threads(1)
     t0 = time.perf_counter()
-    path = work / "models" / f"{name}.pt"
-    ckpt = train_detector(cfg, refs, val=val)
-    save_checkpoint(path, ckpt)
+    ckpt = train_detector(job.cfg, job.refs, val=job.val)
+    save_checkpoint(job.work / "models" / f"{job.name}.pt", ckpt)
     seconds = time.perf_counter() - t0
-    print(f"[bench] trained {name} on {len(refs)} frames in {seconds:.0f}s", flush=True)
-    return DetectionPredictor(ckpt, "cpu"), seconds
+    steps = -(-len(job.refs) // job.cfg.batch_size) * job.cfg.epochs
+    t1 = time.perf_counter()
+    frames = predict_frames(DetectionPredictor(ckpt, "cpu"), job.test)
+    info = {"seconds": seconds, "steps": steps, "frames": len(job.refs),
+            "seconds_per_step": seconds / steps, "loss": ckpt.metrics["loss"],
+            "test_seconds": time.perf_counter() - t1, "load_1min": os.getloadavg()[0]}  # fmt: skip
+    print(f"[bench] trained {job.name} on {len(job.refs)} frames, {steps} steps in "
+          f"{seconds:.0f}s (load {info['load_1min']:.2f})", flush=True)  # fmt: skip
+    return info, frames
 
 
-def predict_frames(pred: DetectionPredictor, data: Path) -> tuple[list[BoxArrays],
-                                                                  list[BoxArrays]]:
-    gts, prs = [], []
+def load_model(work: Path, name: str) -> DetectionPredictor:
+    return DetectionPredictor.load(work / "models" / f"{name}.pt", "cpu")
+
+
+def fit_all(jobs: list[Job], workers: int, doc: dict[str, Any]) -> list[list[Frames]]:
+    """Every job's test frames, trained ``workers`` at a time (one torch thread each)."""
+    if workers <= 1:
+        results = [fit(j) for j in jobs]
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            results = list(pool.map(fit, jobs))
+    for job, (info, _) in zip(jobs, results, strict=True):
+        doc["training"][job.name] = info
+    return [frames for _, frames in results]
+
+
+def predict_frames(pred: DetectionPredictor, data: Path) -> list[Frames]:
+    """Ground truth and predictions of every frame, one pair of lists per drive."""
+    out = []
     for seq in find_sequences(data):
+        gts, prs = [], []
         for i in range(len(seq)):
             dets = pred.predict_window(seq.window(i, pred.past, pred.future))
             prs.append(boxes_to_arrays(pred.boxes(dets)))
             gts.append(boxes_to_arrays(read_boxes(box_file(seq, i))))
-    return gts, prs
+        out.append((gts, prs))
+    return out
 
 
 def score(gts: list[BoxArrays], prs: list[BoxArrays], extent: float) -> dict[str, Any]:
@@ -168,46 +221,89 @@ def score(gts: list[BoxArrays], prs: list[BoxArrays], extent: float) -> dict[str
     }
 
 
-def bootstrap(gts: list[BoxArrays], prs: list[BoxArrays], extent: float, n: int = 1000,
-              seed: int = 0) -> tuple[float, float]:
-    """95 % percentile interval of the Argoverse mAP over resampled test frames."""
+def pooled_map(
+    runs: list[list[Frames]],
+    seeds: npt.NDArray[np.int64],
+    drives: npt.NDArray[np.int64],
+    extent: float,
+) -> float:
+    """Mean over the drawn seeds of the Argoverse mAP over the drawn drives' frames."""
     from models.box_metrics import argoverse_ap
 
-    rng = np.random.default_rng(seed)
     vals = []
-    for _ in range(n):
-        idx = rng.integers(0, len(gts), len(gts))
-        m = argoverse_ap([gts[i] for i in idx], [prs[i] for i in idx], max_range=extent)["map"]
+    for s_ in seeds:
+        gts = [g for d in drives for g in runs[s_][d][0]]
+        prs = [x for d in drives for x in runs[s_][d][1]]
+        m = argoverse_ap(gts, prs, max_range=extent)["map"]
         vals.append(0.0 if m is None else m)
-    lo, hi = np.percentile(vals, [2.5, 97.5])
-    return float(lo), float(hi)
+    return float(np.mean(vals))
 
 
-def pl_quality(pl_root: Path, data: Path, frames: dict[Path, list[int]], extent: float
-               ) -> dict[str, list[float]]:
-    """Precision and recall of the kept pseudo-boxes against the ground truth, per theta."""
+def bootstrap(
+    per_model: dict[str, list[list[Frames]]], extent: float, n: int, seed: int = 0
+) -> dict[str, Any]:
+    """95 % percentile intervals over test drives and seeds: each draw resamples the seeds and
+    the drives with replacement, the same draw for every model (paired), and computes every
+    model's mAP (mean over drawn seeds of the mAP over the drawn drives) and the gap closure.
+    A model trained once (a teacher) has one seed; only its drives are resampled."""
+    rng = np.random.default_rng(seed)
+    n_seeds = max(len(r) for r in per_model.values())
+    n_drives = len(next(iter(per_model.values()))[0])
+    draws: dict[str, list[float]] = {k: [] for k in per_model}
+    gaps = []
+    for _ in range(n):
+        sd = rng.integers(0, n_seeds, n_seeds)
+        dd = rng.integers(0, n_drives, n_drives)
+        vals = {}
+        for name, runs in per_model.items():
+            use = sd if len(runs) == n_seeds else np.zeros(1, np.int64)
+            vals[name] = pooled_map(runs, use, dd, extent)
+            draws[name].append(vals[name])
+        room = vals["oracle"] - vals["supervised"]
+        gaps.append((vals["student_concordance"] - vals["supervised"]) / room
+                    if room else float("nan"))  # fmt: skip
+
+    def interval(v: list[float]) -> dict[str, float | None]:
+        a = np.asarray(v)
+        a = a[np.isfinite(a)]
+        if not a.size:
+            return {"low": None, "high": None}
+        lo, hi = np.percentile(a, [2.5, 97.5])
+        return {"low": float(lo), "high": float(hi)}
+
+    out: dict[str, Any] = {k: interval(v) for k, v in draws.items()}
+    out["gap_closure"] = interval(gaps)
+    diffs = {"concordance_minus_ensemble": ("student_concordance", "student_ensemble"),
+             "ensemble_minus_supervised": ("student_ensemble", "supervised"),
+             "concordance_minus_ct": ("student_concordance", "student_ct")}  # fmt: skip
+    for key, (x, y) in diffs.items():
+        out[key] = interval(list(np.subtract(draws[x], draws[y])))
+    out["draws"] = n
+    out["over"] = f"{n_seeds} seed(s) x {n_drives} test drive(s), resampled with replacement"
+    return out
+
+
+def match_pseudo_boxes(pl: list[Box3D], gt: list[Box3D]) -> tuple[list[float], list[bool]]:
+    """Scores of one frame's pseudo-boxes and whether each is right: it has the class and BEV
+    IoU >= 0.5 with a ground-truth box not already matched (greedy, strongest first)."""
+    free = np.ones(len(gt), bool)
     scores, right = [], []
-    n_gt = 0
-    for root, idx in frames.items():
-        seq = Sequence(root)
-        for i in idx:
-            gt = [b for b in read_boxes(box_file(seq, i))
-                  if max(abs(b.center[0]), abs(b.center[1])) < extent]
-            pl = read_boxes(pl_root / "sequences" / seq.name / "boxes"
-                            / f"{seq.frame_names[i]}.txt")
-            n_gt += len(gt)
-            free = np.ones(len(gt), bool)
-            for b in sorted(pl, key=lambda b: -b.score):  # greedy, strongest first
-                ok = False
-                cand = [j for j, g in enumerate(gt) if free[j] and g.type == b.type]
-                if cand:
-                    ious = box_iou(_one(b), _many([gt[j] for j in cand]))
-                    j = int(np.argmax(ious))
-                    if ious[j] >= 0.5:
-                        free[cand[j]] = False
-                        ok = True
-                scores.append(b.score)
-                right.append(ok)
+    for b in sorted(pl, key=lambda b: -b.score):
+        ok = False
+        cand = [j for j, g in enumerate(gt) if free[j] and g.type == b.type]
+        if cand:
+            ious = box_iou(_one(b), _many([gt[j] for j in cand]))
+            j = int(np.argmax(ious))
+            if ious[j] >= 0.5:
+                free[cand[j]] = False
+                ok = True
+        scores.append(b.score)
+        right.append(ok)
+    return scores, right
+
+
+def curve(scores: list[float], right: list[bool], n_gt: int) -> dict[str, list[float]]:
+    """Precision and recall of the pseudo-boxes kept at each theta of ``THETAS``."""
     s, r = np.asarray(scores), np.asarray(right, bool)
     precision, recall = [], []
     for th in THETAS:
@@ -215,6 +311,77 @@ def pl_quality(pl_root: Path, data: Path, frames: dict[Path, list[int]], extent:
         precision.append(float(r[kept].mean()) if kept.any() else float("nan"))
         recall.append(float(r[kept].sum() / max(n_gt, 1)))
     return {"theta": THETAS.tolist(), "precision": precision, "recall": recall}
+
+
+def in_grid(boxes: list[Box3D], extent: float) -> list[Box3D]:
+    return [b for b in boxes if max(abs(b.center[0]), abs(b.center[1])) < extent]
+
+
+def pl_quality(
+    pl_root: Path, frames: dict[Path, list[int]], extent: float
+) -> dict[str, list[float]]:
+    """Precision and recall of the written pseudo-boxes against the ground truth, per theta."""
+    scores: list[float] = []
+    right: list[bool] = []
+    n_gt = 0
+    for root, idx in frames.items():
+        seq = Sequence(root)
+        for i in idx:
+            gt = in_grid(read_boxes(box_file(seq, i)), extent)
+            pl = read_boxes(pl_root / "sequences" / seq.name / "boxes"
+                            / f"{seq.frame_names[i]}.txt")  # fmt: skip
+            n_gt += len(gt)
+            sc, ok = match_pseudo_boxes(pl, gt)
+            scores += sc
+            right += ok
+    return curve(scores, right, n_gt)
+
+
+def f1(q: dict[str, list[float]]) -> npt.NDArray[np.float64]:
+    p = np.nan_to_num(np.asarray(q["precision"]), nan=0.0)
+    r = np.asarray(q["recall"])
+    return np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0.0)
+
+
+def choose_on_validation(
+    teachers: list[DetectionPredictor], twin: DetectionPredictor, val: Path, extent: float
+) -> dict[str, Any]:
+    """theta (and lambda for concordance) of each method, chosen on the validation drives:
+    every method pseudo-labels the validation frames (their human boxes are the truth), and
+    the (theta, lambda) with the highest F1 of the kept pseudo-boxes wins (ties: the lowest
+    theta, then the lowest lambda). The test drives are not read."""
+    classes = teachers[0].classes
+    ct = best_detector(teachers)
+    runs: dict[str, dict[float, tuple[list[float], list[bool]]]] = {
+        m: {lam: ([], []) for lam in (LAMBDAS if m == "concordance" else (0.0,))} for m in METHODS
+    }
+    n_gt = 0
+    for seq in find_sequences(val):
+        for i in range(len(seq)):
+            gt = in_grid(read_boxes(box_file(seq, i)), extent)
+            n_gt += len(gt)
+            # one voxelisation of the widest window for all four teachers
+            dets = teacher_detections([*teachers, twin], seq.window(i, twin.past, twin.future))
+            sources = {"concordance": dets[:-1], "ct": dets[:-1], "ensemble": dets[-2:]}
+            for method, by_lam in runs.items():
+                for lam, (sc, ok) in by_lam.items():
+                    pl, used = fuse(sources[method], method, lam, None, ct_teacher=ct)  # type: ignore[arg-type]
+                    a, b = match_pseudo_boxes(pseudo_boxes(pl, used, classes), gt)
+                    sc += a
+                    ok += b
+    out: dict[str, Any] = {}
+    for method, by_lam in runs.items():
+        curves = {lam: curve(sc, ok, n_gt) for lam, (sc, ok) in by_lam.items()}
+        best = max(((float(f1(q)[j]), -THETAS[j], -lam, lam, j) for lam, q in curves.items()
+                    for j in range(len(THETAS))))  # fmt: skip
+        lam, j = best[3], best[4]
+        out[method] = {"theta": float(THETAS[j]), "lambda": float(lam), "f1": best[0],
+                       "precision": curves[lam]["precision"][j],
+                       "recall": curves[lam]["recall"][j],
+                       "curves": {f"{k:g}": v for k, v in curves.items()},
+                       "num_gt": n_gt}  # fmt: skip
+    out["ct_teacher"] = ct
+    return out
 
 
 def _one(b: Box3D) -> Boxes:
@@ -226,8 +393,14 @@ def _many(bs: list[Box3D]) -> Boxes:
     return Boxes(a.center, a.size, a.yaw, np.ones((len(bs), 1), np.float32))
 
 
-def throughput(teachers: list[DetectionPredictor], data: Path, points: int,
-               lam: float, theta: float, repeats: int = 3) -> dict[str, Any]:
+def throughput(
+    teachers: list[DetectionPredictor],
+    data: Path,
+    points: int,
+    lam: float,
+    theta: float,
+    repeats: int = 3,
+) -> dict[str, Any]:
     """Scans per second of box pseudo-labeling on windows densified to ``points`` per scan."""
     seq = find_sequences(data)[0]
     past = max(t.past for t in teachers)
@@ -244,16 +417,35 @@ def throughput(teachers: list[DetectionPredictor], data: Path, points: int,
     p, t = np.concatenate(parts_p), np.concatenate(parts_t)
     dense_win = Window(0, p, t, t.astype(np.int32), None, np.zeros(len(p), bool))
     teacher_detections(teachers, dense_win)  # warm-up
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     for _ in range(repeats):
         fuse(teacher_detections(teachers, dense_win), "concordance", lam, theta)
     sec = (time.perf_counter() - t0) / repeats
     return {"points_per_scan": points, "teachers": len(teachers), "window_frames":
             len(np.unique(t)), "seconds_per_scan": sec, "scans_per_second": 1 / sec,
-            "threads": torch.get_num_threads()}  # fmt: skip
+            "threads": torch.get_num_threads(),
+            "load_1min": [load, os.getloadavg()[0]]}  # fmt: skip
 
 
-def run(scale: Scale, work: Path, world_seed: int = 7) -> dict[str, Any]:
+def pseudo_label_job(
+    job: tuple[str, list[Path], dict[Path, list[int]], Path, float, float, float],
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """One method's box pseudo-labels of D^u (in a worker): the manifest and their precision
+    and recall against theta."""
+    torch.set_num_threads(1)
+    method, paths, frames, out, lam, theta, extent = job
+    t0 = time.perf_counter()
+    teachers = [DetectionPredictor.load(p_, "cpu") for p_ in paths]
+    man = pseudo_label_boxes_dataset(teachers, frames, out, lam=lam, theta=theta,
+                                     method=method)  # type: ignore[arg-type]  # fmt: skip
+    q: dict[str, Any] = dict(pl_quality(out, frames, extent))
+    q.update(theta_used=theta, lambda_used=lam, counts=man["counts"],
+             seconds=time.perf_counter() - t0)  # fmt: skip
+    return man, q
+
+
+def run(scale: Scale, work: Path, world_seed: int = 7, workers: int = 2) -> dict[str, Any]:
     torch.set_num_threads(1)
     t_start = time.perf_counter()
     data = ensure_data(work / "data", scale, world_seed)
@@ -264,68 +456,97 @@ def run(scale: Scale, work: Path, world_seed: int = 7) -> dict[str, Any]:
     p = scale.student_past
     doc: dict[str, Any] = {"scale": asdict(scale), "world_seed": world_seed,
                            "labeled_frames": len(labeled), "absent_classes": absent,
-                           "ap": {}, "pseudo_labels": {}, "seconds": {}}  # fmt: skip
-    per_model: dict[str, list[tuple[list[BoxArrays], list[BoxArrays]]]] = {}
-
-    def record(name: str, pred: DetectionPredictor) -> None:
-        gts, prs = predict_frames(pred, data["test"])
-        per_model.setdefault(name, []).append((gts, prs))
-
-    teachers: list[DetectionPredictor] = []
-    for n in scale.ranges:
-        cfg = train_config(scale, n, n, 1, len(labeled))
-        t, sec = train(f"teacher-{n}", cfg, labeled, work, val)
-        doc["seconds"][f"teacher_{n}"] = sec
-        teachers.append(t)
-        record(f"teacher_{n}", t)
+                           "workers": workers, "ap": {}, "pseudo_labels": {}, "seconds": {},
+                           "training": {}, "load_1min_start": os.getloadavg()[0]}  # fmt: skip
+    per_model: dict[str, list[list[Frames]]] = {}
+    test = data["test"]
     wide = scale.ranges[-1]
-    twin, sec = train(f"teacher-{wide}-seed2", train_config(scale, wide, wide, 2, len(labeled)),
-                      labeled, work, val)
-    doc["seconds"]["teacher_ensemble_second"] = sec
-    sources = {"concordance": teachers, "ct": teachers, "ensemble": [teachers[-1], twin]}
-    manifests = {}
-    for method in METHODS:
-        t0 = time.perf_counter()
-        manifests[method] = pseudo_label_boxes_dataset(
-            sources[method], unlabeled, work / "pl" / method, lam=scale.lam,
-            theta=scale.theta, method=method,  # type: ignore[arg-type]
+    jobs = [Job(f"teacher-{n}", train_config(scale, n, n, 1, len(labeled)), labeled, work, test,
+                val) for n in scale.ranges]  # fmt: skip
+    jobs.append(Job(f"teacher-{wide}-seed2", train_config(scale, wide, wide, 2, len(labeled)),
+                    labeled, work, test, val))  # fmt: skip
+    t0 = time.perf_counter()
+    for n, frames in zip(scale.ranges, fit_all(jobs, workers, doc), strict=False):
+        per_model[f"teacher_{n}"] = [frames]
+    doc["seconds"]["teachers"] = time.perf_counter() - t0
+    teachers = [load_model(work, f"teacher-{n}") for n in scale.ranges]
+    twin = load_model(work, f"teacher-{wide}-seed2")
+    t0 = time.perf_counter()
+    choice = choose_on_validation(teachers, twin, data["val"], scale.extent)
+    doc["seconds"]["choice_on_validation"] = time.perf_counter() - t0
+    doc["choice"] = choice
+    paths = {n: work / "models" / f"{n}.pt" for n in [j.name for j in jobs]}
+    names = [f"teacher-{n}" for n in scale.ranges]
+    sources = {"concordance": names, "ct": names,
+               "ensemble": [names[-1], f"teacher-{wide}-seed2"]}  # fmt: skip
+    pl_jobs = [
+        (
+            m,
+            [paths[n] for n in sources[m]],
+            unlabeled,
+            work / "pl" / m,
+            choice[m]["lambda"],
+            choice[m]["theta"],
+            scale.extent,
         )
-        doc["seconds"][f"pseudo_label_{method}"] = time.perf_counter() - t0
-        q = pl_quality(work / "pl" / method, data["train"], unlabeled, scale.extent)
-        doc["pseudo_labels"][method] = {**q, "theta_used": scale.theta,
-                                        "counts": manifests[method]["counts"]}  # fmt: skip
-    doc["ct_teacher"] = scale.ranges[manifests["ct"]["ct_teacher"] or 0]
+        for m in METHODS
+    ]
+    t0 = time.perf_counter()
+    if workers <= 1:
+        pl_out = [pseudo_label_job(j) for j in pl_jobs]
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            pl_out = list(pool.map(pseudo_label_job, pl_jobs))
+    doc["seconds"]["pseudo_labels"] = time.perf_counter() - t0
+    for m, (_, q) in zip(METHODS, pl_out, strict=True):
+        doc["pseudo_labels"][m] = q
+    doc["ct_teacher"] = scale.ranges[choice["ct_teacher"]]
     gt_all = [DetectionRef(s.root, i) for s in train_seqs for i in range(len(s))]
+    jobs, kinds = [], []
     for seed in scale.seeds:
-        sup, sec = train(f"supervised-s{seed}", train_config(scale, p, 0, seed, len(labeled)),
-                         labeled, work)
-        record("supervised", sup)
+        jobs.append(Job(f"supervised-s{seed}", train_config(scale, p, 0, seed, len(labeled)),
+                        labeled, work, test))  # fmt: skip
+        kinds.append("supervised")
         for method in METHODS:
+            theta = choice[method]["theta"]
             refs = labeled + [
                 DetectionRef(root, i, work / "pl" / method / "sequences" / Sequence(root).name
-                             / "boxes" / f"{Sequence(root).frame_names[i]}.txt", scale.theta)
+                             / "boxes" / f"{Sequence(root).frame_names[i]}.txt", theta)
                 for root, idx in unlabeled.items() for i in idx
             ]  # fmt: skip
-            st, _ = train(f"student-{method}-s{seed}",
-                          train_config(scale, p, 0, seed, len(refs)), refs, work)
-            record(f"student_{method}", st)
-        orc, _ = train(f"oracle-s{seed}", train_config(scale, p, 0, seed, len(gt_all)),
-                       gt_all, work)
-        record("oracle", orc)
-    doc["ci"] = {}
+            jobs.append(
+                Job(
+                    f"student-{method}-s{seed}",
+                    train_config(scale, p, 0, seed, len(refs)),
+                    refs,
+                    work,
+                    test,
+                )
+            )
+            kinds.append(f"student_{method}")
+        jobs.append(Job(f"oracle-s{seed}", train_config(scale, p, 0, seed, len(gt_all)), gt_all,
+                        work, test))  # fmt: skip
+        kinds.append("oracle")
+    t0 = time.perf_counter()
+    for kind, frames in zip(kinds, fit_all(jobs, workers, doc), strict=True):
+        per_model.setdefault(kind, []).append(frames)
+    doc["seconds"]["students"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     for name, runs in per_model.items():
-        gts = [g for r in runs for g in r[0]]
-        prs = [x for r in runs for x in r[1]]
+        gts = [g for r in runs for d in r for g in d[0]]
+        prs = [x for r in runs for d in r for x in d[1]]
         doc["ap"][name] = score(gts, prs, scale.extent)
-        doc["ci"][name] = dict(zip(("low", "high"), bootstrap(gts, prs, scale.extent),
-                                   strict=True))  # fmt: skip
+    doc["ci"] = bootstrap(per_model, scale.extent, scale.bootstrap)
+    doc["seconds"]["scoring"] = time.perf_counter() - t0
     ap = {k: v["av2_map"] or 0.0 for k, v in doc["ap"].items()}
     room = ap["oracle"] - ap["supervised"]
     doc["gap_closure"] = (ap["student_concordance"] - ap["supervised"]) / room if room else None
-    doc["throughput"] = throughput(teachers, data["test"], scale.speed_points, scale.lam,
-                                   scale.theta)
+    doc["throughput"] = throughput(teachers, test, scale.speed_points, choice[
+        "concordance"]["lambda"], choice["concordance"]["theta"])  # fmt: skip
     doc["floors"] = floors(doc)
     doc["seconds"]["total"] = time.perf_counter() - t_start
+    doc["load_1min_end"] = os.getloadavg()[0]
     return doc
 
 
@@ -360,8 +581,11 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.6))
     for method, q in doc["pseudo_labels"].items():
-        ax[0].plot(q["theta"], q["precision"], marker=".", label=method)
+        line = ax[0].plot(q["theta"], q["precision"], marker=".", label=method)[0]
         ax[1].plot(q["theta"], q["recall"], marker=".", label=method)
+        j = int(np.argmin(np.abs(np.asarray(q["theta"]) - q["theta_used"])))
+        for a, what in zip(ax, ("precision", "recall"), strict=True):
+            a.plot([q["theta"][j]], [q[what][j]], "o", ms=9, color=line.get_color())
     for a, what in zip(ax, ("precision", "recall"), strict=True):
         a.set_xlabel("theta")
         a.set_ylabel(f"pseudo-box {what}")
@@ -375,33 +599,65 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
 
 def markdown(doc: dict[str, Any]) -> str:
     s = doc["scale"]
+    ch = doc["choice"]
+    tr = doc["training"]
+    steps = sorted({v["steps"] for v in tr.values()})
     lines = [f"# Detection benchmark ({s['name']}, world seed {doc['world_seed']})", "",
              f"{doc['labeled_frames']} labeled frames ({s['labeled_fraction']:.0%} of each of "
-             f"{s['train_sequences']} drives), teachers T{list(s['ranges'])}, student "
-             f"S_-{s['student_past']}:0, {s['steps']} steps per model, theta {s['theta']}, "
-             f"lambda {s['lam']}, seeds {list(s['seeds'])}. Test: {s['test_sequences']} drive(s)"
-             f" x {s['eval_frames']} frames, boxes within {s['extent']:g} m. Measured on 2 "
-             "shared CPU cores under load.", "",
-             "| model | Argoverse mAP | 95 % CI (bootstrap over frames) | KITTI 3D mod | "
-             "KITTI BEV mod |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
+             f"{s['train_sequences']} drives), teachers T{list(s['ranges'])} (+ a second seed "
+             f"of T{s['ranges'][-1]} for E^{{{s['ranges'][-1]},{s['ranges'][-1]}}}), student "
+             f"S_-{s['student_past']}:0, about {s['steps']} steps per model ({steps[0]}-"
+             f"{steps[-1]}: whole epochs), seeds {list(s['seeds'])}. Test: "
+             f"{s['test_sequences']} drive(s) x {s['eval_frames']} frames, boxes within "
+             f"{s['extent']:g} m. 1 torch thread, 2 CPU cores shared with other jobs (1-min "
+             f"load {doc['load_1min_start']:.2f} at the start, {doc['load_1min_end']:.2f} at "
+             f"the end); {doc['seconds']['total'] / 60:.0f} min in all.", "",
+             "## Choices on the validation drive (never the test drives)", "",
+             "Each method pseudo-labels the validation frames; theta (and lambda for "
+             "concordance) with the highest F1 of the kept pseudo-boxes against the human "
+             "boxes (class right, BEV IoU >= 0.5) is used on D^u and by the student.", "",
+             "| method | theta | lambda | val precision | val recall | val F1 |",
+             "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for m in METHODS:
+        c = ch[m]
+        lines.append(f"| {m} | {c['theta']:.2f} | {c['lambda']:g} | {c['precision']:.3f} | "
+                     f"{c['recall']:.3f} | {c['f1']:.3f} |")  # fmt: skip
+    lines += ["", f"CT teacher (best validation KITTI 3D mAP): T{doc['ct_teacher']}.", "",
+              "## AP on the test drives", "",
+              "| model | Argoverse mAP | 95 % CI (drives x seeds) | KITTI 3D mod | "
+              "KITTI BEV mod |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
+
+    def f(x: float | None) -> str:
+        return "-" if x is None else f"{x:.3f}"
+
     for name, v in doc["ap"].items():
         ci = doc["ci"][name]
-
-        def f(x: float | None) -> str:
-            return "-" if x is None else f"{x:.3f}"
-
-        lines.append(f"| {name} | {f(v['av2_map'])} | {ci['low']:.3f} - {ci['high']:.3f} | "
-                     f"{f(v['kitti_3d_moderate'])} | {f(v['kitti_bev_moderate'])} |")
+        lines.append(f"| {name} | {f(v['av2_map'])} | {f(ci['low'])} - {f(ci['high'])} | "
+                     f"{f(v['kitti_3d_moderate'])} | {f(v['kitti_bev_moderate'])} |")  # fmt: skip
     gc = doc["gap_closure"]
+    gci = doc["ci"]["gap_closure"]
     tp = doc["throughput"]
-    lines += ["", f"Gap closure (Argoverse mAP): {'-' if gc is None else f'{gc:.2f}'} "
-              "(paper: 0.63).", "",
-              f"Throughput: {tp['scans_per_second']:.2f} scans/s ({tp['teachers']} teachers, "
+    lines += ["", f"Intervals: {doc['ci']['over']}, {doc['ci']['draws']} paired draws.", "",
+              f"Gap closure (Argoverse mAP): {f(gc)} (95 % CI {f(gci['low'])} - "
+              f"{f(gci['high'])}; paper: 0.63).", ""]  # fmt: skip
+    for key in ("concordance_minus_ensemble", "ensemble_minus_supervised",
+                "concordance_minus_ct"):  # fmt: skip
+        d = doc["ci"][key]
+        lines.append(f"- {key.replace('_', ' ')}: 95 % CI {f(d['low'])} - {f(d['high'])}")
+    lines += ["", f"Throughput: {tp['scans_per_second']:.2f} scans/s ({tp['teachers']} teachers, "
               f"{tp['points_per_scan']:,} points per scan, {tp['window_frames']}-frame "
-              f"window, {tp['threads']} thread).", "", "Floors:", ""]  # fmt: skip
+              f"window, {tp['threads']} thread, 1-min load {tp['load_1min'][0]:.2f} - "
+              f"{tp['load_1min'][1]:.2f}).", "",
+              "## Training", "", "| model | steps | s/step | first -> last epoch loss |",
+              "| --- | --- | --- | --- |"]  # fmt: skip
+    for name, v in tr.items():
+        lines.append(f"| {name} | {v['steps']} | {v['seconds_per_step']:.2f} | "
+                     f"{v['loss'][0]:.3f} -> {v['loss'][-1]:.3f} |")  # fmt: skip
+    lines += ["", "## Floors", ""]
     for k, v in doc["floors"].items():
         lines.append(f"- {k}: {json.dumps(v)}")
-    lines += ["", "Pseudo-label precision and recall against theta: the PNG beside this file."]
+    lines += ["", "Pseudo-label precision and recall against theta on D^u: the PNG beside "
+              "this file (dots: the theta chosen on validation)."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -410,10 +666,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="the small version (minutes)")
     ap.add_argument("--world-seed", type=int, default=7)
     ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("--workers", type=int, default=2, help="models trained at a time")
     args = ap.parse_args()
     scale = QUICK if args.quick else FULL
     work = args.work or Path("bench") / "cache" / scale.name
-    doc = run(scale, work, args.world_seed)
+    doc = run(scale, work, args.world_seed, args.workers)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{scale.name}.json").write_text(json.dumps(doc, indent=2) + "\n")
     (RESULTS / f"{scale.name}.md").write_text(markdown(doc))

@@ -236,6 +236,18 @@ class BoxPseudoLabels:
         )
 
 
+def _near_pairs(pool: Boxes, rank: NDArray[np.int64]) -> tuple[NDArray[np.int64], ...]:
+    """Pairs ``(i, j)`` of pool boxes, ``rank[i] < rank[j]``, whose BEV footprints' circumscribed
+    circles touch (with a small slack): every pair with a non-zero IoU is among them."""
+    n = len(pool)
+    radius = 0.5 * np.hypot(pool.size[:, 0], pool.size[:, 1])
+    gap = np.linalg.norm(pool.center[:, None, :2] - pool.center[None, :, :2], axis=-1)
+    reach = radius[:, None] + radius[None, :]
+    near = (gap <= reach * (1 + 1e-6) + 1e-6) & (rank[:, None] < rank[None, :])
+    i, j = np.nonzero(near.reshape(n, n))
+    return i.astype(np.int64), j.astype(np.int64)
+
+
 def box_concordance(
     teachers: Sequence[Boxes],
     lam: float = 0.1,
@@ -276,13 +288,22 @@ def box_concordance(
     remaining = np.ones(len(pool), dtype=bool)
     rank = np.empty(len(pool), dtype=np.int64)
     rank[order] = np.arange(len(pool))
+    # IoU is 0 unless the footprints' circumscribed circles meet, so only those pairs are
+    # measured, all in one vectorised call; the earlier-ranked box is always the seed's side
+    # (``a``) of a pair, as the greedy loop below would pass it.
+    first, second = _near_pairs(pool, rank)
+    pair_iou = paired_iou(_take(pool, first), _take(pool, second), iou_kind)
+    joins = pair_iou > iou_threshold
+    first, second = first[joins], second[joins]
+    by_seed = np.argsort(first, kind="stable")
+    first, second = first[by_seed], second[by_seed]
+    starts = np.searchsorted(first, np.arange(len(pool) + 1))
     rows: list[tuple[int, NDArray[np.int64]]] = []
-    for seed in order:  # loop over clusters; each step is vectorised over the pool
+    for seed in order:  # loop over clusters; each step is vectorised over its neighbours
         if not remaining[seed]:
             continue
-        cand = np.flatnonzero(remaining)
-        ious = box_iou(_take(pool, np.array([seed])), _take(pool, cand), iou_kind)
-        members = cand[(ious > iou_threshold) | (cand == seed)]
+        near = second[starts[seed] : starts[seed + 1]]
+        members = np.concatenate([[seed], near[remaining[near]]]).astype(np.int64)
         remaining[members] = False
         # per teacher, its strongest member (members sorted by global rank)
         members = members[np.argsort(rank[members])]

@@ -4,10 +4,10 @@
 config: a teacher sees ``-past..future``, a student ``-past..0``) + :class:`CenterHead` on
 the U-Net's bird's-eye-view feature map ``(B, C0, G, G)``.
 
-The backbone exposes that map only inside its forward pass, so the network reads it with a
-forward hook on ``backbone.unet`` and discards the backbone's per-point logits (its point
-head costs one small MLP per point and gets no gradient). That keeps the backbone's files
-untouched; a ``bev_features`` method on the backbone would save the point head's work.
+The network reads that map through :meth:`BevUNetBackbone.bev_features`, the path the
+backbone's own forward takes, and stops there: the backbone's per-point segmentation head
+(one small MLP per point, no gradient from the detection loss) is never run. Its weights stay
+in the module, so a detector's state dict is the same as before.
 
 ``num_classes`` of the config counts the ignore id, as for segmentation: the head has
 ``num_classes - 1`` heatmap channels, class ``k`` of the heatmap = training id ``k + 1``.
@@ -70,13 +70,8 @@ class ConcordDetNet(nn.Module):
 
     def bev(self, inp: NetInput) -> torch.Tensor:
         """The U-Net's output ``(B, C0, G, G)`` for the batch (rows iy, columns ix)."""
-        seen: list[torch.Tensor] = []
-        hook = self.backbone.unet.register_forward_hook(lambda _m, _i, out: seen.append(out))
-        try:
-            self.backbone(inp, self.encoder(inp))
-        finally:
-            hook.remove()
-        return seen[0]
+        grid: torch.Tensor = self.backbone.bev_features(inp, self.encoder(inp)).grid
+        return grid
 
     def forward(self, inp: NetInput) -> dict[str, torch.Tensor]:
         out: dict[str, torch.Tensor] = self.head(self.bev(inp))

@@ -198,6 +198,39 @@ def test_registered_network_has_the_head_shapes() -> None:
     assert float(torch.sigmoid(out["heatmap"]).mean()) == pytest.approx(0.1, abs=0.05)
 
 
+def test_the_bev_path_gives_the_boxes_of_the_full_backbone_forward() -> None:
+    """The detector reads the U-Net's map without running the backbone's per-point head;
+    its outputs, decoded boxes and head gradients equal those read from the map of the
+    backbone's whole forward pass (what a forward hook on the U-Net sees)."""
+    torch.manual_seed(3)
+    net = build_network(CFG)
+    assert isinstance(net, ConcordDetNet)
+    pts = surface_points(SCENE, 100, np.random.default_rng(5))
+    n = len(pts)
+    w = Window(0, pts, np.zeros(n, np.int16), np.zeros(n, np.int32), None, np.zeros(n, bool))
+    inp = collate([prepare_window(w, CFG)]).inp
+    seen: list[torch.Tensor] = []
+    hook = net.backbone.unet.register_forward_hook(lambda _m, _i, out: seen.append(out))
+    try:
+        net.backbone(inp, net.encoder(inp))  # the whole backbone, point head included
+    finally:
+        hook.remove()
+    ref = net.head(seen[0])
+    out = net(inp)
+    for k in ("heatmap", "reg"):
+        assert torch.equal(out[k], ref[k])
+    a, b = decode(out, BB, score_threshold=0.0)[0], decode(ref, BB, score_threshold=0.0)[0]
+    assert len(a) == 100
+    for f in ("center", "size", "yaw", "score", "label", "probs"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    grads = []
+    for o in (out, ref):
+        net.zero_grad()
+        (o["heatmap"].sum() + o["reg"].square().sum()).backward(retain_graph=True)
+        grads.append([p.grad.clone() for p in net.head.parameters() if p.grad is not None])
+    assert all(torch.equal(x, y) for x, y in zip(*grads, strict=True))
+
+
 def test_a_tiny_detector_learns_one_scene() -> None:
     bb = BB.model_copy(update={"extent": 8.0})  # 32 x 32 cells: both boxes, fast steps
     cfg = CFG.model_copy(update={"backbone": bb})
