@@ -31,6 +31,8 @@ import argparse
 import json
 import multiprocessing
 import os
+import resource
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -96,11 +98,12 @@ class Scale:
 
 QUICK = Scale("detection-quick", 2, 1, 1, 20, 12, 16, 256, steps=80, ranges=(1, 2, 3),
               student_past=1)  # fmt: skip
-# Sized from the measured step time (bench/results/detection-probe.json: 0.4-0.7 s per step
-# with one thread on the shared cores) so that the run fits well inside 90 minutes with two
-# models trained at a time: 360 steps = 30 epochs of the 24 labeled frames, 3 of all 240.
-FULL = Scale("detection", 6, 1, 4, 40, 30, 32, 512, steps=360, ranges=(3, 4, 5),
-             student_past=5, seeds=(0, 1), bootstrap=500)  # fmt: skip
+# Sized from the measured step time (bench/results/detection-probe.json: 0.4-0.7 s of one
+# core per step) and the share of the 2 cores the run gets beside other jobs (about half a
+# core, measured: the kernel's autogroups share the CPU per session, whatever the nice
+# value): 180 steps = 20 epochs of the 18 labeled frames, 2 of all 180 training frames.
+FULL = Scale("detection", 6, 1, 4, 30, 30, 32, 512, steps=180, ranges=(3, 4, 5),
+             student_past=5, seeds=(0, 1), bootstrap=400)  # fmt: skip
 
 
 def network(scale: Scale, past: int, future: int) -> NetworkConfig:
@@ -136,7 +139,10 @@ def ensure_data(root: Path, scale: Scale, world_seed: int) -> dict[str, Path]:
              ("test", scale.test_sequences, scale.eval_frames)]  # fmt: skip
     for i, (part, n, frames) in enumerate(parts):
         d = root / f"world{world_seed}" / part
-        if not (d / "synth.json").is_file():
+        seqs = find_sequences(d) if (d / "synth.json").is_file() else []
+        if len(seqs) != n or any(len(q) != frames for q in seqs):  # absent or of another size
+            if d.exists():
+                shutil.rmtree(d)
             generate_dataset(d, n, frames, world_seed * 100 + i, cfg)
         out[part] = d
     return out
@@ -343,6 +349,14 @@ def f1(q: dict[str, list[float]]) -> npt.NDArray[np.float64]:
     return np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0.0)
 
 
+def pick(curves: dict[float, dict[str, list[float]]]) -> tuple[float, int]:
+    """``(lambda, theta index)`` of the highest F1 over the ``curves`` (lambda -> curve over
+    ``THETAS``); ties go to the lowest theta, then the lowest lambda."""
+    best = max((float(f1(q)[j]), -float(THETAS[j]), -lam, j) for lam, q in curves.items()
+               for j in range(len(THETAS)))  # fmt: skip
+    return -best[2], int(best[3])
+
+
 def choose_on_validation(
     teachers: list[DetectionPredictor], twin: DetectionPredictor, val: Path, extent: float
 ) -> dict[str, Any]:
@@ -372,10 +386,9 @@ def choose_on_validation(
     out: dict[str, Any] = {}
     for method, by_lam in runs.items():
         curves = {lam: curve(sc, ok, n_gt) for lam, (sc, ok) in by_lam.items()}
-        best = max(((float(f1(q)[j]), -THETAS[j], -lam, lam, j) for lam, q in curves.items()
-                    for j in range(len(THETAS))))  # fmt: skip
-        lam, j = best[3], best[4]
-        out[method] = {"theta": float(THETAS[j]), "lambda": float(lam), "f1": best[0],
+        lam, j = pick(curves)
+        best_f1 = float(f1(curves[lam])[j])
+        out[method] = {"theta": float(THETAS[j]), "lambda": float(lam), "f1": best_f1,
                        "precision": curves[lam]["precision"][j],
                        "recall": curves[lam]["recall"][j],
                        "curves": {f"{k:g}": v for k, v in curves.items()},
@@ -547,6 +560,10 @@ def run(scale: Scale, work: Path, world_seed: int = 7, workers: int = 2) -> dict
     doc["floors"] = floors(doc)
     doc["seconds"]["total"] = time.perf_counter() - t_start
     doc["load_1min_end"] = os.getloadavg()[0]
+    # CPU time of this process and its workers: what the run would take on idle cores
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+        resource.RUSAGE_CHILDREN)  # fmt: skip
+    doc["cpu_seconds"] = me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
     return doc
 
 

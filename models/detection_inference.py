@@ -31,6 +31,7 @@ from models.errors import DataError
 from models.formats.boxes import Box3D, BoxSupport, write_boxes
 from models.formats.kitti_labels import write_kitti_labels
 from models.formats.semantickitti import read_calib
+from models.inference import Windowed
 from models.networks.config import NetworkConfig
 from models.networks.detection_head import Detections
 from models.networks.device import resolve_device
@@ -42,7 +43,7 @@ BoxMethod = Literal["concordance", "ct", "ensemble"]
 BOX_METHODS: tuple[str, ...] = ("concordance", "ct", "ensemble")
 
 
-class DetectionPredictor:
+class DetectionPredictor(Windowed):
     """A loaded detector checkpoint: ``predict_window`` / ``predict_scan`` -> Detections."""
 
     def __init__(self, ckpt: Checkpoint, device: str = "auto") -> None:
@@ -59,14 +60,6 @@ class DetectionPredictor:
     @classmethod
     def load(cls, path: str | Path, device: str = "auto") -> DetectionPredictor:
         return cls(load_checkpoint(path), device)
-
-    @property
-    def past(self) -> int:
-        return self.config.past
-
-    @property
-    def future(self) -> int:
-        return self.config.future
 
     def predict_prepared(self, prep: Prepared) -> Detections:
         return detect(self.net, prep, self.device)

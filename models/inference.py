@@ -77,7 +77,22 @@ def probabilities(
     return out
 
 
-class Predictor:
+class Windowed:
+    """A loaded network's window (``past`` and ``future`` frames of its ``config``), shared
+    by the segmentation :class:`Predictor` and the detector's predictor."""
+
+    config: NetworkConfig
+
+    @property
+    def past(self) -> int:
+        return self.config.past
+
+    @property
+    def future(self) -> int:
+        return self.config.future
+
+
+class Predictor(Windowed):
     """A network loaded once from a checkpoint, ready to predict probabilities."""
 
     def __init__(
@@ -106,14 +121,6 @@ class Predictor:
         """Load ``path`` (a checkpoint file); :class:`DataError` naming it when unreadable.
         ``views``: test-time augmentation (see :func:`probabilities`)."""
         return cls(load_checkpoint(path), device=device, path=Path(path), views=views)
-
-    @property
-    def past(self) -> int:
-        return self.config.past
-
-    @property
-    def future(self) -> int:
-        return self.config.future
 
     @property
     def num_classes(self) -> int:

@@ -7,15 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.detection import THETAS, floors, pl_quality
-from models.formats.boxes import Box3D, write_boxes
+from bench.detection import THETAS, bootstrap, floors, pick, pl_quality
+from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
 from models.sequence import write_sequence
 
 
 def test_pseudo_label_precision_and_recall(tmp_path: Path) -> None:
     seq = tmp_path / "data" / "sequences" / "00"
-    write_sequence(seq, [np.zeros((4, 4), np.float32)], None, np.eye(4)[None], np.eye(4),
-                   np.zeros(1))
+    write_sequence(
+        seq, [np.zeros((4, 4), np.float32)], None, np.eye(4)[None], np.eye(4), np.zeros(1)
+    )
     car = Box3D("Car", (5.0, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0)
     far = Box3D("Car", (-5.0, 3.0, -0.9), (4.0, 1.8, 1.5), 0.0)
     beyond = Box3D("Car", (50.0, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0)  # outside the extent
@@ -26,7 +27,7 @@ def test_pseudo_label_precision_and_recall(tmp_path: Path) -> None:
         Box3D("Car", (5.0, 0.1, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.8),  # a duplicate
         Box3D("Truck", (-5.0, 3.0, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.6),  # wrong class
     ])  # fmt: skip
-    q = pl_quality(tmp_path / "pl", tmp_path / "data", {seq: [0]}, extent=32.0)
+    q = pl_quality(tmp_path / "pl", {seq: [0]}, extent=32.0)
     at = {float(t): i for i, t in enumerate(THETAS)}
     assert q["precision"][at[0.5]] == pytest.approx(1 / 3)
     assert q["recall"][at[0.5]] == pytest.approx(1 / 2)
@@ -50,3 +51,36 @@ def test_floors_read_the_measurements() -> None:
     eq = f["concordance_more_precise_than_ct_at_equal_recall"]
     assert eq["recall"] == 0.5 and eq["concordance"] == 0.7 and eq["ct"] == 0.6 and eq["met"]
     assert f["throughput_at_least_0.5_scans_per_second"] is False
+
+
+def test_the_validation_choice_takes_the_best_f1_lowest_theta_then_lambda() -> None:
+    n = len(THETAS)
+    flat = {"precision": [0.5] * n, "recall": [0.5] * n}
+    better = {"precision": [0.5] * n, "recall": [0.5] * n}
+    better["precision"][3] = better["precision"][5] = 0.9  # F1 peaks at theta index 3 and 5
+    assert pick({0.0: flat, 0.1: better, 0.2: better}) == (0.1, 3)
+    nothing = {"precision": [float("nan")] * n, "recall": [0.0] * n}
+    assert pick({0.05: nothing, 0.0: nothing}) == (0.0, 0)  # all F1 0: the lowest of both
+
+
+def test_bootstrap_resamples_drives_and_seeds() -> None:
+    car = Box3D("Car", (5.0, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.9)
+    hit = ([boxes_to_arrays([car])], [boxes_to_arrays([car])])
+    miss = ([boxes_to_arrays([car])], [boxes_to_arrays([])])
+    # two drives: every model finds the car in drive 0 only, except the oracle (both)
+    runs = [[hit, miss], [hit, miss]]  # seeds x drives
+    per_model = {
+        "supervised": runs,
+        "student_concordance": runs,
+        "student_ensemble": runs,
+        "student_ct": runs,
+        "oracle": [[hit, hit], [hit, hit]],
+        "teacher_1": [runs[0]],
+    }
+    ci = bootstrap(per_model, 32.0, n=200)
+    assert ci["oracle"] == {"low": pytest.approx(1.0), "high": pytest.approx(1.0)}
+    # a draw of drive 0 twice scores 1, of drive 1 twice 0, one of each ~0.5 (1 of 2 found)
+    assert ci["supervised"]["low"] == 0.0 and ci["supervised"]["high"] == pytest.approx(1.0)
+    assert ci["teacher_1"] == ci["supervised"]
+    assert ci["concordance_minus_ensemble"] == {"low": 0.0, "high": 0.0}
+    assert "2 seed(s) x 2 test drive(s)" in ci["over"]
