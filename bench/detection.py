@@ -102,7 +102,7 @@ QUICK = Scale("detection-quick", 2, 1, 1, 20, 12, 16, 256, steps=80, ranges=(1, 
 # core per step) and the share of the 2 cores the run gets beside other jobs (about half a
 # core, measured: the kernel's autogroups share the CPU per session, whatever the nice
 # value): 180 steps = 20 epochs of the 18 labeled frames, 2 of all 180 training frames.
-FULL = Scale("detection", 6, 1, 4, 30, 30, 32, 512, steps=360, ranges=(3, 4, 5),
+FULL = Scale("detection", 6, 1, 4, 30, 30, 32, 512, steps=180, ranges=(3, 4, 5),
              student_past=5, seeds=(0, 1), bootstrap=400)  # fmt: skip
 
 
