@@ -70,7 +70,7 @@ CURVE_DRIVES = (4, 8, 16)  # and all training drives
 LEAD_FLOOR = 0.6
 CURVE_FLOOR = 0.08
 UNLABELED_STRIDE = 4
-ECE_BINS, ECE_GOAL = 15, 0.05  # the calibration goal for c
+ECE_BINS, ECE_GOAL = 15, 0.05  # the benchmark's calibration goal for c
 FIT_FRAMES = 60  # training frames the learning curve scores each model on (fit_miou)
 
 
