@@ -226,6 +226,12 @@ def _member(name: str, method: int = zipfile.ZIP_DEFLATED) -> zipfile.ZipInfo:
     return info
 
 
+def _put(zf: zipfile.ZipFile, name: str, data: bytes, method: int) -> None:
+    """Write one file member: the only way members are written, so that an archive spliced
+    from parts has the bytes of a streamed one."""
+    zf.writestr(_member(name, method), data, compresslevel=1)
+
+
 def archive_dirs(frames: list[ExportFrame]) -> list[str]:
     """The archive's explicit directory entries (``validate_submission.py`` looks for
     ``sequences/SS/predictions/``), in order, without the trailing slash."""
@@ -236,6 +242,12 @@ def archive_dirs(frames: list[ExportFrame]) -> list[str]:
         if any(e.votes_blob for e in frames if e.folder == folder):
             dirs.append(f"sequences/{folder}/votes")
     return dirs
+
+
+def _put_dirs(zf: zipfile.ZipFile, frames: list[ExportFrame]) -> None:
+    """Write the archive's directory entries (:func:`archive_dirs`), as every archive opens."""
+    for d in archive_dirs(frames):
+        zf.writestr(_member(d + "/"), b"")
 
 
 def frame_files(store: BlobStore, e: ExportFrame, min_conf: float) -> list[tuple[str, bytes]]:
@@ -273,20 +285,15 @@ def stream_zip(store: BlobStore, plan: ExportPlan, compression: str = "stored") 
     sink = _Sink()
     files: list[dict[str, Any]] = []
     method = COMPRESSION[compression]
-
-    def put(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
-        zf.writestr(_member(name, method), data, compresslevel=1)
-
     with zipfile.ZipFile(sink, "w") as zf:
-        for d in archive_dirs(plan.frames):
-            zf.writestr(_member(d + "/"), b"")
+        _put_dirs(zf, plan.frames)
         yield sink.take()
         for e in plan.frames:
             for name, data in frame_files(store, e, plan.min_confidence):
-                put(zf, name, data)
+                _put(zf, name, data, method)
             files.append(frame_record(e))
             yield sink.take()
-        put(zf, "manifest.json", manifest_bytes(plan.manifest, files))
+        _put(zf, "manifest.json", manifest_bytes(plan.manifest, files), method)
     yield sink.take()
 
 
@@ -341,7 +348,7 @@ def encode_part(
     zf = zipfile.ZipFile(sink, "w")
     for i, e in enumerate(frames):
         for name, data in frame_files(store, e, min_conf):
-            zf.writestr(_member(name, method), data, compresslevel=1)
+            _put(zf, name, data, method)
         files.append(frame_record(e))
         yield sink.take()
         if progress is not None:
@@ -374,8 +381,7 @@ def assemble_zip(
     sink = _Sink()
     files: list[dict[str, Any]] = []
     with zipfile.ZipFile(sink, "w") as zf:
-        for d in archive_dirs(plan.frames):
-            zf.writestr(_member(d + "/"), b"")
+        _put_dirs(zf, plan.frames)
         yield sink.take()
         out = zf.fp
         assert out is not None
@@ -398,7 +404,5 @@ def assemble_zip(
                 zf.NameToInfo[info.filename] = info
             zf.start_dir = out.tell()  # where the next member (and the directory) goes
             files += head["files"]
-        method = COMPRESSION[compression]
-        zf.writestr(_member("manifest.json", method), manifest_bytes(plan.manifest, files),
-                    compresslevel=1)  # fmt: skip
+        _put(zf, "manifest.json", manifest_bytes(plan.manifest, files), COMPRESSION[compression])
     yield sink.take()
