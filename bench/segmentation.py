@@ -35,6 +35,7 @@ import torch
 from bench.drive_split import labeled_drives
 from bench.intervals import bootstrap
 from models.atomic import atomic_write_text
+from models.calibration import fit_confidence_map
 from models.calibration_metrics import expected_calibration_error
 from models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from models.class_balance import ClassWeighting, label_counts
@@ -478,12 +479,35 @@ def pseudo_label_ece(
 ) -> float:
     """ECE (``bins`` bins) of the unthresholded confidence ``c`` against pseudo-label
     correctness over every point with a non-ignored ground truth."""
+    return expected_calibration_error(*confidence_and_correctness(pls, gts), bins)
+
+
+def confidence_and_correctness(
+    pls: dict[tuple[str, int], PseudoLabels], gts: dict[tuple[str, int], np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """``c`` (N,) float in [0, 1] and whether the pseudo-label is right (N,) bool, over
+    every point of ``pls`` with a non-ignored ground truth."""
     keys = sorted(pls)
     gt = np.concatenate([gts[k] for k in keys])
     lab = np.concatenate([pls[k].label for k in keys])
     conf = np.concatenate([pls[k].confidence for k in keys])
     keep = gt != IGNORE_ID
-    return expected_calibration_error(np.clip(conf[keep], 0, 1), lab[keep] == gt[keep], bins)
+    return np.clip(conf[keep], 0, 1), lab[keep] == gt[keep]
+
+
+def recalibrated_ece(
+    val_pls: dict[tuple[str, int], PseudoLabels],
+    val_gts: dict[tuple[str, int], np.ndarray],
+    pls: dict[tuple[str, int], PseudoLabels],
+    gts: dict[tuple[str, int], np.ndarray],
+    bins: int = 15,
+) -> float:
+    """ECE of ``c`` on ``pls`` after the monotone map fitted on the validation frames'
+    pseudo-labels ``val_pls`` (models.calibration.fit_confidence_map): what a map fitted
+    on held-out labeled drives does to the confidences of drives it never saw."""
+    cmap = fit_confidence_map(*confidence_and_correctness(val_pls, val_gts))
+    conf, ok = confidence_and_correctness(pls, gts)
+    return expected_calibration_error(cmap(conf), ok, bins)
 
 
 def evaluate(pred: Predictor, data: Path, classmap: ClassMap) -> dict[str, Any]:
@@ -932,7 +956,10 @@ def run_replicate(
         paper = collect_pseudo(teachers, ct_index, split.unlabeled, cm, scale.lam, None)
         q = pl_quality(paper["concordance"], gts, th_paper, cm)
         quality[f"concordance_lambda_{scale.lam}"] = q
-    ece = {"calibrated_teachers": pseudo_label_ece(pls["concordance"], gts)}
+    ece = {
+        "calibrated_teachers": pseudo_label_ece(pls["concordance"], gts),
+        "recalibrated": recalibrated_ece(val_pls["concordance"], val_gt, pls["concordance"], gts),
+    }
     if scale.calibrate:  # ablation: the same rules on the raw (uncalibrated) probabilities
         raw = {"concordance": [_raw(t) for t in conc], "ensemble": [_raw(t) for t in ens]}
         val_raw = collect_pseudo(raw, ct_index, val, cm, best_lam, None)
@@ -1275,6 +1302,7 @@ def pool_replicates(reps: list[Replicate], seeds: tuple[int, ...], cm: ClassMap)
         "gap_closure_at_least_0.70": bool(doc["gap_closure"] >= 0.70),
         "gap_closure_lower_95_at_least_0.70": bool(ci["gap_closure"][1] >= 0.70),
         "ece_calibrated_at_most_0.05": bool(doc["ece"]["calibrated_teachers"] <= 0.05),
+        "ece_recalibrated_at_most_0.05": bool(doc["ece"].get("recalibrated", 1.0) <= 0.05),
     }
     doc["gap_closure_represented_classes"] = represented_summary(doc)
     return doc
@@ -1389,11 +1417,17 @@ def _ece_text(doc: dict[str, Any]) -> list[str]:
     ece = doc.get("ece")
     if not ece:
         return []
-    raw = ece.get("raw_teachers")
+    raw, remapped = ece.get("raw_teachers"), ece.get("recalibrated")
     return [
         f"ECE (15 bins) of the concordance confidence c against pseudo-label correctness on "
         f"D^u: {ece['calibrated_teachers']:.4f} with temperature-scaled teachers"
         + (f", {raw:.4f} with the raw teachers" if raw is not None else "")
+        + (
+            f"; {remapped:.4f} after the monotone map of c fitted on the validation drives "
+            "(isotonic regression, models.calibration.fit_confidence_map)"
+            if remapped is not None
+            else ""
+        )
         + ".",
         "",
     ]

@@ -16,6 +16,7 @@ from bench.segmentation import (
     drive_class_counts,
     protocol_split,
     pseudo_label_ece,
+    recalibrated_ece,
     replicate_scale,
 )
 from models.classmap import ClassMap
@@ -78,3 +79,26 @@ def test_pseudo_label_ece_ignores_unlabeled_truth() -> None:
     gt = np.array([1, 1, 0, 3])  # third point: ignored truth; fourth: wrong at 0.9
     # bins: two right at 1.0 (gap 0), one wrong at 0.9 (gap 0.9) -> ECE 0.9 / 3
     assert pseudo_label_ece({("00", 0): pl}, {("00", 0): gt}) == pytest.approx(0.3)
+
+
+def test_recalibrated_ece_maps_the_confidences_with_the_validation_fit() -> None:
+    def frames(seed: int) -> tuple[dict, dict]:
+        r = np.random.default_rng(seed)
+        n = 20_000
+        c = np.sqrt(r.random(n)).astype(np.float32)  # right with probability c^2
+        gt = np.where(r.random(n) < c**2, 1, 2)
+        pl = PseudoLabels(
+            label=np.ones(n, np.int64),
+            confidence=c,
+            votes=np.ones(n, np.uint8),
+            agreement=np.ones(n, np.uint64),
+            entropy=np.zeros(n, np.float32),
+            strongest=np.zeros(n, np.int16),
+        )
+        return {("00", seed): pl}, {("00", seed): gt}
+
+    val_pls, val_gts = frames(1)
+    pls, gts = frames(2)
+    before = pseudo_label_ece(pls, gts)
+    after = recalibrated_ece(val_pls, val_gts, pls, gts)
+    assert before > 0.1 and after < 0.02

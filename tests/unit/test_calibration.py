@@ -10,7 +10,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.calibration import T_MAX, T_MIN, fit_temperature, nll
+from models.calibration import (
+    IDENTITY,
+    T_MAX,
+    T_MIN,
+    ConfidenceMap,
+    fit_confidence_map,
+    fit_temperature,
+    nll,
+)
+from models.calibration_metrics import expected_calibration_error
 from models.checkpoint import load_checkpoint, save_checkpoint
 from models.classmap import ClassMap
 from models.dataset import FrameRef
@@ -99,3 +108,46 @@ def test_calibrate_off_or_no_val_stores_no_temperature(seq: Path) -> None:
     refs = [FrameRef(seq, 0)]
     assert "temperature" not in train(cfg, refs, CM, val=refs).metrics
     assert "temperature" not in train(cfg.model_copy(update={"calibrate": True}), refs, CM).metrics
+
+
+def _overconfident(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Confidences whose true probability of being right is c**2 (over-confident)."""
+    rng = np.random.default_rng(seed)
+    c = np.sqrt(rng.random(n))
+    return c, rng.random(n) < c**2
+
+
+def test_confidence_map_calibrates_held_out_confidences() -> None:
+    c, ok = _overconfident(100_000, 0)
+    m = fit_confidence_map(c, ok)
+    held_c, held_ok = _overconfident(100_000, 1)
+    assert expected_calibration_error(held_c, held_ok) > 0.1
+    assert expected_calibration_error(m(held_c), held_ok) < 0.01
+    # it learned the known curve p = c^2, not just a good average
+    grid = np.linspace(0.2, 0.95, 16)
+    assert np.abs(m(grid) - grid**2).max() < 0.05
+
+
+def test_confidence_map_is_monotone_and_ties_share_one_value() -> None:
+    rng = np.random.default_rng(2)
+    c = np.concatenate([rng.random(5_000), np.ones(3_000)])  # a saturated run at c = 1
+    ok = rng.random(c.size) < np.where(c < 1, 0.5, 0.9)
+    m = fit_confidence_map(c, ok, bins=50)
+    assert np.all(np.diff(m.x) > 0) and np.all(np.diff(m.y) >= 0)
+    assert m.x[-1] == 1.0
+    assert m(np.ones(1))[0] == pytest.approx(ok[5_000:].mean(), abs=1e-6)
+    out = m(c)
+    assert out.dtype == np.float32 and out.shape == c.shape
+    assert out.min() >= 0 and out.max() <= 1
+
+
+def test_confidence_map_edges() -> None:
+    assert fit_confidence_map(np.zeros(0), np.zeros(0, bool)) is IDENTITY
+    np.testing.assert_allclose(IDENTITY(np.array([0.0, 0.25, 1.0])), [0.0, 0.25, 1.0])
+    with pytest.raises(ValueError, match="correctness flags"):
+        fit_confidence_map(np.zeros(3), np.zeros(2, bool))
+    m = fit_confidence_map(*_overconfident(2_000, 3), bins=20)
+    back = ConfidenceMap.from_dict(m.to_dict())
+    np.testing.assert_allclose(back(m.x), m(m.x), atol=1e-5)
+    with pytest.raises(ValueError, match="increasing x"):
+        ConfidenceMap.from_dict({"x": [0.5, 0.5], "y": [0.1, 0.2]})
