@@ -43,6 +43,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from bench.world import DEFAULT_WORLD_SEED, WORLD
 from models.box_concordance import Boxes, box_iou
 from models.box_metrics import evaluate_boxes
 from models.checkpoint import save_checkpoint
@@ -93,7 +94,8 @@ class Scale:
     extent: float = 32.0
     cell_size: float = 0.64
     speed_points: int = 120_000
-    synth: dict[str, Any] = field(default_factory=lambda: {"dropout": 0.3})
+    # the segmentation benchmark's world: diverse drives, 30 % dropout (bench.world)
+    synth: dict[str, Any] = field(default_factory=lambda: dict(WORLD))
 
 
 QUICK = Scale("detection-quick", 2, 1, 1, 20, 12, 16, 256, steps=80, ranges=(1, 2, 3),
@@ -458,7 +460,9 @@ def pseudo_label_job(
     return man, q
 
 
-def run(scale: Scale, work: Path, world_seed: int = 7, workers: int = 2) -> dict[str, Any]:
+def run(
+    scale: Scale, work: Path, world_seed: int = DEFAULT_WORLD_SEED, workers: int = 2
+) -> dict[str, Any]:
     torch.set_num_threads(1)
     t_start = time.perf_counter()
     data = ensure_data(work / "data", scale, world_seed)
@@ -681,7 +685,7 @@ def markdown(doc: dict[str, Any]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the small version (minutes)")
-    ap.add_argument("--world-seed", type=int, default=7)
+    ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--workers", type=int, default=2, help="models trained at a time")
     args = ap.parse_args()

@@ -37,7 +37,6 @@ import torch
 
 from bench.intervals import bootstrap, miou_of
 from bench.segmentation import (
-    DEFAULT_WORLD_SEED,
     FULL,
     RESULTS,
     Job,
@@ -56,6 +55,7 @@ from bench.segmentation import (
     validation_frames,
     with_steps,
 )
+from bench.world import DEFAULT_WORLD_SEED
 from models.atomic import atomic_write_text
 from models.calibration_metrics import expected_calibration_error
 from models.classmap import ClassMap

@@ -20,7 +20,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from bench.segmentation import DEFAULT_WORLD_SEED, FULL, QUICK, RESULTS, Scale, run
+from bench.segmentation import FULL, QUICK, RESULTS, Scale, run
+from bench.world import DEFAULT_WORLD_SEED
 
 
 def overrides(pairs: list[str]) -> dict[str, Any]:

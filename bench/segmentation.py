@@ -34,6 +34,7 @@ import torch
 
 from bench.drive_split import labeled_drives
 from bench.intervals import bootstrap
+from bench.world import WORLD
 from models.atomic import atomic_write_text
 from models.calibration import fit_confidence_map
 from models.calibration_metrics import expected_calibration_error
@@ -149,15 +150,6 @@ class Scale:
     # Offset of the teachers' seeds in the replicate being run (set by run()).
     teacher_seed_offset: int = 0
 
-
-# The world loses 30 % of returns at random (SynthConfig.dropout, default 0.05): at the
-# default a single scan is so complete that, trained to 2,160 steps, S_20 matched every
-# teacher and there was nothing for pseudo-labels to teach (docs/experiments.md, item 11).
-# Every drive draws its own street, materials, objects and mounting (SynthConfig.diverse,
-# models/synth/variation.py; docs/benchmark.md).
-WORLD: dict[str, Any] = {"dropout": 0.3, "diverse": True}
-# The world seed of the committed results (python -m bench.run --world-seed N: another).
-DEFAULT_WORLD_SEED = 7
 
 QUICK = Scale(
     "segmentation-quick",
