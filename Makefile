@@ -35,6 +35,7 @@ test-fast: install services
 
 lint: install
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/mypy models
 	$(BIN)/mypy app worker bench
 

@@ -160,9 +160,7 @@ def drive(
             page.evaluate("window.concord.state.frameView.timing.neighbours_ms"), 1
         )
         for label, lod in (("orbit_motion_subset", True), ("orbit_every_point", False)):
-            res = page.evaluate(
-                "(lod) => window.concord.state.frameView.benchOrbit(120, lod)", lod
-            )
+            res = page.evaluate("(lod) => window.concord.state.frameView.benchOrbit(120, lod)", lod)
             out[f"{label}_draw_ms"] = stats(res["draws"])
             out[f"{label}_frame_interval_ms"] = stats(res["intervals"])
             out[f"{label}_fps_median"] = round(1000 / float(np.median(res["intervals"])), 1)
@@ -230,9 +228,7 @@ def main() -> None:
     )
     RESULTS.mkdir(parents=True, exist_ok=True)
     atomic_write_text(RESULTS / "ui-speed.json", json.dumps(doc, indent=2) + "\n")
-    rows = "\n".join(
-        f"| {k} | {json.dumps(v)} |" for k, v in doc.items() if k != "command"
-    )
+    rows = "\n".join(f"| {k} | {json.dumps(v)} |" for k, v in doc.items() if k != "command")
     md = (
         "# Review page speed (headless Chromium, SwiftShader software GL)\n\n"
         f"`{doc['command']}`\n\n| measure | value |\n|---|---|\n{rows}\n\n"

@@ -250,9 +250,7 @@ def optimizer_and_schedule(
     (cosine down to 2 % of the rate, or constant)."""
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched: torch.optim.lr_scheduler.LRScheduler = (
-        torch.optim.lr_scheduler.CosineAnnealingLR(
-            opt, T_max=total_steps, eta_min=config.lr * 0.02
-        )
+        torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps, eta_min=config.lr * 0.02)
         if config.schedule == "cosine"
         else torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
     )

@@ -67,4 +67,3 @@ def remove_stale_temp_dirs(root: Path | None = None) -> list[Path]:
     if removed:
         log.info("removed %d stale pymp folder(s) of killed workers", len(removed))
     return removed
-

@@ -121,9 +121,7 @@ def parse_line(line: str, path: str | Path = "<boxes>", lineno: int = 1) -> Box3
         nums = [float(v) for v in parts[1:16]]
         occluded, track = int(parts[2]), int(parts[16])
         extra = parts[17:]
-        support = (
-            BoxSupport(int(extra[0]), float(extra[1]), float(extra[2])) if extra else None
-        )
+        support = BoxSupport(int(extra[0]), float(extra[1]), float(extra[2])) if extra else None
     except ValueError as exc:
         raise DataError(path, f"line {lineno}: not a number ({exc})") from exc
     spreads = () if support is None else (support.center_spread, support.yaw_spread)

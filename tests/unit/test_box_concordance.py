@@ -186,8 +186,14 @@ def reference(teachers, lam, thr):
 @given(
     st.lists(
         st.lists(
-            st.tuples(st.integers(0, 3), st.integers(0, 1), st.floats(-0.4, 0.4),
-                      st.floats(-0.3, 0.3), st.integers(1, 5), st.integers(1, 5)),
+            st.tuples(
+                st.integers(0, 3),
+                st.integers(0, 1),
+                st.floats(-0.4, 0.4),
+                st.floats(-0.3, 0.3),
+                st.integers(1, 5),
+                st.integers(1, 5),
+            ),
             max_size=5,
         ),
         min_size=1,
@@ -246,8 +252,12 @@ def test_member_spread_covers_the_voting_members_only() -> None:
         p[0, cls] = 0.9 - 0.1 * x  # the first teacher's box is the strongest
         return Boxes.from_arrays([[x, 0, 0]], [[4, 2, 1.5]], [yaw], p)
 
-    teachers = [b(0.0, 0.1, 1), b(0.4, 0.1 + math.pi - 0.05, 1), b(0.8, 0.1, 2), Boxes.from_arrays(
-        np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))]
+    teachers = [
+        b(0.0, 0.1, 1),
+        b(0.4, 0.1 + math.pi - 0.05, 1),
+        b(0.8, 0.1, 2),
+        Boxes.from_arrays(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3))),
+    ]
     pl = box_concordance(teachers, lam=0.1, iou_threshold=0.3)
     assert len(pl) == 1 and pl.votes[0] == 2  # teachers 0 and 1 vote class 1, teacher 2 not
     dist, turn = member_spread(teachers, pl)

@@ -116,8 +116,9 @@ def test_boxes_to_arrays() -> None:
 def test_support_fields_round_trip_and_stay_optional(tmp_path: Path) -> None:
     from models.formats.boxes import BoxSupport
 
-    pl = Box3D("Car", (5.0, 1.0, -0.8), (4.0, 1.8, 1.5), 0.2, score=0.8,
-               support=BoxSupport(3, 0.25, 0.05))
+    pl = Box3D(
+        "Car", (5.0, 1.0, -0.8), (4.0, 1.8, 1.5), 0.2, score=0.8, support=BoxSupport(3, 0.25, 0.05)
+    )
     path = tmp_path / "b.txt"
     write_boxes(path, [pl, BOXES[0]])
     lines = path.read_text().splitlines()

@@ -124,8 +124,11 @@ def test_threshold_matches_reference(backend, probs, lam, theta):
 
 @settings(max_examples=60, deadline=None)
 @given(
-    raw=arrays(np.float64, st.tuples(st.integers(1, 4), st.integers(1, 20), st.integers(1, 8)),
-               elements=st.floats(1e-3, 1.0)),
+    raw=arrays(
+        np.float64,
+        st.tuples(st.integers(1, 4), st.integers(1, 20), st.integers(1, 8)),
+        elements=st.floats(1e-3, 1.0),
+    ),
     lam=st.floats(0.0, 2.0),
 )
 def test_backends_agree_on_continuous_values(raw, lam):
@@ -238,9 +241,7 @@ def test_worked_example_with_agreement_bonus_and_clip():
 
 
 def test_agreement_raises_confidence_over_strongest():
-    probs = np.array(
-        [[[0.1, 0.6, 0.3]], [[0.1, 0.55, 0.35]], [[0.1, 0.5, 0.4]]], dtype=np.float32
-    )
+    probs = np.array([[[0.1, 0.6, 0.3]], [[0.1, 0.55, 0.35]], [[0.1, 0.5, 0.4]]], dtype=np.float32)
     pl = concordance(probs, lam=0.1)
     assert pl.label[0] == 1 and pl.votes[0] == 3
     np.testing.assert_allclose(pl.confidence, [0.8], atol=1e-6)
@@ -286,9 +287,7 @@ def test_theta_zero_keeps_everything_and_ignore_id_is_configurable():
 
 
 def test_per_class_theta_indexed_by_label():
-    probs = np.array(
-        [[[0.1, 0.8, 0.1], [0.1, 0.1, 0.8], [0.7, 0.2, 0.1]]], dtype=np.float32
-    )
+    probs = np.array([[[0.1, 0.8, 0.1], [0.1, 0.1, 0.8], [0.7, 0.2, 0.1]]], dtype=np.float32)
     theta = np.array([0.0, 0.9, 0.5], dtype=np.float32)
     pl = concordance(probs, theta=theta)
     np.testing.assert_array_equal(pl.label, [0, 2, 0])  # 0.8 < 0.9 dropped; 0.8 >= 0.5 kept
@@ -317,8 +316,8 @@ def test_tiny_rounding_outside_unit_interval_is_tolerated():
 # ---------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize(
-    ("value", "reason"), [(np.nan, "NaN"), (np.inf, "NaN or infinite"), (-0.5, "[0, 1]"),
-                          (3.0, "[0, 1]")]
+    ("value", "reason"),
+    [(np.nan, "NaN"), (np.inf, "NaN or infinite"), (-0.5, "[0, 1]"), (3.0, "[0, 1]")],
 )
 def test_invalid_values_raise_naming_the_field(backend, value, reason):
     probs = np.full((2, 4, 3), 1 / 3, dtype=np.float32)

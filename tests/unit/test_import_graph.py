@@ -54,8 +54,7 @@ def import_graph() -> dict[str, set[str]]:
                     base = ".".join([*up, base] if base else up)
                 # ``from pkg import sub`` imports the submodule; ``from mod import name`` mod
                 targets = [
-                    f"{base}.{a.name}" if f"{base}.{a.name}" in known else base
-                    for a in node.names
+                    f"{base}.{a.name}" if f"{base}.{a.name}" in known else base for a in node.names
                 ]
             for t in targets:
                 hit = _resolve(t, known)

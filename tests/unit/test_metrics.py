@@ -235,8 +235,9 @@ def test_precision_coverage_bad_input():
     with pytest.raises(DataError, match="differ"):
         precision_coverage(np.zeros(3, int), np.zeros(2, np.float32), np.zeros(3, int), [0.5])
     with pytest.raises(DataError, match="training ids"):
-        precision_coverage(np.array([5]), np.zeros(1, np.float32), np.array([1]), [0.5],
-                           num_classes=3)
+        precision_coverage(
+            np.array([5]), np.zeros(1, np.float32), np.array([1]), [0.5], num_classes=3
+        )
 
 
 def test_repeated_class_names_stay_distinct_in_the_dict():
@@ -249,13 +250,16 @@ def test_repeated_class_names_stay_distinct_in_the_dict():
 def test_accumulator_over_scans_equals_one_call():
     rng = np.random.default_rng(5)
     K, thetas = 5, np.array([0.2, 0.6, 0.95], dtype=np.float32)
-    parts = [(rng.integers(0, K, 300), rng.random(300).astype(np.float32), rng.integers(0, K, 300))
-             for _ in range(3)]
+    parts = [
+        (rng.integers(0, K, 300), rng.random(300).astype(np.float32), rng.integers(0, K, 300))
+        for _ in range(3)
+    ]
     acc = PrecisionCoverage(thetas, K)
     for p, c, g in parts:
         acc.add(p, c, g)
-    whole = precision_coverage(*[np.concatenate(x) for x in zip(*parts, strict=True)], thetas,
-                               num_classes=K)
+    whole = precision_coverage(
+        *[np.concatenate(x) for x in zip(*parts, strict=True)], thetas, num_classes=K
+    )
     for key, value in acc.result().items():
         np.testing.assert_allclose(value, whole[key])
 
@@ -274,8 +278,13 @@ def test_evaluate_folders_with_confidences(tmp_path):
         gts.append(g)
         confs.append(c)
     out = evaluate_folders(data, pred, CM, thetas=[0.0, 0.5, 2.0])
-    want = precision_coverage(np.concatenate(preds), np.concatenate(confs), np.concatenate(gts),
-                              np.array([0.0, 0.5, 2.0], np.float32), num_classes=CM.num_classes)
+    want = precision_coverage(
+        np.concatenate(preds),
+        np.concatenate(confs),
+        np.concatenate(gts),
+        np.array([0.0, 0.5, 2.0], np.float32),
+        num_classes=CM.num_classes,
+    )
     pc = out["precision_coverage"]
     np.testing.assert_allclose(pc["coverage"], want["coverage"])
     np.testing.assert_allclose(pc["precision"][:2], want["precision"][:2])

@@ -125,8 +125,11 @@ def test_review_flow(review: Review, browser: Browser, shots: Path) -> None:
     assert 0 < int(below.sum()) < len(conf)
 
     # --- hover: the tooltip names the point's class, c, votes and range
-    proj = frame_view(page, "(() => { const p = fv.renderer.project();"
-                      " return {sx: Array.from(p.sx), sy: Array.from(p.sy), w: p.w, h: p.h}; })()")
+    proj = frame_view(
+        page,
+        "(() => { const p = fv.renderer.project();"
+        " return {sx: Array.from(p.sx), sy: Array.from(p.sy), w: p.w, h: p.h}; })()",
+    )
     sx, sy = np.array(proj["sx"]), np.array(proj["sy"])
     box = page.locator("#cloud").bounding_box()
     assert box is not None
@@ -369,8 +372,11 @@ def test_lasso_brush_and_nearest_surface(review: Review, browser: Browser) -> No
     page = new_page(browser)
     sign_in(page, review.url, review.keys["ann"])
     item_id = open_first(page, review)
-    proj = frame_view(page, "(() => { const p = fv.renderer.project();"
-                      " return {sx: Array.from(p.sx), sy: Array.from(p.sy), w: p.w, h: p.h}; })()")
+    proj = frame_view(
+        page,
+        "(() => { const p = fv.renderer.project();"
+        " return {sx: Array.from(p.sx), sy: Array.from(p.sy), w: p.w, h: p.h}; })()",
+    )
     sx, sy = np.array(proj["sx"]), np.array(proj["sy"])
     box = page.locator("#cloud").bounding_box()
     assert box is not None
