@@ -16,7 +16,7 @@ from __future__ import annotations
 import io
 import json
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -25,9 +25,16 @@ import numpy.typing as npt
 import torch
 
 from models.atomic import atomic_write_bytes, atomic_write_text
+from models.calibration import ConfidenceMap
 from models.checkpoint import Checkpoint, file_sha256, load_checkpoint
 from models.classmap import ClassMap
-from models.concordance import PseudoLabels, concordance, confidence_threshold, ensemble
+from models.concordance import (
+    PseudoLabels,
+    apply_threshold,
+    concordance,
+    confidence_threshold,
+    ensemble,
+)
 from models.dataset import Prepared, collate, prepare_window, rigid_view, select_offsets
 from models.errors import DataError
 from models.formats.semantickitti import write_label
@@ -155,20 +162,31 @@ class Predictor(Windowed):
 
 
 def combine(
-    probs: F32, method: Method, lam: float, theta: float | None, ct_teacher: int = 0
+    probs: F32,
+    method: Method,
+    lam: float,
+    theta: float | None,
+    ct_teacher: int = 0,
+    confidence_map: ConfidenceMap | None = None,
 ) -> PseudoLabels:
     """Pseudo-labels from ``probs`` (T, P, K) float32 by ``method``.
 
     ``concordance``: the concordance rule over all teachers; ``ct``: teacher ``ct_teacher``
-    alone with a confidence threshold; ``ensemble``: mean of probabilities.
+    alone with a confidence threshold; ``ensemble``: mean of probabilities. A
+    ``confidence_map`` (fitted on validation frames, ``models.calibration``) replaces each
+    confidence by the share of right pseudo-labels it stands for, before the ``theta`` cut.
     """
     if method == "concordance":
-        return concordance(probs, lam=lam, theta=theta)
-    if method == "ct":
-        return confidence_threshold(probs[ct_teacher], theta=theta)
-    if method == "ensemble":
-        return ensemble(probs, theta=theta)
-    raise ValueError(f"unknown pseudo-label method {method!r}; choose from {METHODS}")
+        pl = concordance(probs, lam=lam, theta=None)
+    elif method == "ct":
+        pl = confidence_threshold(probs[ct_teacher], theta=None)
+    elif method == "ensemble":
+        pl = ensemble(probs, theta=None)
+    else:
+        raise ValueError(f"unknown pseudo-label method {method!r}; choose from {METHODS}")
+    if confidence_map is not None:
+        pl = replace(pl, confidence=confidence_map(pl.confidence))
+    return pl if theta is None else apply_threshold(pl, theta, num_classes=probs.shape[2])
 
 
 def pseudo_label_frames(
@@ -179,8 +197,10 @@ def pseudo_label_frames(
     theta: float | None = None,
     method: Method = "concordance",
     ct_teacher: int = 0,
+    confidence_map: ConfidenceMap | None = None,
 ) -> Iterator[tuple[int, PseudoLabels]]:
-    """Yield ``(index, PseudoLabels)`` per frame; one widest window is built and shared."""
+    """Yield ``(index, PseudoLabels)`` per frame; one widest window is built and shared
+    (``confidence_map``: see :func:`combine`)."""
     if not teachers:
         raise ValueError("at least one teacher is needed")
     past = max(t.past for t in teachers)
@@ -188,7 +208,7 @@ def pseudo_label_frames(
     for i in indices:
         window = sequence.window(i, past, future)
         probs = np.stack(teacher_probs(teachers, window))
-        yield i, combine(probs, method, lam, theta, ct_teacher)
+        yield i, combine(probs, method, lam, theta, ct_teacher, confidence_map)
 
 
 def teacher_probs(teachers: list[Predictor], window: Window) -> list[F32]:
@@ -265,6 +285,7 @@ def pseudo_label_dataset(
     method: Method = "concordance",
     progress: Callable[[int, int], None] | None = None,
     extra: dict[str, Any] | None = None,
+    confidence_map: ConfidenceMap | None = None,
 ) -> dict[str, Any]:
     """Pseudo-label ``frames`` (sequence folder -> frame indices) into ``out_root``.
 
@@ -273,7 +294,8 @@ def pseudo_label_dataset(
     lambda, theta, frame/point counts, coverage (fraction of points not ignored) and
     ``class_points`` (pseudo-labeled points per class: a class with none cannot be learned
     from this folder), plus ``extra`` entries (e.g. the labeled split, so a student can be
-    trained from the folder).
+    trained from the folder). ``confidence_map``: the written confidences are the mapped
+    ones (:func:`combine`), and the manifest records the map.
     """
     if method not in METHODS:
         raise ValueError(f"unknown pseudo-label method {method!r}; choose from {METHODS}")
@@ -290,7 +312,9 @@ def pseudo_label_dataset(
     per_seq: dict[str, list[int]] = {}
     for root, indices in frames.items():
         seq = Sequence(root)
-        for i, pl in pseudo_label_frames(teachers, seq, indices, lam, theta, method, ct):
+        for i, pl in pseudo_label_frames(
+            teachers, seq, indices, lam, theta, method, ct, confidence_map
+        ):
             write_pseudo_labels(out_root, seq.name, seq.frame_names[i], pl, classmap)
             per_seq.setdefault(seq.name, []).append(i)
             points += len(pl.label)
@@ -304,6 +328,7 @@ def pseudo_label_dataset(
         "method": method,
         "lambda": lam,
         "theta": theta,
+        "confidence_map": None if confidence_map is None else confidence_map.to_dict(),
         "teachers": [t.describe() for t in teachers],
         "ct_teacher": ct if method == "ct" else None,
         "classmap_yaml": classmap.to_yaml(),

@@ -6,7 +6,10 @@ theta 0.6 for one run and 0.9 for the next. :func:`choose_theta` pseudo-labels l
 validation frames (never the frames it will label), measures precision and coverage for
 every candidate theta in one pass (:class:`models.metrics.PrecisionCoverage`) and returns
 the lowest theta whose precision reaches the target: the most pseudo-labels at that
-precision.
+precision. With ``calibrate`` it first fits the monotone map of ``c`` to the share of right
+pseudo-labels on the same frames (:func:`models.calibration.fit_confidence_map`) and
+chooses theta on the mapped confidences, so the theta and every written ``c`` are in the
+same, calibrated, unit.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from models.calibration import ConfidenceMap, fit_confidence_map
 from models.dataset import FrameRef, load_targets
 from models.errors import DataError
 from models.inference import Method, Predictor, best_teacher, pseudo_label_frames
@@ -52,10 +56,15 @@ class ThetaChoice:
     coverage: float  # kept / validation points with a ground-truth label
     frames: int
     points: int
+    # the map of c fitted on the same frames (theta is in its unit); None: raw c
+    confidence_map: ConfidenceMap | None = None
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready fields (for a pseudo-label manifest)."""
-        return asdict(self)
+        out = asdict(self) | {"confidence_map": None}
+        if self.confidence_map is not None:
+            out["confidence_map"] = self.confidence_map.to_dict()
+        return out
 
 
 def choose_theta(
@@ -65,12 +74,15 @@ def choose_theta(
     lam: float = 0.1,
     method: Method = "concordance",
     thetas: ArrayLike = THETA_GRID,
+    calibrate: bool = False,
 ) -> ThetaChoice:
     """Lowest theta whose pseudo-labels on the labeled ``frames`` (e.g. a validation
     sequence the teachers were not trained on; a ``FrameRef.labels`` override is read
     instead of the sequence's label file) reach ``target_precision`` (0 < p <= 1), for the
-    same teachers, ``lam`` and ``method`` the labeling will use. Raises :class:`DataError`
-    naming the first frame without labels, before any inference."""
+    same teachers, ``lam`` and ``method`` the labeling will use; with ``calibrate``, on the
+    confidences mapped by the :class:`ConfidenceMap` fitted on these frames (returned in
+    the choice). Raises :class:`DataError` naming the first frame without labels, before
+    any inference."""
     if not 0.0 < target_precision <= 1.0:
         raise DataError("target_precision", f"must lie in (0, 1], got {target_precision}")
     if not frames:
@@ -86,14 +98,22 @@ def choose_theta(
     by_seq: dict[Path, list[FrameRef]] = {}
     for ref in frames:
         by_seq.setdefault(Path(ref.sequence), []).append(ref)
-    n_frames = n_points = 0
+    # per frame (label, c, ground truth) of the labeled points: compact (int16 ids), since
+    # the map needs every frame before any frame's confidences can be mapped
+    kept: list[tuple[NDArray[np.int16], NDArray[np.float32], NDArray[np.int16]]] = []
     for root, refs in by_seq.items():
         seq, at = Sequence(root), {r.index: r for r in refs}
         for i, pl in pseudo_label_frames(teachers, seq, list(at), lam, None, method, ct):
             gt, _ = load_targets(at[i], len(pl.label), classmap)
-            acc.add(pl.label, pl.confidence, gt)
-            n_frames += 1
-            n_points += int((gt != 0).sum())
+            m = gt != 0
+            kept.append((pl.label[m].astype(np.int16), pl.confidence[m], gt[m].astype(np.int16)))
+    cmap = None
+    if calibrate:
+        cat = [np.concatenate(parts) for parts in zip(*kept, strict=True)]
+        cmap = fit_confidence_map(np.clip(cat[1], 0.0, 1.0), cat[0] == cat[2])
+    for pred, conf, truth in kept:
+        acc.add(pred.astype(np.int64), conf if cmap is None else cmap(conf), truth.astype(np.int64))
+    n_frames, n_points = len(kept), sum(len(k[0]) for k in kept)
     res = acc.result()
     theta = lowest_theta_at_precision(res["theta"], res["precision"], target_precision)
     j = int(np.flatnonzero(np.isclose(res["theta"], theta))[0])
@@ -106,4 +126,5 @@ def choose_theta(
         coverage=round(float(res["coverage"][j]), 4),
         frames=n_frames,
         points=n_points,
+        confidence_map=cmap,
     )

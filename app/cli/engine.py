@@ -318,9 +318,10 @@ def pseudo_label_cmd(
     preds = [Predictor.load(teachers / t["file"], dev, views) for t in run["teachers"]]
     lam = s.concordance_lambda if lam is None else lam
     extra: dict[str, Any] = {"labeled": run.get("split", {}).get("labeled", {})}
+    cmap = None
     if target_precision is not None and val is not None:
         choice = _choose_theta(preds, val, run, target_precision, lam, method)
-        theta = choice.theta
+        theta, cmap = choice.theta, choice.confidence_map
         extra["theta_choice"] = {**choice.describe(), "val": str(val)}
         met = "" if choice.met else f" (target {target_precision} not reached: most precise)"
         typer.echo(
@@ -344,6 +345,7 @@ def pseudo_label_cmd(
         method=method,  # type: ignore[arg-type]
         progress=lambda done, total: bar.update(1),
         extra=extra,
+        confidence_map=cmap,
     )
     bar.close()
     typer.echo(
@@ -371,7 +373,8 @@ def _choose_theta(
     method: str,
 ) -> ThetaChoice:
     """theta for ``target`` precision on the labeled frames of ``val`` that the teachers were
-    not trained on (frames of the run's labeled split would flatter the teachers)."""
+    not trained on (frames of the run's labeled split would flatter the teachers), with the
+    map that calibrates ``c`` fitted on the same frames."""
     from models.dataset import FrameRef
     from models.sequence import find_sequences
     from models.theta_choice import choose_theta
@@ -388,7 +391,7 @@ def _choose_theta(
     ]
     if not frames:
         raise ValueError(f"{val}: --val has no labeled frames outside the teachers' training split")
-    return choose_theta(preds, frames, target, lam=lam, method=method)  # type: ignore[arg-type]
+    return choose_theta(preds, frames, target, lam=lam, method=method, calibrate=True)  # type: ignore[arg-type]
 
 
 @one_line_errors

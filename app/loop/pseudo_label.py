@@ -37,9 +37,10 @@ from app.loop.review import (
 )
 from app.loop.training import validation_refs
 from app.storage import BlobStore
+from models.calibration import ConfidenceMap
 from models.class_balance import label_counts
-from models.concordance import PseudoLabels, apply_threshold, concordance
-from models.inference import Predictor, teacher_probs
+from models.concordance import PseudoLabels, apply_threshold
+from models.inference import Predictor, combine, teacher_probs
 from models.sequence import Sequence
 from models.theta_choice import choose_theta
 
@@ -78,14 +79,15 @@ def job_theta(
     ctx: JobContext, conf: ProjectConf, view: ProjectView, store: BlobStore, nets: list[Predictor]
 ) -> tuple[float, dict[str, Any] | None]:
     """The project's theta, or with job param ``target_precision`` the lowest theta whose
-    pseudo-labels on the frozen validation split reach that precision (and its record)."""
+    pseudo-labels on the frozen validation split reach that precision, in the unit of the
+    confidence map fitted on the same frames (the record holds both)."""
     target = ctx.job.params.get("target_precision")
     if target is None:
         return conf.theta, None
     val = validation_refs(view, store)
     if not val:
         raise JobFailedError("target_precision needs labeled validation frames (none are set)")
-    choice = choose_theta(nets, val, float(target), lam=conf.lam)
+    choice = choose_theta(nets, val, float(target), lam=conf.lam, calibrate=True)
     ctx.log.info("theta %s chosen for precision %s on %d frames", choice.theta, target, len(val))
     return choice.theta, choice.describe()
 
@@ -142,6 +144,12 @@ class LabelingPlan:
     theta_choice: dict[str, Any] | None
     class_shares: npt.NDArray[np.float64]
     rare_freq: float
+
+    @property
+    def confidence_map(self) -> ConfidenceMap | None:
+        """The map of ``c`` chosen with theta on the validation split; None: raw ``c``."""
+        d = (self.theta_choice or {}).get("confidence_map")
+        return None if d is None else ConfidenceMap.from_dict(d)
 
 
 def plan_label_set(
@@ -204,15 +212,21 @@ class LabeledFrame:
 
 
 def label_frame(
-    nets: list[Predictor], seq: SequenceView, f: FrameInfo, conf: ProjectConf, theta: float
+    nets: list[Predictor],
+    seq: SequenceView,
+    f: FrameInfo,
+    conf: ProjectConf,
+    theta: float,
+    confidence_map: ConfidenceMap | None = None,
 ) -> LabeledFrame:
-    """Infer every teacher on the frame's window and combine them by concordance."""
+    """Infer every teacher on the frame's window and combine them by concordance; with a
+    ``confidence_map`` the stored and thresholded ``c`` is the mapped one."""
     past, future = max(n.past for n in nets), max(n.future for n in nets)
     sequence = Sequence(seq.root)
     window = sequence.window(sequence.frame_names.index(f.name), past, future)
     # one voxel subsampling and neighbour search shared by the teachers (the CPU cost)
     probs = np.stack(teacher_probs(nets, window))  # (T, P, K)
-    pl = concordance(probs, lam=conf.lam, theta=None)
+    pl = combine(probs, "concordance", conf.lam, None, confidence_map=confidence_map)
     thr = apply_threshold(pl, theta, num_classes=probs.shape[2])
     raw = np.where(thr.label == 0, 0, conf.classmap.to_raw(thr.label)).astype(np.uint32)
     return LabeledFrame(pl, raw)
@@ -256,10 +270,11 @@ def label_frames(
     The teachers come from this process's cache (loaded once per checkpoint)."""
     store = job_store(ctx)
     nets = [predictor(store, b, ctx.settings.device) for b in plan.teacher_blobs]
+    cmap = plan.confidence_map
     out = []
     for i, (seq, f) in enumerate(frames):
         ctx.progress("pseudo_label", i, len(frames))
-        labeled = label_frame(nets, seq, f, conf, plan.theta)
+        labeled = label_frame(nets, seq, f, conf, plan.theta, cmap)
         with ctx.session() as db:
             out.append(store_frame(db, store, plan, f.frame_id, labeled))
     ctx.progress("pseudo_label", len(frames), len(frames))

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from app.cli import cli
 from app.cli.engine import parse_ranges, parse_window
+from models.calibration import ConfidenceMap
 from models.checkpoint import load_checkpoint
 from models.classmap import ClassMap
 from models.formats.semantickitti import read_label
@@ -114,6 +115,15 @@ def test_full_chain(workdir: Path) -> None:
     assert tgt["theta"] == choice["theta"] and choice["target_precision"] == 0.3
     assert choice["frames"] == 6  # frames 2-4 of both sequences; 0-1 trained the teachers
     assert f"theta {choice['theta']:g} chosen on 6 validation frames" in out
+    # c is calibrated on the same frames: the manifest keeps the map, every written c went
+    # through it (so only the map's levels occur), and theta is in the mapped unit
+    cmap = ConfidenceMap.from_dict(choice["confidence_map"])
+    assert tgt["confidence_map"] == choice["confidence_map"]
+    written = np.load(pl_target / "sequences" / "00" / "confidence" / "000002.npy")
+    assert written.min() >= cmap.y.min() - 1e-6 and written.max() <= cmap.y.max() + 1e-6
+    raw = np.load(pl / "sequences" / "00" / "confidence" / "000002.npy")
+    # two inference runs differ in the last bits, and the map is steep near 0
+    np.testing.assert_allclose(written, cmap(raw), atol=1e-4)
 
     code, out, err = _run(
         "train-student",

@@ -10,6 +10,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from models.calibration import fit_confidence_map
+from models.calibration_metrics import expected_calibration_error
 from models.classmap import ClassMap
 from models.dataset import FrameRef
 from models.errors import DataError
@@ -83,6 +85,30 @@ def test_choose_theta_matches_a_direct_count(teachers: tuple[Path, list[Predicto
     assert choice.describe()["theta"] == choice.theta
     unreachable = choose_theta(preds, [FrameRef(seq_root, i) for i in frames], 1.0, lam=0.1)
     assert not unreachable.met or unreachable.precision == 1.0
+
+
+def test_calibrated_choice_maps_c_first_and_chooses_theta_in_the_mapped_unit(
+    teachers: tuple[Path, list[Predictor]],
+) -> None:
+    seq_root, preds = teachers
+    seq, frames = Sequence(seq_root), [2, 3, 4]
+    pls = [(p.label, p.confidence) for _, p in pseudo_label_frames(preds, seq, frames, 0.1)]
+    gts = [CM.to_train(seq.labels(i)) for i in frames]  # type: ignore[arg-type]
+    label, conf, gt = (np.concatenate(a) for a in ([p for p, _ in pls], [c for _, c in pls], gts))
+    m = gt != 0
+    expected = fit_confidence_map(conf[m], label[m] == gt[m])
+    refs = [FrameRef(seq_root, i) for i in frames]
+    choice = choose_theta(preds, refs, 0.5, lam=0.1, calibrate=True)
+    assert choice.confidence_map is not None
+    np.testing.assert_allclose(choice.confidence_map.y, expected.y)
+    mapped = [(p, choice.confidence_map(c)) for p, c in pls]
+    assert choice.precision == pytest.approx(_precision(mapped, gts, choice.theta), abs=1e-4)
+    # the mapped c means what it says on the frames it was fitted on
+    before = expected_calibration_error(np.clip(conf[m], 0, 1), label[m] == gt[m])
+    after = expected_calibration_error(expected(conf[m]), label[m] == gt[m])
+    assert after < before and after < 0.02
+    assert choice.describe()["confidence_map"] == choice.confidence_map.to_dict()
+    assert choose_theta(preds, refs, 0.5, lam=0.1).describe()["confidence_map"] is None
 
 
 def test_unlabeled_or_empty_validation_frames_are_refused(

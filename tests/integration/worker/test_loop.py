@@ -199,6 +199,9 @@ def run_loop(st: Any, data: Path) -> None:
     assert choice["target_precision"] == 0.5 and choice["frames"] == 4  # sequence 01, 0-3
     assert tp["result"]["theta"] == choice["theta"] and 0.0 <= choice["theta"] <= 1.0
     assert choice["met"] == (choice["precision"] >= 0.5)
+    # c is calibrated on the same validation frames and theta is in the mapped unit
+    cmap = choice["confidence_map"]
+    assert cmap and len(cmap["x"]) == len(cmap["y"]) and cmap["y"] == sorted(cmap["y"])
 
     # --- job list filters and cancel semantics
     assert {j["type"] for j in api.jobs(pid, status="succeeded")} >= {"train_teachers", "retrain"}
