@@ -61,7 +61,7 @@ from models.networks.config import BackboneConfig, EncoderConfig, NetworkConfig
 from models.sequence import Sequence, Window, find_sequences
 from models.synth.config import SynthConfig
 from models.synth.generate import generate_dataset
-from models.training import TrainConfig
+from models.training import TrainConfig, planned_epochs, steps_per_epoch
 
 RESULTS = Path(__file__).resolve().parent / "results"
 THETAS = np.round(np.linspace(0.05, 0.95, 19), 3)
@@ -94,17 +94,24 @@ class Scale:
     extent: float = 32.0
     cell_size: float = 0.64
     speed_points: int = 120_000
+    # Share of every student batch drawn from D^l: the segmentation benchmark's student
+    # recipe (chosen on its validation drives), not chosen again here. Without it a student
+    # sees D^l in 1 batch of 10 while the supervised model sees nothing else, and the few
+    # right pseudo-boxes cannot make up for it (docs/DETECTION.md).
+    student_labeled_fraction: float | None = 0.5
     # the segmentation benchmark's world: diverse drives, 30 % dropout (bench.world)
     synth: dict[str, Any] = field(default_factory=lambda: dict(WORLD))
 
 
 QUICK = Scale("detection-quick", 2, 1, 1, 20, 12, 16, 256, steps=80, ranges=(1, 2, 3),
               student_past=1)  # fmt: skip
-# Sized from the measured step time (bench/results/detection-probe.json: 0.4-0.7 s of one
-# core per step) and the share of the 2 cores the run gets beside other jobs (about half a
-# core, measured: the kernel's autogroups share the CPU per session, whatever the nice
-# value): 180 steps = 20 epochs of the 18 labeled frames, 2 of all 180 training frames.
-FULL = Scale("detection", 6, 1, 4, 30, 30, 32, 512, steps=180, ranges=(3, 4, 5),
+# Sized from the measured CPU time: 0.4-0.7 s of one core per step
+# (bench/results/detection-probe.json), 1,414 CPU-seconds for the whole 180-step run. At
+# 480 steps (about 53 epochs of the 18 labeled frames, 3 of the students' pseudo-labeled
+# frames) the run needs about 4,000 CPU-seconds: about 35 minutes on 2 idle cores. The
+# 180-step teachers' losses were still falling and a 360-step follow-up lifted their mAP
+# from 0.01-0.10 to 0.13-0.19 (docs/DETECTION.md).
+FULL = Scale("detection", 6, 1, 4, 30, 30, 32, 512, steps=480, ranges=(3, 4, 5),
              student_past=5, seeds=(0, 1), bootstrap=400)  # fmt: skip
 
 
@@ -120,16 +127,20 @@ def network(scale: Scale, past: int, future: int) -> NetworkConfig:
     )  # fmt: skip
 
 
-def train_config(scale: Scale, past: int, future: int, seed: int, frames: int) -> TrainConfig:
-    steps_per_epoch = -(-frames // scale.batch_size)
+def train_config(
+    scale: Scale, past: int, future: int, seed: int, student: bool = False
+) -> TrainConfig:
+    """A model's config: ``scale.steps`` optimisation steps (whole epochs, the product's
+    rule); a ``student`` draws ``scale.student_labeled_fraction`` of every batch from D^l."""
     return TrainConfig(
         network=network(scale, past, future),
-        epochs=max(1, round(scale.steps / steps_per_epoch)),
+        steps=scale.steps,
         batch_size=scale.batch_size,
         lr=scale.lr,
         seed=seed,
         device="cpu",
         calibrate=False,
+        labeled_fraction_per_batch=scale.student_labeled_fraction if student else None,
     )
 
 
@@ -177,7 +188,7 @@ def fit(job: Job) -> tuple[dict[str, Any], list[Frames]]:
     ckpt = train_detector(job.cfg, job.refs, val=job.val)
     save_checkpoint(job.work / "models" / f"{job.name}.pt", ckpt)
     seconds = time.perf_counter() - t0
-    steps = -(-len(job.refs) // job.cfg.batch_size) * job.cfg.epochs
+    steps = steps_per_epoch(job.cfg, job.refs) * planned_epochs(job.cfg, job.refs)  # type: ignore[arg-type]
     t1 = time.perf_counter()
     frames = predict_frames(DetectionPredictor(ckpt, "cpu"), job.test)
     info = {"seconds": seconds, "steps": steps, "frames": len(job.refs),
@@ -478,9 +489,9 @@ def run(
     per_model: dict[str, list[list[Frames]]] = {}
     test = data["test"]
     wide = scale.ranges[-1]
-    jobs = [Job(f"teacher-{n}", train_config(scale, n, n, 1, len(labeled)), labeled, work, test,
+    jobs = [Job(f"teacher-{n}", train_config(scale, n, n, 1), labeled, work, test,
                 val) for n in scale.ranges]  # fmt: skip
-    jobs.append(Job(f"teacher-{wide}-seed2", train_config(scale, wide, wide, 2, len(labeled)),
+    jobs.append(Job(f"teacher-{wide}-seed2", train_config(scale, wide, wide, 2),
                     labeled, work, test, val))  # fmt: skip
     t0 = time.perf_counter()
     for n, frames in zip(scale.ranges, fit_all(jobs, workers, doc), strict=False):
@@ -522,7 +533,7 @@ def run(
     gt_all = [DetectionRef(s.root, i) for s in train_seqs for i in range(len(s))]
     jobs, kinds = [], []
     for seed in scale.seeds:
-        jobs.append(Job(f"supervised-s{seed}", train_config(scale, p, 0, seed, len(labeled)),
+        jobs.append(Job(f"supervised-s{seed}", train_config(scale, p, 0, seed),
                         labeled, work, test))  # fmt: skip
         kinds.append("supervised")
         for method in METHODS:
@@ -535,14 +546,14 @@ def run(
             jobs.append(
                 Job(
                     f"student-{method}-s{seed}",
-                    train_config(scale, p, 0, seed, len(refs)),
+                    train_config(scale, p, 0, seed, student=True),
                     refs,
                     work,
                     test,
                 )
             )
             kinds.append(f"student_{method}")
-        jobs.append(Job(f"oracle-s{seed}", train_config(scale, p, 0, seed, len(gt_all)), gt_all,
+        jobs.append(Job(f"oracle-s{seed}", train_config(scale, p, 0, seed), gt_all,
                         work, test))  # fmt: skip
         kinds.append("oracle")
     t0 = time.perf_counter()
@@ -618,6 +629,15 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
     plt.close(fig)
 
 
+def _mixing(frac: float | None) -> str:
+    return "drawn uniformly from D^l + D^p" if frac is None else f"{frac:g} from D^l"
+
+
+def _world(synth: dict[str, Any]) -> str:
+    kind = "diverse drives" if synth.get("diverse") else "one street kind"
+    return f"{kind}, dropout {synth.get('dropout', 0.05):g}"
+
+
 def markdown(doc: dict[str, Any]) -> str:
     s = doc["scale"]
     ch = doc["choice"]
@@ -628,9 +648,11 @@ def markdown(doc: dict[str, Any]) -> str:
              f"{s['train_sequences']} drives), teachers T{list(s['ranges'])} (+ a second seed "
              f"of T{s['ranges'][-1]} for E^{{{s['ranges'][-1]},{s['ranges'][-1]}}}), student "
              f"S_-{s['student_past']}:0, about {s['steps']} steps per model ({steps[0]}-"
-             f"{steps[-1]}: whole epochs), seeds {list(s['seeds'])}. Test: "
+             f"{steps[-1]}: whole epochs), student batches "
+             f"{_mixing(s.get('student_labeled_fraction'))}, seeds {list(s['seeds'])}, "
+             f"world {_world(s.get('synth', {}))}. Test: "
              f"{s['test_sequences']} drive(s) x {s['eval_frames']} frames, boxes within "
-             f"{s['extent']:g} m. 1 torch thread, 2 CPU cores shared with other jobs (1-min "
+             f"{s['extent']:g} m. 1 torch thread per model, 2 CPU cores (1-min "
              f"load {doc['load_1min_start']:.2f} at the start, {doc['load_1min_end']:.2f} at "
              f"the end); {doc['seconds']['total'] / 60:.0f} min in all.", "",
              "## Choices on the validation drive (never the test drives)", "",

@@ -23,14 +23,15 @@ import torch
 from bench.detection import FULL, RESULTS, ensure_data, train_config
 from models.detection_training import DetectionRef, box_split, train_detector
 from models.sequence import find_sequences
+from models.training import planned_epochs
 
 
 def probe(
     name: str, past: int, future: int, refs: list[DetectionRef], steps: int
 ) -> dict[str, Any]:
-    cfg = train_config(FULL, past, future, 0, len(refs))
+    cfg = train_config(FULL, past, future, 0).model_copy(update={"steps": steps})
     per_epoch = -(-len(refs) // FULL.batch_size)
-    cfg = cfg.model_copy(update={"epochs": max(1, -(-steps // per_epoch))})
+    cfg = cfg.model_copy(update={"epochs": planned_epochs(cfg, refs)})  # type: ignore[arg-type]
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     ckpt = train_detector(cfg, refs)
