@@ -132,6 +132,17 @@ class SegmentationEvaluator:
         self.points += int(np.asarray(gt_train_ids).size)
         self.scans += 1
 
+    def add_counts(self, confusion: ArrayLike, points: int, scans: int) -> None:
+        """Add another evaluator's counts: a ``(K, K)`` integer confusion matrix and its
+        point and scan counts. Integer sums, so evaluating parts of a data set apart and
+        adding them gives exactly the one-pass result."""
+        c = np.asarray(confusion, dtype=np.int64)
+        if c.shape != self.conf.shape:
+            raise ValueError(f"confusion {c.shape} does not match {self.conf.shape}")
+        self.conf += c
+        self.points += int(points)
+        self.scans += int(scans)
+
     def iou(self, class_names: list[str] | None = None) -> IoUResult:
         return iou(self.conf, self.ignore, class_names)
 

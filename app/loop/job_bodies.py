@@ -285,15 +285,15 @@ def evaluate_chunk(ctx: ChunkContext) -> dict[str, Any]:
     ids) of the chunk's frames against the ground truth the plan fixed, with its point and
     scan counts. Integer counts: the finaliser's sum over chunks is exactly the count over
     all frames at once, whatever the chunking. Models come from this process's cache."""
-    from models.metrics import confusion_matrix
+    from models.metrics import SegmentationEvaluator
 
     store = job_store(ctx)
     models, labels = ctx.plan()["models"], ctx.chunk.plan["labels"]
     with ctx.session() as db:
         conf = project_conf(db, ctx.job.project_id)
-    k = conf.classmap.num_classes
+    cm = conf.classmap
     nets = {mv: predictor(store, blob, ctx.settings.device) for mv, blob in models.items()}
-    counts = {mv: np.zeros((k, k), dtype=np.int64) for mv in nets}
+    evs = {mv: SegmentationEvaluator(cm.num_classes, cm.ignore) for mv in nets}
     points = scans = 0
     with chunk_frames(ctx) as frames:
         for i, (seq, f) in enumerate(frames):
@@ -301,14 +301,14 @@ def evaluate_chunk(ctx: ChunkContext) -> dict[str, Any]:
             sequence = Sequence(seq.root)
             index = sequence.frame_names.index(f.name)
             raw = store.get_raw(str(labels[str(f.frame_id)]), "<u4").astype(np.uint32)
-            gt = conf.classmap.to_train(raw)
+            gt = cm.to_train(raw)
             for mv, net in nets.items():
-                counts[mv] += confusion_matrix(net.predict_probs(sequence, index).argmax(1), gt, k)
+                evs[mv].add(net.predict_probs(sequence, index).argmax(1), gt)
             points += int(gt.size)
             scans += 1
         ctx.progress("evaluate", len(frames), len(frames))
     return {
-        "models": {mv: c.tolist() for mv, c in counts.items()},
+        "models": {mv: ev.conf.tolist() for mv, ev in evs.items()},
         "points": points,
         "scans": scans,
     }
@@ -327,9 +327,7 @@ def finish_evaluate(
     for mv in job_plan(db, job.id)["models"]:
         ev = SegmentationEvaluator(conf.classmap.num_classes, conf.classmap.ignore)
         for c in chunks:
-            ev.conf += np.asarray(c["models"][mv], dtype=np.int64)
-            ev.points += int(c["points"])
-            ev.scans += int(c["scans"])
+            ev.add_counts(c["models"][mv], c["points"], c["scans"])
         res = ev.result(conf.classmap)
         out[mv] = {"miou": res["miou"], "iou": res["iou"], "scans": res["scans"]}
         row = db.get(ModelVersion, int(mv))

@@ -295,3 +295,22 @@ def test_evaluate_folders_with_confidences(tmp_path):
     (pred / "sequences" / "00" / "confidence" / "000001.npy").unlink()
     with pytest.raises(DataError, match=r"000001\.npy: cannot read confidences"):
         evaluate_folders(data, pred, CM, thetas=[0.5])
+
+
+def test_evaluators_of_parts_add_up_to_the_one_pass_result() -> None:
+    rng = np.random.default_rng(4)
+    scans = [(rng.integers(0, 5, 300), rng.integers(0, 5, 300)) for _ in range(5)]
+    whole = SegmentationEvaluator(5)
+    for pred, gt in scans:
+        whole.add(pred, gt)
+    a, b = SegmentationEvaluator(5), SegmentationEvaluator(5)
+    for j, (pred, gt) in enumerate(scans):
+        (a if j < 2 else b).add(pred, gt)
+    merged = SegmentationEvaluator(5)
+    for part in (a, b):
+        merged.add_counts(part.conf.tolist(), part.points, part.scans)
+    np.testing.assert_array_equal(merged.conf, whole.conf)
+    assert (merged.points, merged.scans) == (whole.points, whole.scans) == (1500, 5)
+    assert merged.result()["miou"] == whole.result()["miou"]
+    with pytest.raises(ValueError, match="does not match"):
+        merged.add_counts(np.zeros((4, 4), np.int64), 0, 0)
