@@ -1082,6 +1082,8 @@ def run_replicate(
     net = build_network(t3_net)
     floors = {
         "concordance_beats_ct_at_equal_coverage": equal_cov["concordance"] > equal_cov["ct"],
+        "concordance_beats_ensemble_at_equal_coverage": equal_cov["concordance"]
+        > equal_cov["ensemble"],
         "student_concordance_beats_student_ensemble": miou["student_concordance"]
         > miou["student_ensemble"],
         "student_concordance_beats_supervised_20": sc > s20,
@@ -1281,6 +1283,10 @@ def pool_replicates(reps: list[Replicate], seeds: tuple[int, ...], cm: ClassMap)
         "concordance_beats_ct_at_equal_coverage": bool(
             doc["pseudo_labels"]["concordance"]["precision_at_concordance_coverage"]
             > doc["pseudo_labels"]["ct"]["precision_at_concordance_coverage"]
+        ),
+        "concordance_beats_ensemble_at_equal_coverage": bool(
+            doc["pseudo_labels"]["concordance"]["precision_at_concordance_coverage"]
+            > doc["pseudo_labels"]["ensemble"]["precision_at_concordance_coverage"]
         ),
         "student_concordance_beats_student_ensemble": bool(
             m["student_concordance"] > m["student_ensemble"]
