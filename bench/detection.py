@@ -28,6 +28,7 @@ windows densified to ``speed_points`` points per scan.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import multiprocessing
 import os
@@ -35,7 +36,7 @@ import resource
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,7 @@ import numpy.typing as npt
 import torch
 
 from bench.world import DEFAULT_WORLD_SEED, WORLD
+from models.atomic import atomic_write_bytes, atomic_write_text
 from models.box_concordance import Boxes, box_iou
 from models.box_metrics import evaluate_boxes
 from models.checkpoint import save_checkpoint
@@ -625,7 +627,9 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
     ax[0].legend()
     fig.suptitle(f"box pseudo-labels on D^u ({doc['scale']['name']})")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    buf = io.BytesIO()  # written whole or not at all, like every result file
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write_bytes(path, buf.getvalue())
     plt.close(fig)
 
 
@@ -711,13 +715,18 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--workers", type=int, default=2, help="models trained at a time")
     args = ap.parse_args()
-    scale = QUICK if args.quick else FULL
+    scale, results = (QUICK if args.quick else FULL), RESULTS
+    if args.world_seed != DEFAULT_WORLD_SEED:
+        # another world: its own name, cache and results folder, so the committed default
+        # world's results and models stay
+        scale = replace(scale, name=f"{scale.name}-world-{args.world_seed}")
+        results = RESULTS / "experiments"
     work = args.work or Path("bench") / "cache" / scale.name
     doc = run(scale, work, args.world_seed, args.workers)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{scale.name}.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (RESULTS / f"{scale.name}.md").write_text(markdown(doc))
-    plot(RESULTS / f"{scale.name}.png", doc)
+    results.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(results / f"{scale.name}.json", json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(results / f"{scale.name}.md", markdown(doc))
+    plot(results / f"{scale.name}.png", doc)
     print(json.dumps({k: doc[k] for k in ("gap_closure", "floors")}, indent=2))
 
 

@@ -16,6 +16,7 @@ import copy
 import dataclasses
 import functools
 import hashlib
+import io
 import json
 import os
 import platform
@@ -35,7 +36,7 @@ import torch
 from bench.drive_split import labeled_drives
 from bench.intervals import bootstrap
 from bench.world import WORLD
-from models.atomic import atomic_write_text
+from models.atomic import atomic_write_bytes, atomic_write_text
 from models.calibration import fit_confidence_map
 from models.calibration_metrics import expected_calibration_error
 from models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
@@ -801,7 +802,9 @@ def plot(path: Path, quality: dict[str, dict[str, Any]], title: str) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    buf = io.BytesIO()  # written whole or not at all, like every result file
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write_bytes(path, buf.getvalue())
     plt.close(fig)
 
 
