@@ -35,10 +35,11 @@ import os
 import resource
 import shutil
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -69,6 +70,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 THETAS = np.round(np.linspace(0.05, 0.95, 19), 3)
 LAMBDAS = (0.0, 0.05, 0.1, 0.2)  # concordance's candidates, chosen on validation
 METHODS = ("concordance", "ct", "ensemble")
+
+J = TypeVar("J")
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -205,14 +209,19 @@ def load_model(work: Path, name: str) -> DetectionPredictor:
     return DetectionPredictor.load(work / "models" / f"{name}.pt", "cpu")
 
 
+def in_processes(fn: Callable[[J], R], jobs: list[J], workers: int) -> list[R]:
+    """``[fn(j) for j in jobs]``, ``workers`` spawned processes at a time (in this process
+    when ``workers <= 1``); results in the order of ``jobs``."""
+    if workers <= 1:
+        return [fn(j) for j in jobs]
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        return list(pool.map(fn, jobs))
+
+
 def fit_all(jobs: list[Job], workers: int, doc: dict[str, Any]) -> list[list[Frames]]:
     """Every job's test frames, trained ``workers`` at a time (one torch thread each)."""
-    if workers <= 1:
-        results = [fit(j) for j in jobs]
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            results = list(pool.map(fit, jobs))
+    results = in_processes(fit, jobs, workers)
     for job, (info, _) in zip(jobs, results, strict=True):
         doc["training"][job.name] = info
     return [frames for _, frames in results]
@@ -522,12 +531,7 @@ def run(
         for m in METHODS
     ]
     t0 = time.perf_counter()
-    if workers <= 1:
-        pl_out = [pseudo_label_job(j) for j in pl_jobs]
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            pl_out = list(pool.map(pseudo_label_job, pl_jobs))
+    pl_out = in_processes(pseudo_label_job, pl_jobs, workers)
     doc["seconds"]["pseudo_labels"] = time.perf_counter() - t0
     for m, (_, q) in zip(METHODS, pl_out, strict=True):
         doc["pseudo_labels"][m] = q
