@@ -1,0 +1,126 @@
+"""``python -m bench.detection_budget``: does a larger step budget open the detection
+benchmark's room and the teachers' lead? A probe on validation drives only
+(``bench/results/detection-budget.json``).
+
+At 480 steps the full detection run's oracle is under-trained (5 epochs) and its room over the
+supervised model is 0.017-0.030 Argoverse mAP, the size of the seed noise, so the gap closure
+and the student ordering change sign from one world to the next. This probe trains, on each
+given world, the supervised student ``S_{-5:0}`` (D^l), the oracle (every training frame) and
+the middle teacher ``T_{-4:4}`` (D^l) at each step budget, with the full run's recipe
+otherwise, and scores them on three validation drives. The test drives are not read.
+
+What it decides: a budget goes into the full run only if it fits the run's 90-minute floor
+on 2 cores and, on every probed world, the oracle's room and the teacher's lead over the
+supervised model are clearly larger than at 480 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bench.detection import FULL, RESULTS, Job, all_refs, ensure_data, fit_all, score, train_config
+from models.atomic import atomic_write_text
+from models.detection_training import box_split
+from models.sequence import find_sequences
+
+VAL_DRIVES = 3  # the full run's one validation drive is drive 0 of these (same bytes)
+TEACHER = 4
+
+
+def probe_world(world_seed: int, budgets: list[int], work: Path, workers: int) -> dict[str, Any]:
+    scale = replace(FULL, val_sequences=VAL_DRIVES)
+    data = ensure_data(work / "data", scale, world_seed)
+    seqs = find_sequences(data["train"])
+    labeled, _, _ = box_split(seqs, scale.labeled_fraction)
+    every = all_refs(data["train"])
+    p = scale.student_past
+    jobs, names = [], []
+    for steps in budgets:
+        s = replace(scale, steps=steps)
+        for name, cfg, refs in (
+            ("supervised", train_config(s, p, 0, 0), labeled),
+            ("oracle", train_config(s, p, 0, 0), every),
+            (f"teacher_{TEACHER}", train_config(s, TEACHER, TEACHER, 1), labeled),
+        ):
+            jobs.append(Job(f"w{world_seed}-{steps}-{name}", cfg, refs, work, data["val"]))
+            names.append((steps, name))
+    doc: dict[str, Any] = {"training": {}}
+    frames = fit_all(jobs, workers, doc)
+    out: dict[str, Any] = {"labeled_frames": len(labeled), "training_frames": len(every),
+                           "by_steps": {}}  # fmt: skip
+    for (steps, name), runs in zip(names, frames, strict=True):
+        gts = [g for d in runs for g in d[0]]
+        prs = [x for d in runs for x in d[1]]
+        res = score(gts, prs, scale.extent)
+        info = doc["training"][f"w{world_seed}-{steps}-{name}"]
+        out["by_steps"].setdefault(str(steps), {})[name] = {
+            "val_av2_map": res["av2_map"],
+            "val_av2_ap": res["av2_ap"],
+            "final_loss": info["loss"][-1],
+            "epochs": len(info["loss"]),
+            "seconds": info["seconds"],
+        }
+    for row in out["by_steps"].values():
+        m = {k: v["val_av2_map"] or 0.0 for k, v in row.items()}
+        row["room"] = m["oracle"] - m["supervised"]
+        row["teacher_lead"] = m[f"teacher_{TEACHER}"] - m["supervised"]
+    return out
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    lines = [
+        "# Detection budget probe (validation drives)",
+        "",
+        f"`python -m bench.detection_budget`: {VAL_DRIVES} validation drives per world, one "
+        f"seed per model, {doc['minutes']:.1f} min on {doc['workers']} workers.",
+        "",
+        "| world | steps | supervised | oracle | teacher T_{-4:4} | room | teacher lead | "
+        "oracle epochs / final loss |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for w, world in doc["worlds"].items():
+        for steps, row in world["by_steps"].items():
+            o = row["oracle"]
+            lines.append(
+                f"| {w} | {steps} | {row['supervised']['val_av2_map']:.3f} | "
+                f"{o['val_av2_map']:.3f} | {row[f'teacher_{TEACHER}']['val_av2_map']:.3f} | "
+                f"{row['room']:+.3f} | {row['teacher_lead']:+.3f} | "
+                f"{o['epochs']} / {o['final_loss']:.2f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--world-seeds", type=int, nargs="+", default=[7, 8])
+    ap.add_argument("--steps", type=int, nargs="+", default=[480, 960])
+    ap.add_argument("--work", type=Path, default=Path("bench") / "cache" / "detection-budget")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    worlds = {str(w): probe_world(w, args.steps, args.work, args.workers)
+              for w in args.world_seeds}  # fmt: skip
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+        resource.RUSAGE_CHILDREN)  # fmt: skip
+    doc = {"scale": FULL.name, "val_drives": VAL_DRIVES, "workers": args.workers,
+           "minutes": (time.perf_counter() - t0) / 60, "load_1min_end": os.getloadavg()[0],
+           "cpu_seconds": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
+           "worlds": worlds}  # fmt: skip
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(RESULTS / "detection-budget.json", json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(RESULTS / "detection-budget.md", markdown(doc))
+    print(markdown(doc))
+
+
+if __name__ == "__main__":
+    main()
