@@ -15,7 +15,6 @@ drawn. Validation reports KITTI's moderate 3D mAP and Argoverse's mAP
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,9 +40,9 @@ from models.sequence import Sequence as LidarSequence
 from models.training import (
     Progress,
     TrainConfig,
-    epoch_batches,
     optimizer_and_schedule,
     planned_epochs,
+    run_epochs,
     steps_per_epoch,
 )
 
@@ -289,43 +288,21 @@ def train_detector(
     torch.manual_seed(config.seed)
     net = build_network(net_cfg).to(device)
     # the batching only reads ``confidence`` of each frame, which DetectionRef has
-    epochs = planned_epochs(config, data)  # type: ignore[arg-type]
-    total = steps_per_epoch(config, data) * epochs  # type: ignore[arg-type]
+    total = steps_per_epoch(config, data) * planned_epochs(config, data)  # type: ignore[arg-type]
     opt, sched = optimizer_and_schedule(config, net, total)
     ds = DetectionDataset(data, net_cfg, classes, workers=config.search_workers)
-    metrics: dict[str, Any] = {"task": "detection", "loss": [], "epoch_seconds": []}
-    step = 0
-    ckpt = Checkpoint(net_cfg, cmap.to_yaml(), {}, config.model_dump(mode="json"))
-    for epoch in range(epochs):
-        t0 = time.perf_counter()
-        net.train()
-        rng = np.random.default_rng([config.seed, epoch, 1])
-        losses = []
-        for idx in epoch_batches(config, data, epoch):  # type: ignore[arg-type]
-            items = [ds.augmented(int(i), config.augment, rng) for i in idx]
-            inp = collate([p for p, _ in items]).inp.to(device)
-            loss, _ = detection_loss(net(inp), stack_targets([t for _, t in items], device))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            opt.step()
-            sched.step()
-            step += 1
-            losses.append(float(loss.detach()))
-            if progress is not None:
-                progress(epoch, step, total, losses[-1])
-        metrics["loss"].append(float(np.mean(losses)))
-        metrics["epoch_seconds"].append(time.perf_counter() - t0)
-        ckpt = Checkpoint(
-            network=net_cfg,
-            classmap_yaml=cmap.to_yaml(),
-            state_dict={k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
-            train_config=config.model_dump(mode="json"),
-            metrics=dict(metrics),
-            split=split or {"train": [r.to_json() for r in data]},
-            epoch=epoch + 1,
-        )
-        if checkpoint_path is not None and epoch + 1 < epochs:
-            save_checkpoint(checkpoint_path, ckpt)
+
+    def batch_loss(idx: npt.NDArray[np.int64], rng: np.random.Generator) -> torch.Tensor:
+        items = [ds.augmented(int(i), config.augment, rng) for i in idx]
+        inp = collate([p for p, _ in items]).inp.to(device)
+        loss, _ = detection_loss(net(inp), stack_targets([t for _, t in items], device))
+        return loss
+
+    ckpt = run_epochs(
+        config, net, data, batch_loss, opt, sched,  # type: ignore[arg-type]
+        classmap_yaml=cmap.to_yaml(), metrics={"task": "detection"}, split=split,
+        progress=progress, checkpoint_path=checkpoint_path,
+    )  # fmt: skip
     if val:
         gts, preds = _val_frames(net, DetectionDataset(val, net_cfg, classes), device)
         res = evaluate_boxes(gts, preds, classes)

@@ -257,6 +257,73 @@ def optimizer_and_schedule(
     return opt, sched
 
 
+BatchLoss = Callable[[npt.NDArray[np.int64], np.random.Generator], torch.Tensor]
+"""The loss of one batch: its indices into the training data and the epoch's augmentation
+generator; the network is in train mode."""
+
+
+def run_epochs(
+    config: TrainConfig,
+    net: torch.nn.Module,
+    data: list[FrameRef],
+    batch_loss: BatchLoss,
+    opt: torch.optim.Optimizer,
+    sched: torch.optim.lr_scheduler.LRScheduler,
+    *,
+    classmap_yaml: str,
+    metrics: dict[str, Any],
+    split: dict[str, Any] | None = None,
+    start_epoch: int = 0,
+    progress: Progress | None = None,
+    checkpoint_path: str | Path | None = None,
+) -> Checkpoint:
+    """The optimisation loop every trainer shares (segmentation and detection).
+
+    Runs epochs ``start_epoch .. planned_epochs`` of ``epoch_batches``, one optimiser and
+    schedule step per batch, appends each epoch's mean loss and wall seconds to ``metrics``
+    (``"loss"``, ``"epoch_seconds"``), and returns the last epoch's checkpoint (weights,
+    optimiser and schedule state, so a run can resume). With ``checkpoint_path`` every epoch
+    but the last is saved there; the caller saves the last after adding its validation
+    metrics, so a finished file always holds them.
+    """
+    per_epoch = steps_per_epoch(config, data)
+    epochs = planned_epochs(config, data)
+    total = per_epoch * epochs
+    ckpt = Checkpoint(config.network, classmap_yaml, {}, config.model_dump(mode="json"))
+    step = start_epoch * per_epoch
+    for epoch in range(start_epoch, epochs):
+        t0 = time.perf_counter()
+        net.train()
+        rng = np.random.default_rng([config.seed, epoch, 1])
+        losses = []
+        for idx in epoch_batches(config, data, epoch):
+            loss = batch_loss(idx, rng)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            sched.step()
+            step += 1
+            losses.append(float(loss.detach()))
+            if progress is not None:
+                progress(epoch, step, total, losses[-1])
+        metrics["loss"] = [*metrics.get("loss", []), float(np.mean(losses))]
+        metrics["epoch_seconds"] = [*metrics.get("epoch_seconds", []), time.perf_counter() - t0]
+        ckpt = Checkpoint(
+            network=config.network,
+            classmap_yaml=classmap_yaml,
+            state_dict={k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+            train_config=config.model_dump(mode="json"),
+            metrics=dict(metrics),
+            split=split or {"train": [r.to_json() for r in data]},
+            epoch=epoch + 1,
+            optimizer=opt.state_dict(),
+            scheduler=sched.state_dict(),
+        )
+        if checkpoint_path is not None and epoch + 1 < epochs:
+            save_checkpoint(checkpoint_path, ckpt)
+    return ckpt
+
+
 def train(
     config: TrainConfig,
     data: list[FrameRef],
@@ -288,9 +355,7 @@ def train(
     device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     net = build_network(config.network).to(device)
-    per_epoch = steps_per_epoch(config, data)
-    epochs = planned_epochs(config, data)
-    total = per_epoch * epochs
+    total = steps_per_epoch(config, data) * planned_epochs(config, data)
     opt, sched = optimizer_and_schedule(config, net, total)
     metrics: dict[str, Any] = {"loss": [], "epoch_seconds": []}
     start_epoch = 0
@@ -313,49 +378,25 @@ def train(
         pairs = zip(classmap.class_names, weights.tolist(), strict=True)
         metrics["class_weights"] = {n: round(w, 4) for n, w in pairs}
     cw = None if weights is None else torch.from_numpy(weights).to(device)
-    ckpt = Checkpoint(config.network, classmap.to_yaml(), {}, config.model_dump(mode="json"))
-    step = start_epoch * per_epoch
-    for epoch in range(start_epoch, epochs):
-        t0 = time.perf_counter()
-        net.train()
-        rng = np.random.default_rng([config.seed, epoch, 1])
-        losses = []
-        for idx in epoch_batches(config, data, epoch):
-            batch = collate([augment(ds[int(i)], config.augment, rng) for i in idx])
-            assert batch.labels is not None and batch.weights is not None
-            inp = batch.inp.to(device)
-            with _autocast(config, device):
-                logits = net(inp)
-            loss = student_loss(
-                logits.float(),
-                batch.labels.to(device),
-                batch.weights.to(device),
-                lovasz_weight=config.lovasz_weight,
-                class_weights=cw,
-            )
-            opt.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            opt.step()
-            sched.step()
-            step += 1
-            losses.append(float(loss.detach()))
-            if progress is not None:
-                progress(epoch, step, total, losses[-1])
-        metrics["loss"] = [*metrics.get("loss", []), float(np.mean(losses))]
-        metrics["epoch_seconds"] = [*metrics.get("epoch_seconds", []), time.perf_counter() - t0]
-        ckpt = Checkpoint(
-            network=config.network,
-            classmap_yaml=classmap.to_yaml(),
-            state_dict={k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
-            train_config=config.model_dump(mode="json"),
-            metrics=dict(metrics),
-            split=split or {"train": [r.to_json() for r in data]},
-            epoch=epoch + 1,
-            optimizer=opt.state_dict(),
-            scheduler=sched.state_dict(),
+
+    def batch_loss(idx: npt.NDArray[np.int64], rng: np.random.Generator) -> torch.Tensor:
+        batch = collate([augment(ds[int(i)], config.augment, rng) for i in idx])
+        assert batch.labels is not None and batch.weights is not None
+        with _autocast(config, device):
+            logits = net(batch.inp.to(device))
+        return student_loss(
+            logits.float(),
+            batch.labels.to(device),
+            batch.weights.to(device),
+            lovasz_weight=config.lovasz_weight,
+            class_weights=cw,
         )
-        if checkpoint_path is not None and epoch + 1 < epochs:
-            save_checkpoint(checkpoint_path, ckpt)
+
+    ckpt = run_epochs(
+        config, net, data, batch_loss, opt, sched, classmap_yaml=classmap.to_yaml(),
+        metrics=metrics, split=split, start_epoch=start_epoch, progress=progress,
+        checkpoint_path=checkpoint_path,
+    )  # fmt: skip
     if val:
         val_ds = WindowDataset(val, config.network, classmap, workers=config.search_workers)
         res, z, y = evaluate_refs(net, val_ds, device, classmap)
