@@ -67,6 +67,7 @@ from models.synth.generate import generate_dataset
 from models.training import TrainConfig, planned_epochs, steps_per_epoch
 
 RESULTS = Path(__file__).resolve().parent / "results"
+EXPERIMENTS = RESULTS / "experiments"
 THETAS = np.round(np.linspace(0.05, 0.95, 19), 3)
 LAMBDAS = (0.0, 0.05, 0.1, 0.2)  # concordance's candidates, chosen on validation
 METHODS = ("concordance", "ct", "ensemble")
@@ -712,19 +713,30 @@ def markdown(doc: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def experiment(scale: Scale, world_seed: int, steps: int | None) -> tuple[Scale, Path]:
+    """The scale and results folder of a run on ``world_seed`` with ``steps`` per model: the
+    default world and budget keep ``scale`` and ``RESULTS``; another world or budget is an
+    experiment with its own name (so its own cache) under ``RESULTS/experiments``, and the
+    committed default run's results and models stay."""
+    results = RESULTS
+    if world_seed != DEFAULT_WORLD_SEED:
+        scale, results = replace(scale, name=f"{scale.name}-world-{world_seed}"), EXPERIMENTS
+    if steps is not None and steps != scale.steps:
+        scale = replace(scale, name=f"{scale.name}-steps-{steps}", steps=steps)
+        results = EXPERIMENTS
+    return scale, results
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the small version (minutes)")
     ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--workers", type=int, default=2, help="models trained at a time")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="another step budget for every model (an experiment)")  # fmt: skip
     args = ap.parse_args()
-    scale, results = (QUICK if args.quick else FULL), RESULTS
-    if args.world_seed != DEFAULT_WORLD_SEED:
-        # another world: its own name, cache and results folder, so the committed default
-        # world's results and models stay
-        scale = replace(scale, name=f"{scale.name}-world-{args.world_seed}")
-        results = RESULTS / "experiments"
+    scale, results = experiment(QUICK if args.quick else FULL, args.world_seed, args.steps)
     work = args.work or Path("bench") / "cache" / scale.name
     doc = run(scale, work, args.world_seed, args.workers)
     results.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.detection import THETAS, bootstrap, floors, pick, pl_quality
+from bench.detection import (
+    EXPERIMENTS,
+    FULL,
+    RESULTS,
+    THETAS,
+    bootstrap,
+    experiment,
+    floors,
+    pick,
+    pl_quality,
+)
 from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
 from models.sequence import write_sequence
 
@@ -84,3 +94,13 @@ def test_bootstrap_resamples_drives_and_seeds() -> None:
     assert ci["teacher_1"] == ci["supervised"]
     assert ci["concordance_minus_ensemble"] == {"low": 0.0, "high": 0.0}
     assert "2 seed(s) x 2 test drive(s)" in ci["over"]
+
+
+def test_another_world_or_budget_is_an_experiment_with_its_own_name() -> None:
+    assert experiment(FULL, 7, None) == (FULL, RESULTS)
+    assert experiment(FULL, 7, FULL.steps) == (FULL, RESULTS)
+    world, where = experiment(FULL, 8, None)
+    assert (world.name, world.steps, where) == ("detection-world-8", FULL.steps, EXPERIMENTS)
+    both, where = experiment(FULL, 8, 960)
+    assert (both.name, both.steps, where) == ("detection-world-8-steps-960", 960, EXPERIMENTS)
+    assert both.ranges == FULL.ranges and both.seeds == FULL.seeds
