@@ -112,13 +112,14 @@ class Scale:
 
 QUICK = Scale("detection-quick", 2, 1, 1, 20, 12, 16, 256, steps=80, ranges=(1, 2, 3),
               student_past=1)  # fmt: skip
-# Sized from the measured CPU time: 0.4-0.7 s of one core per step
-# (bench/results/detection-probe.json), 1,414 CPU-seconds for the whole 180-step run. At
-# 480 steps (about 53 epochs of the 18 labeled frames, 3 of the students' pseudo-labeled
-# frames) the run needs about 4,000 CPU-seconds: about 35 minutes on 2 idle cores. The
-# 180-step teachers' losses were still falling and a 360-step follow-up lifted their mAP
-# from 0.01-0.10 to 0.13-0.19 (docs/DETECTION.md).
-FULL = Scale("detection", 6, 1, 4, 30, 30, 32, 512, steps=480, ranges=(3, 4, 5),
+# Sized by the budget probe (bench/results/detection-budget.md, validation drives of worlds
+# 7 and 8): at 480 steps every model was under-trained (the supervised model scored 0.12-0.16,
+# the oracle's room was 0.02-0.035, the size of the seed noise); at 960 steps the supervised
+# model reached 0.22 and the room 0.07-0.10, and losses were still falling. 960 steps is the
+# largest budget that fits the 90-minute floor on 2 cores: about 6,000 CPU-seconds, half of
+# it the 14 trainings' second 480 steps. 3 validation drives for the choices and 12 test
+# drives for the intervals (1 and 4 before) cost about 10 minutes of it.
+FULL = Scale("detection", 6, 3, 12, 30, 30, 32, 512, steps=960, ranges=(3, 4, 5),
              student_past=5, seeds=(0, 1), bootstrap=400)  # fmt: skip
 
 
