@@ -101,6 +101,7 @@ def test_another_world_or_budget_is_an_experiment_with_its_own_name() -> None:
     assert experiment(FULL, 7, FULL.steps) == (FULL, RESULTS)
     world, where = experiment(FULL, 8, None)
     assert (world.name, world.steps, where) == ("detection-world-8", FULL.steps, EXPERIMENTS)
-    both, where = experiment(FULL, 8, 960)
-    assert (both.name, both.steps, where) == ("detection-world-8-steps-960", 960, EXPERIMENTS)
+    n = 2 * FULL.steps
+    both, where = experiment(FULL, 8, n)
+    assert (both.name, both.steps, where) == (f"detection-world-8-steps-{n}", n, EXPERIMENTS)
     assert both.ranges == FULL.ranges and both.seeds == FULL.seeds
