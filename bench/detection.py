@@ -1,5 +1,5 @@
-"""``python -m bench.detection [--quick] [--world-seed N]`` (``make bench-detection``): the
-paper's detection protocol on the synthetic world. Results:
+"""``python -m bench.detection [--quick] [--world-seed N] [--steps N]``
+(``make bench-detection``): the paper's detection protocol on the synthetic world. Results:
 ``bench/results/detection[-quick].{json,md,png}``.
 
 Protocol (docs/DETECTION.md, "Benchmark"): the first 10 % of every training drive is
@@ -15,12 +15,12 @@ labeled (``D^l``), the rest pseudo-labeled (``D^u``). Models, all the same detec
 - ``oracle``: ``S_{-p:0}`` on the ground truth of every training frame.
 
 Everything is evaluated once on the test drives (KITTI AP_R40 moderate 3D and BEV,
-Argoverse mAP, ``max_range`` = the grid's extent); theta and lambda are fixed in the scale
-(no choice is made on the test drives; the CT teacher is chosen on the validation drive).
-Pseudo-label precision / recall against theta compares each method's boxes on ``D^u``
-with the ground truth (a pseudo-box is right when it has the class and BEV IoU >= 0.5 with a
-ground-truth box not already matched, strongest first). Intervals: percentile bootstrap over
-test frames (1,000 resamples) of the Argoverse mAP, per model, pooled over seeds.
+Argoverse mAP, ``max_range`` = the grid's extent). Every choice is made on the validation
+drives: theta and lambda of each method by the F1 of its kept pseudo-boxes, the CT teacher
+by its 3D mAP. Pseudo-label precision / recall against theta compares each method's boxes on
+``D^u`` with the ground truth (a pseudo-box is right when it has the class and BEV IoU >= 0.5
+with a ground-truth box not already matched, strongest first). Intervals: a paired
+percentile bootstrap over the test drives and the seeds (``Scale.bootstrap`` draws).
 Throughput: box pseudo-labeling (voxelisation, the three teachers, concordance) of
 windows densified to ``speed_points`` points per scan.
 """
@@ -665,7 +665,7 @@ def markdown(doc: dict[str, Any]) -> str:
              f"{s['extent']:g} m. 1 torch thread per model, 2 CPU cores (1-min "
              f"load {doc['load_1min_start']:.2f} at the start, {doc['load_1min_end']:.2f} at "
              f"the end); {doc['seconds']['total'] / 60:.0f} min in all.", "",
-             "## Choices on the validation drive (never the test drives)", "",
+             "## Choices on the validation drives (never the test drives)", "",
              "Each method pseudo-labels the validation frames; theta (and lambda for "
              "concordance) with the highest F1 of the kept pseudo-boxes against the human "
              "boxes (class right, BEV IoU >= 0.5) is used on D^u and by the student.", "",
