@@ -2,12 +2,13 @@
 benchmark's room and the teachers' lead? A probe on validation drives only
 (``bench/results/detection-budget.json``).
 
-At 480 steps the full detection run's oracle is under-trained (5 epochs) and its room over the
-supervised model is 0.017-0.030 Argoverse mAP, the size of the seed noise, so the gap closure
-and the student ordering change sign from one world to the next. This probe trains, on each
-given world, the supervised student ``S_{-5:0}`` (D^l), the oracle (every training frame) and
-the middle teacher ``T_{-4:4}`` (D^l) at each step budget, with the full run's recipe
-otherwise, and scores them on three validation drives. The test drives are not read.
+At 480 steps (the full detection run's earlier budget) the oracle was under-trained (5 epochs)
+and its room over the supervised model was 0.017-0.030 Argoverse mAP, the size of the seed
+noise, so the gap closure and the student ordering changed sign from one world to the next.
+This probe trains, on each given world, the supervised student ``S_{-5:0}`` (D^l), the
+oracle (every training frame) and the middle teacher ``T_{-4:4}`` (D^l) at each step budget,
+with the full run's recipe otherwise, and scores them on the full run's validation drives.
+The test drives are not read.
 
 What it decides: a budget goes into the full run only if it fits the run's 90-minute floor
 on 2 cores and, on every probed world, the oracle's room and the teacher's lead over the
@@ -32,12 +33,11 @@ from models.atomic import atomic_write_text
 from models.detection_training import box_split
 from models.sequence import find_sequences
 
-VAL_DRIVES = 3  # the full run's one validation drive is drive 0 of these (same bytes)
 TEACHER = 4
 
 
 def probe_world(world_seed: int, budgets: list[int], work: Path, workers: int) -> dict[str, Any]:
-    scale = replace(FULL, val_sequences=VAL_DRIVES)
+    scale = FULL
     data = ensure_data(work / "data", scale, world_seed)
     seqs = find_sequences(data["train"])
     labeled, _, _ = box_split(seqs, scale.labeled_fraction)
@@ -80,8 +80,8 @@ def markdown(doc: dict[str, Any]) -> str:
     lines = [
         "# Detection budget probe (validation drives)",
         "",
-        f"`python -m bench.detection_budget`: {VAL_DRIVES} validation drives per world, one "
-        f"seed per model, {doc['minutes']:.1f} min on {doc['workers']} workers.",
+        f"`python -m bench.detection_budget`: {FULL.val_sequences} validation drives per world, "
+        f"one seed per model, {doc['minutes']:.1f} min on {doc['workers']} workers.",
         "",
         "| world | steps | supervised | oracle | teacher T_{-4:4} | room | teacher lead | "
         "oracle epochs / final loss |",
@@ -112,7 +112,7 @@ def main() -> None:
               for w in args.world_seeds}  # fmt: skip
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
         resource.RUSAGE_CHILDREN)  # fmt: skip
-    doc = {"scale": FULL.name, "val_drives": VAL_DRIVES, "workers": args.workers,
+    doc = {"scale": FULL.name, "val_drives": FULL.val_sequences, "workers": args.workers,
            "minutes": (time.perf_counter() - t0) / 60, "load_1min_end": os.getloadavg()[0],
            "cpu_seconds": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
            "worlds": worlds}  # fmt: skip
