@@ -17,7 +17,9 @@ labeled (``D^l``), the rest pseudo-labeled (``D^u``). Models, all the same detec
 Everything is evaluated once on the test drives (KITTI AP_R40 moderate 3D and BEV,
 Argoverse mAP, ``max_range`` = the grid's extent). Every choice is made on the validation
 drives: theta and lambda of each method by the F1 of its kept pseudo-boxes, the CT teacher
-by its 3D mAP. Pseudo-label precision / recall against theta compares each method's boxes on
+by its 3D mAP, and the students' background weight in pseudo-labeled frames
+(``Scale.background_weights``) by the validation mAP of a concordance student trained with
+each. Pseudo-label precision / recall against theta compares each method's boxes on
 ``D^u`` with the ground truth (a pseudo-box is right when it has the class and BEV IoU >= 0.5
 with a ground-truth box not already matched, strongest first). Intervals: a paired
 percentile bootstrap over the test drives and the seeds (``Scale.bootstrap`` draws).
@@ -106,19 +108,24 @@ class Scale:
     # sees D^l in 1 batch of 10 while the supervised model sees nothing else, and the few
     # right pseudo-boxes cannot make up for it (docs/DETECTION.md).
     student_labeled_fraction: float | None = 0.5
+    # Candidates for the students' background weight in pseudo-labeled frames, where the
+    # objects no teacher kept (most of them: kept pseudo-boxes recall about 15 %) are
+    # background in the target; chosen on validation, ties to the larger weight.
+    background_weights: tuple[float, ...] = (1.0, 0.3, 0.1, 0.0)
     # the segmentation benchmark's world: diverse drives, 30 % dropout (bench.world)
     synth: dict[str, Any] = field(default_factory=lambda: dict(WORLD))
 
 
 QUICK = Scale("detection-quick", 2, 1, 1, 20, 12, 16, 256, steps=80, ranges=(1, 2, 3),
-              student_past=1)  # fmt: skip
+              student_past=1, background_weights=(1.0, 0.1))  # fmt: skip
 # Sized by the budget probe (bench/results/detection-budget.md, validation drives of worlds
 # 7 and 8): at 480 steps every model was under-trained (the supervised model scored 0.12-0.16,
 # the oracle's room was 0.02-0.035, the size of the seed noise); at 960 steps the supervised
 # model reached 0.22 and the room 0.07-0.10, and losses were still falling. 960 steps is the
 # largest budget that fits the 90-minute floor on 2 cores: about 6,000 CPU-seconds, half of
 # it the 14 trainings' second 480 steps. 3 validation drives for the choices and 12 test
-# drives for the intervals (1 and 4 before) cost about 10 minutes of it.
+# drives for the intervals (1 and 4 before) cost about 10 minutes of it; the four students of
+# the background-weight choice about 14 more.
 FULL = Scale("detection", 6, 3, 12, 30, 30, 32, 512, steps=960, ranges=(3, 4, 5),
              student_past=5, seeds=(0, 1), bootstrap=400)  # fmt: skip
 
@@ -136,10 +143,12 @@ def network(scale: Scale, past: int, future: int) -> NetworkConfig:
 
 
 def train_config(
-    scale: Scale, past: int, future: int, seed: int, student: bool = False
-) -> TrainConfig:
+    scale: Scale, past: int, future: int, seed: int, student: bool = False,
+    background: float = 1.0,
+) -> TrainConfig:  # fmt: skip
     """A model's config: ``scale.steps`` optimisation steps (whole epochs, the product's
-    rule); a ``student`` draws ``scale.student_labeled_fraction`` of every batch from D^l."""
+    rule); a ``student`` draws ``scale.student_labeled_fraction`` of every batch from D^l and
+    weighs the background of its pseudo-labeled frames by ``background``."""
     return TrainConfig(
         network=network(scale, past, future),
         steps=scale.steps,
@@ -149,6 +158,7 @@ def train_config(
         device="cpu",
         calibrate=False,
         labeled_fraction_per_batch=scale.student_labeled_fraction if student else None,
+        pseudo_background_weight=background if student else 1.0,
     )
 
 
@@ -178,19 +188,21 @@ Frames = tuple[list[BoxArrays], list[BoxArrays]]
 
 @dataclass(frozen=True)
 class Job:
-    """One model to train (in a worker process), save and evaluate on the test drives."""
+    """One model to train (in a worker process), save and evaluate on the test drives
+    (``test``; ``None`` for a model that only informs a choice: it never sees them)."""
 
     name: str
     cfg: TrainConfig
     refs: list[DetectionRef]
     work: Path
-    test: Path
+    test: Path | None
     val: list[DetectionRef] | None = None
 
 
 def fit(job: Job) -> tuple[dict[str, Any], list[Frames]]:
     """Train, save ``work/models/NAME.pt`` and predict the test drives; returns the
-    training record (seconds, steps, loss per epoch, load) and the test frames."""
+    training record (seconds, steps, loss per epoch, load, validation mAP with ``val``) and
+    the test frames (none without ``test``)."""
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     ckpt = train_detector(job.cfg, job.refs, val=job.val)
@@ -198,9 +210,10 @@ def fit(job: Job) -> tuple[dict[str, Any], list[Frames]]:
     seconds = time.perf_counter() - t0
     steps = steps_per_epoch(job.cfg, job.refs) * planned_epochs(job.cfg, job.refs)  # type: ignore[arg-type]
     t1 = time.perf_counter()
-    frames = predict_frames(DetectionPredictor(ckpt, "cpu"), job.test)
+    frames = [] if job.test is None else predict_frames(DetectionPredictor(ckpt, "cpu"), job.test)
     info = {"seconds": seconds, "steps": steps, "frames": len(job.refs),
             "seconds_per_step": seconds / steps, "loss": ckpt.metrics["loss"],
+            "val_map_av2": ckpt.metrics.get("val_map_av2"),
             "test_seconds": time.perf_counter() - t1, "load_1min": os.getloadavg()[0]}  # fmt: skip
     print(f"[bench] trained {job.name} on {len(job.refs)} frames, {steps} steps in "
           f"{seconds:.0f}s (load {info['load_1min']:.2f})", flush=True)  # fmt: skip
@@ -423,6 +436,12 @@ def choose_on_validation(
     return out
 
 
+def pick_background(val_map: dict[float, float | None]) -> float:
+    """The background weight with the highest validation mAP (``None`` counts as 0); ties go
+    to the larger weight, the recipe of human-labeled frames."""
+    return max(val_map, key=lambda w: (val_map[w] or 0.0, w))
+
+
 def _one(b: Box3D) -> Boxes:
     return _many([b])
 
@@ -539,23 +558,42 @@ def run(
         doc["pseudo_labels"][m] = q
     doc["ct_teacher"] = scale.ranges[choice["ct_teacher"]]
     gt_all = [DetectionRef(s.root, i) for s in train_seqs for i in range(len(s))]
+
+    def student_refs(method: str) -> list[DetectionRef]:
+        theta = choice[method]["theta"]
+        return labeled + [
+            DetectionRef(root, i, work / "pl" / method / "sequences" / Sequence(root).name
+                         / "boxes" / f"{Sequence(root).frame_names[i]}.txt", theta)
+            for root, idx in unlabeled.items() for i in idx
+        ]  # fmt: skip
+
+    t0 = time.perf_counter()
+    seed0 = scale.seeds[0]
+    bg_jobs = [
+        Job(f"choice-background-{w:g}",
+            train_config(scale, p, 0, seed0, student=True, background=w),
+            student_refs("concordance"), work, None, val)
+        for w in scale.background_weights
+    ]  # fmt: skip
+    fit_all(bg_jobs, workers, doc)
+    val_map = {w: doc["training"][j.name]["val_map_av2"]
+               for w, j in zip(scale.background_weights, bg_jobs, strict=True)}  # fmt: skip
+    background = pick_background(val_map)
+    choice["pseudo_background_weight"] = {
+        "chosen": background, "val_map_av2": {f"{w:g}": v for w, v in val_map.items()},
+        "by": f"student_concordance, seed {seed0}"}  # fmt: skip
+    doc["seconds"]["choice_of_background"] = time.perf_counter() - t0
     jobs, kinds = [], []
     for seed in scale.seeds:
         jobs.append(Job(f"supervised-s{seed}", train_config(scale, p, 0, seed),
                         labeled, work, test))  # fmt: skip
         kinds.append("supervised")
         for method in METHODS:
-            theta = choice[method]["theta"]
-            refs = labeled + [
-                DetectionRef(root, i, work / "pl" / method / "sequences" / Sequence(root).name
-                             / "boxes" / f"{Sequence(root).frame_names[i]}.txt", theta)
-                for root, idx in unlabeled.items() for i in idx
-            ]  # fmt: skip
             jobs.append(
                 Job(
                     f"student-{method}-s{seed}",
-                    train_config(scale, p, 0, seed, student=True),
-                    refs,
+                    train_config(scale, p, 0, seed, student=True, background=background),
+                    student_refs(method),
                     work,
                     test,
                 )
@@ -675,7 +713,12 @@ def markdown(doc: dict[str, Any]) -> str:
         c = ch[m]
         lines.append(f"| {m} | {c['theta']:.2f} | {c['lambda']:g} | {c['precision']:.3f} | "
                      f"{c['recall']:.3f} | {c['f1']:.3f} |")  # fmt: skip
+    bg = ch["pseudo_background_weight"]
+    tried = ", ".join(f"{w}: {'-' if v is None else f'{v:.3f}'}"
+                      for w, v in bg["val_map_av2"].items())  # fmt: skip
     lines += ["", f"CT teacher (best validation KITTI 3D mAP): T{doc['ct_teacher']}.", "",
+              f"Background weight of the students' pseudo-labeled frames: {bg['chosen']:g} "
+              f"(validation Argoverse mAP of {bg['by']} with each: {tried}).", "",
               "## AP on the test drives", "",
               "| model | Argoverse mAP | 95 % CI (drives x seeds) | KITTI 3D mod | "
               "KITTI BEV mod |", "| --- | --- | --- | --- | --- |"]  # fmt: skip

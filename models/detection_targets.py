@@ -17,7 +17,10 @@ The grid is the backbone's: cell ``(iy, ix)`` covers ``x in [-extent + ix * cell
   its heatmap peak and regression are weighted by it;
 - **don't care** ``(G, G)``: cells whose centre lies in the footprint (grown by half a
   cell) of a box the concordance did not keep (``c < theta``), or that hold such a box's
-  centre; their heatmap loss is masked, except at the peaks of kept boxes.
+  centre; their heatmap loss is masked, except at the peaks of kept boxes. Every other cell
+  has care ``background`` (1 for human boxes; less in a pseudo-labeled frame, where an
+  object no teacher found is background in the target, so that its negative loss weighs
+  less).
 
 Class ids are ``0 .. K-1`` here (the network's classes without the ignore id).
 """
@@ -130,9 +133,13 @@ def box_targets(
     num_classes: int,
     dont_care: BoxSet | None = None,
     min_radius: int = MIN_RADIUS,
+    background: float = 1.0,
 ) -> Targets:
     """Targets of one reference scan (module docstring). ``points``: (N, >=3) of ``X_0``;
-    ``num_classes``: K heatmap channels; ``dont_care``: the clusters not kept, or None."""
+    ``num_classes``: K heatmap channels; ``dont_care``: the clusters not kept, or None;
+    ``background``: the care of every cell outside them, in [0, 1]."""
+    if not 0.0 <= background <= 1.0:
+        raise DataError("background", f"must lie in [0, 1], got {background}")
     G = cfg.grid
     if len(boxes) and (boxes.label.min() < 0 or boxes.label.max() >= num_classes):
         raise DataError("boxes.label", f"class ids must lie in [0, {num_classes - 1}]")
@@ -167,10 +174,10 @@ def box_targets(
         heat[b.label, iy, ix] = 1.0
         peak_w[b.label, iy, ix] = b.weight
 
-    care = np.ones((G, G), dtype=np.float32)
+    care = np.full((G, G), background, dtype=np.float32)
     if dont_care is not None and len(dont_care):
         care[_footprint_cells(dont_care, cfg)] = 0.0
-        care[iy, ix] = 1.0
+        care[iy, ix] = background  # a kept box's peak is never don't care
     reg = np.zeros((len(b), REG_CHANNELS), dtype=np.float32)
     if len(b):
         reg[:, 0] = pos[:, 0] - ix

@@ -4,7 +4,8 @@ Frames are :class:`DetectionRef`: a scan of a sequence and the box file that sup
 either the sequence's own ``boxes/NNNNNN.txt`` (human boxes, ``c = 1``) or a pseudo-label
 box file whose ``score`` is the concordance confidence ``c``; there, boxes with
 ``c < theta`` are the clusters the concordance did not keep, and become don't-care regions
-(:mod:`models.detection_targets`). Only the reference frame's boxes are targets.
+(:mod:`models.detection_targets`), and the rest of the frame's background weighs
+``TrainConfig.pseudo_background_weight``. Only the reference frame's boxes are targets.
 
 The loop is the segmentation loop's shape (Adam, cosine decay, seeds, a checkpoint whose
 class map lists the box classes) with its augmentation (``TrainConfig.augment``: rotation
@@ -156,8 +157,10 @@ class DetectionDataset:
         cfg: NetworkConfig,
         classes: Sequence[str] = CLASSES,
         workers: int = 1,
+        pseudo_background: float = 1.0,
     ) -> None:
         self.refs, self.cfg, self.classes, self.workers = refs, cfg, tuple(classes), workers
+        self.pseudo_background = pseudo_background
         self._sequences: dict[Path, LidarSequence] = {}
         self._cache: dict[int, tuple[Prepared, BoxSet, BoxSet | None]] = {}
 
@@ -196,7 +199,7 @@ class DetectionDataset:
     def __getitem__(self, i: int) -> tuple[Prepared, Targets]:
         """Frame ``i`` as it is (no augmentation) and its targets."""
         prep, b, dc = self.scene(i)
-        return prep, self.targets(prep, b, dc)
+        return prep, self.targets(i, prep, b, dc)
 
     def augmented(
         self, i: int, aug: AugmentConfig, rng: np.random.Generator
@@ -205,10 +208,15 @@ class DetectionDataset:
         moved with the points, and the targets of the moved scene."""
         prep, b, dc = self.scene(i)
         prep, rot = augment_with_transform(prep, aug, rng)
-        return prep, self.targets(prep, moved(b, rot), None if dc is None else moved(dc, rot))
+        return prep, self.targets(i, prep, moved(b, rot), None if dc is None else moved(dc, rot))
 
-    def targets(self, prep: Prepared, b: BoxSet, dont_care: BoxSet | None) -> Targets:
-        return box_targets(b, prep.points, self.cfg.backbone, len(self.classes), dont_care)
+    def targets(self, i: int, prep: Prepared, b: BoxSet, dont_care: BoxSet | None) -> Targets:
+        """Targets of frame ``i`` (its kind decides the background's weight) on ``prep``."""
+        pseudo = self.refs[i].theta is not None
+        return box_targets(
+            b, prep.points, self.cfg.backbone, len(self.classes), dont_care,
+            background=self.pseudo_background if pseudo else 1.0,
+        )  # fmt: skip
 
 
 def moved(b: BoxSet, rot: npt.NDArray[np.float32]) -> BoxSet:
@@ -290,7 +298,9 @@ def train_detector(
     # the batching only reads ``confidence`` of each frame, which DetectionRef has
     total = steps_per_epoch(config, data) * planned_epochs(config, data)  # type: ignore[arg-type]
     opt, sched = optimizer_and_schedule(config, net, total)
-    ds = DetectionDataset(data, net_cfg, classes, workers=config.search_workers)
+    ds = DetectionDataset(
+        data, net_cfg, classes, config.search_workers, config.pseudo_background_weight
+    )
 
     def batch_loss(idx: npt.NDArray[np.int64], rng: np.random.Generator) -> torch.Tensor:
         items = [ds.augmented(int(i), config.augment, rng) for i in idx]

@@ -83,6 +83,15 @@ class TrainConfig(BaseModel):
         "without a confidence file), oversampled; None: plain shuffling of all frames.",
     )
 
+    pseudo_background_weight: float = Field(
+        1.0,
+        ge=0,
+        le=1,
+        description="Detection: weight of the heatmap's background loss in pseudo-labeled "
+        "frames, where an object no teacher kept reads as background; 1: as in human-labeled "
+        "frames.",
+    )
+
     @model_validator(mode="after")
     def _mixing_needs_two_per_batch(self) -> TrainConfig:
         if self.labeled_fraction_per_batch is not None and self.batch_size < 2:

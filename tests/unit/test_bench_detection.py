@@ -16,6 +16,7 @@ from bench.detection import (
     experiment,
     floors,
     pick,
+    pick_background,
     pl_quality,
 )
 from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
@@ -71,6 +72,12 @@ def test_the_validation_choice_takes_the_best_f1_lowest_theta_then_lambda() -> N
     assert pick({0.0: flat, 0.1: better, 0.2: better}) == (0.1, 3)
     nothing = {"precision": [float("nan")] * n, "recall": [0.0] * n}
     assert pick({0.05: nothing, 0.0: nothing}) == (0.0, 0)  # all F1 0: the lowest of both
+
+
+def test_the_background_weight_is_the_best_on_validation_ties_to_the_larger() -> None:
+    assert pick_background({1.0: 0.20, 0.3: 0.24, 0.1: 0.22, 0.0: None}) == 0.3
+    assert pick_background({1.0: 0.20, 0.3: 0.20, 0.1: 0.19}) == 1.0
+    assert pick_background({1.0: None, 0.1: None}) == 1.0  # nothing scored: the plain recipe
 
 
 def test_bootstrap_resamples_drives_and_seeds() -> None:

@@ -109,6 +109,38 @@ def test_dont_care_regions_mask_the_heatmap_but_not_kept_peaks() -> None:
     assert 0 < (t.care == 0).sum() < G * G / 10
 
 
+def test_a_pseudo_labeled_frames_background_weighs_less() -> None:
+    from pathlib import Path
+
+    from models.detection_training import DetectionDataset, DetectionRef
+    from models.errors import DataError
+
+    pts = surface_points(SCENE, 200, np.random.default_rng(5))
+    n = len(pts)
+    w = Window(0, pts, np.zeros(n, np.int16), np.zeros(n, np.int32), None, np.zeros(n, bool))
+    prep = prepare_window(w, CFG)
+    dropped = boxes((0.0, 8.0, -0.9, 4.0, 2.0, 1.5, 0.0, 0, 0.2))
+    human, pseudo = DetectionRef(Path("s"), 0), DetectionRef(Path("s"), 0, Path("pl.txt"), 0.5)
+    ds = DetectionDataset([human, pseudo], CFG, ("Car", "Pedestrian"), pseudo_background=0.25)
+    t_human, t_pseudo = ds.targets(0, prep, SCENE, dropped), ds.targets(1, prep, SCENE, dropped)
+    cy, cx = int((8.0 + 16) / 0.5), int(16 / 0.5)
+    assert t_human.care[2, 2] == 1.0 and t_pseudo.care[2, 2] == 0.25
+    assert t_human.care[cy, cx] == t_pseudo.care[cy, cx] == 0.0  # don't care stays 0
+    np.testing.assert_array_equal(t_human.heatmap, t_pseudo.heatmap)
+    # a false positive on the background costs a quarter as much in the pseudo-labeled frame
+    G = BB.grid
+    costs = []
+    for t in (t_human, t_pseudo):
+        st = stack_targets([t])
+        good = _perfect_outputs(st, G)
+        fp = {k: v.clone() for k, v in good.items()}
+        fp["heatmap"][0, 0, 2, 2] = 8.0
+        costs.append(float(detection_loss(fp, st)[0]) - float(detection_loss(good, st)[0]))
+    assert costs[1] == pytest.approx(0.25 * costs[0], rel=1e-3)
+    with pytest.raises(DataError, match="background"):
+        box_targets(SCENE, pts, BB, 2, background=1.5)
+
+
 # ---------------------------------------------------------------------------- loss
 def _perfect_outputs(t_stack: dict[str, torch.Tensor], G: int) -> dict[str, torch.Tensor]:
     y = t_stack["heatmap"].clamp(1e-4, 1 - 1e-4)
