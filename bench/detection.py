@@ -66,7 +66,7 @@ from models.networks.config import BackboneConfig, EncoderConfig, NetworkConfig
 from models.sequence import Sequence, Window, find_sequences
 from models.synth.config import SynthConfig
 from models.synth.generate import generate_dataset
-from models.training import TrainConfig, planned_epochs, steps_per_epoch
+from models.training import TrainConfig, planned_steps
 
 RESULTS = Path(__file__).resolve().parent / "results"
 EXPERIMENTS = RESULTS / "experiments"
@@ -208,7 +208,7 @@ def fit(job: Job) -> tuple[dict[str, Any], list[Frames]]:
     ckpt = train_detector(job.cfg, job.refs, val=job.val)
     save_checkpoint(job.work / "models" / f"{job.name}.pt", ckpt)
     seconds = time.perf_counter() - t0
-    steps = steps_per_epoch(job.cfg, job.refs) * planned_epochs(job.cfg, job.refs)  # type: ignore[arg-type]
+    steps = planned_steps(job.cfg, job.refs)  # type: ignore[arg-type]
     t1 = time.perf_counter()
     frames = [] if job.test is None else predict_frames(DetectionPredictor(ckpt, "cpu"), job.test)
     info = {"seconds": seconds, "steps": steps, "frames": len(job.refs),

@@ -37,7 +37,7 @@ TEACHER = 4
 
 
 def probe_world(world_seed: int, budgets: list[int], work: Path, workers: int) -> dict[str, Any]:
-    scale = FULL
+    scale = FULL  # the full run's drives and sizes, at each probed budget
     data = ensure_data(work / "data", scale, world_seed)
     seqs = find_sequences(data["train"])
     labeled, _, _ = box_split(seqs, scale.labeled_fraction)

@@ -42,9 +42,8 @@ from models.training import (
     Progress,
     TrainConfig,
     optimizer_and_schedule,
-    planned_epochs,
+    planned_steps,
     run_epochs,
-    steps_per_epoch,
 )
 
 DETECTION_NETWORK = "concord_det"
@@ -296,7 +295,7 @@ def train_detector(
     torch.manual_seed(config.seed)
     net = build_network(net_cfg).to(device)
     # the batching only reads ``confidence`` of each frame, which DetectionRef has
-    total = steps_per_epoch(config, data) * planned_epochs(config, data)  # type: ignore[arg-type]
+    total = planned_steps(config, data)  # type: ignore[arg-type]
     opt, sched = optimizer_and_schedule(config, net, total)
     ds = DetectionDataset(
         data, net_cfg, classes, config.search_workers, config.pseudo_background_weight

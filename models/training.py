@@ -183,6 +183,11 @@ def planned_epochs(config: TrainConfig, data: list[FrameRef]) -> int:
     return epochs_for_steps(config, data, config.steps)
 
 
+def planned_steps(config: TrainConfig, data: list[FrameRef]) -> int:
+    """Optimisation steps a run of ``config`` on ``data`` takes (whole epochs)."""
+    return steps_per_epoch(config, data) * planned_epochs(config, data)
+
+
 def with_window(cfg: TrainConfig, past: int, future: int, **over: Any) -> TrainConfig:
     """Copy of ``cfg`` with the network window set (the same encoder and backbone) and any
     top-level fields of ``over`` that are not ``None`` replaced."""
@@ -364,7 +369,7 @@ def train(
     device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     net = build_network(config.network).to(device)
-    total = steps_per_epoch(config, data) * planned_epochs(config, data)
+    total = planned_steps(config, data)
     opt, sched = optimizer_and_schedule(config, net, total)
     metrics: dict[str, Any] = {"loss": [], "epoch_seconds": []}
     start_epoch = 0
