@@ -50,7 +50,7 @@ import torch
 from bench.world import DEFAULT_WORLD_SEED, WORLD
 from models.atomic import atomic_write_bytes, atomic_write_text
 from models.box_concordance import Boxes, box_iou
-from models.box_metrics import evaluate_boxes
+from models.box_metrics import argoverse_ap, evaluate_boxes
 from models.checkpoint import save_checkpoint
 from models.detection_inference import (
     DetectionPredictor,
@@ -73,6 +73,7 @@ EXPERIMENTS = RESULTS / "experiments"
 THETAS = np.round(np.linspace(0.05, 0.95, 19), 3)
 LAMBDAS = (0.0, 0.05, 0.1, 0.2)  # concordance's candidates, chosen on validation
 METHODS = ("concordance", "ct", "ensemble")
+VEHICLES = ("Car", "Truck")
 
 J = TypeVar("J")
 R = TypeVar("R")
@@ -255,10 +256,18 @@ def predict_frames(pred: DetectionPredictor, data: Path) -> list[Frames]:
     return out
 
 
+def as_vehicles(frames: list[BoxArrays]) -> list[BoxArrays]:
+    """The frames with car and truck boxes as one class, ``Vehicle``: Argoverse's vehicle
+    category, whose AP is the paper's detection headline (other boxes keep their type)."""
+    return [replace(f, type=["Vehicle" if t in VEHICLES else t for t in f.type]) for f in frames]
+
+
 def score(gts: list[BoxArrays], prs: list[BoxArrays], extent: float) -> dict[str, Any]:
     res = evaluate_boxes(gts, prs, max_range=extent)
+    vehicle = argoverse_ap(as_vehicles(gts), as_vehicles(prs), ("Vehicle",), max_range=extent)
     return {
         "av2_map": res["argoverse"]["map"],
+        "av2_vehicle_ap": vehicle["map"],
         "kitti_3d_moderate": res["kitti"]["map"]["3d"]["moderate"],
         "kitti_bev_moderate": res["kitti"]["map"]["bev"]["moderate"],
         "av2_ap": res["argoverse"]["ap"],
@@ -273,8 +282,6 @@ def pooled_map(
     extent: float,
 ) -> float:
     """Mean over the drawn seeds of the Argoverse mAP over the drawn drives' frames."""
-    from models.box_metrics import argoverse_ap
-
     vals = []
     for s_ in seeds:
         gts = [g for d in drives for g in runs[s_][d][0]]
@@ -613,9 +620,9 @@ def run(
         doc["ap"][name] = score(gts, prs, scale.extent)
     doc["ci"] = bootstrap(per_model, scale.extent, scale.bootstrap)
     doc["seconds"]["scoring"] = time.perf_counter() - t0
-    ap = {k: v["av2_map"] or 0.0 for k, v in doc["ap"].items()}
-    room = ap["oracle"] - ap["supervised"]
-    doc["gap_closure"] = (ap["student_concordance"] - ap["supervised"]) / room if room else None
+    doc["gap_closure"] = gap_closure({k: v["av2_map"] for k, v in doc["ap"].items()})
+    # reported beside the floor's mAP, never chosen by: the paper's 0.63 divides vehicle AP
+    doc["gap_closure_vehicle"] = gap_closure({k: v["av2_vehicle_ap"] for k, v in doc["ap"].items()})
     doc["throughput"] = throughput(teachers, test, scale.speed_points, choice[
         "concordance"]["lambda"], choice["concordance"]["theta"])  # fmt: skip
     doc["floors"] = floors(doc)
@@ -626,6 +633,14 @@ def run(
         resource.RUSAGE_CHILDREN)  # fmt: skip
     doc["cpu_seconds"] = me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
     return doc
+
+
+def gap_closure(score: dict[str, float | None]) -> float | None:
+    """``(student_concordance - supervised) / (oracle - supervised)`` of the models' ``score``
+    (``None`` counts as 0); ``None`` when the oracle does not lead the supervised model."""
+    s = {k: v or 0.0 for k, v in score.items()}
+    room = s["oracle"] - s["supervised"]
+    return (s["student_concordance"] - s["supervised"]) / room if room else None
 
 
 def floors(doc: dict[str, Any]) -> dict[str, Any]:
@@ -720,8 +735,8 @@ def markdown(doc: dict[str, Any]) -> str:
               f"Background weight of the students' pseudo-labeled frames: {bg['chosen']:g} "
               f"(validation Argoverse mAP of {bg['by']} with each: {tried}).", "",
               "## AP on the test drives", "",
-              "| model | Argoverse mAP | 95 % CI (drives x seeds) | KITTI 3D mod | "
-              "KITTI BEV mod |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
+              "| model | Argoverse mAP | 95 % CI (drives x seeds) | vehicle AP | KITTI 3D mod "
+              "| KITTI BEV mod |", "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
 
     def f(x: float | None) -> str:
         return "-" if x is None else f"{x:.3f}"
@@ -729,13 +744,15 @@ def markdown(doc: dict[str, Any]) -> str:
     for name, v in doc["ap"].items():
         ci = doc["ci"][name]
         lines.append(f"| {name} | {f(v['av2_map'])} | {f(ci['low'])} - {f(ci['high'])} | "
+                     f"{f(v.get('av2_vehicle_ap'))} | "
                      f"{f(v['kitti_3d_moderate'])} | {f(v['kitti_bev_moderate'])} |")  # fmt: skip
     gc = doc["gap_closure"]
     gci = doc["ci"]["gap_closure"]
     tp = doc["throughput"]
     lines += ["", f"Intervals: {doc['ci']['over']}, {doc['ci']['draws']} paired draws.", "",
-              f"Gap closure (Argoverse mAP): {f(gc)} (95 % CI {f(gci['low'])} - "
-              f"{f(gci['high'])}; paper: 0.63).", ""]  # fmt: skip
+              f"Gap closure (Argoverse mAP, the floor's): {f(gc)} (95 % CI {f(gci['low'])} - "
+              f"{f(gci['high'])}). Of the Argoverse vehicle AP (cars and trucks as one class, "
+              f"the paper's 0.63): {f(doc.get('gap_closure_vehicle'))}.", ""]  # fmt: skip
     for key in ("concordance_minus_ensemble", "ensemble_minus_supervised",
                 "concordance_minus_ct"):  # fmt: skip
         d = doc["ci"][key]

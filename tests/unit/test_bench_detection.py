@@ -15,9 +15,11 @@ from bench.detection import (
     bootstrap,
     experiment,
     floors,
+    gap_closure,
     pick,
     pick_background,
     pl_quality,
+    score,
 )
 from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
 from models.sequence import write_sequence
@@ -72,6 +74,23 @@ def test_the_validation_choice_takes_the_best_f1_lowest_theta_then_lambda() -> N
     assert pick({0.0: flat, 0.1: better, 0.2: better}) == (0.1, 3)
     nothing = {"precision": [float("nan")] * n, "recall": [0.0] * n}
     assert pick({0.05: nothing, 0.0: nothing}) == (0.0, 0)  # all F1 0: the lowest of both
+
+
+def test_vehicle_ap_counts_a_car_found_as_a_truck() -> None:
+    car = Box3D("Car", (5.0, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0)
+    walker = Box3D("Pedestrian", (-4.0, 2.0, -0.9), (0.6, 0.6, 1.7), 0.0)
+    as_truck = Box3D("Truck", (5.0, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.9)
+    got = score([boxes_to_arrays([car, walker])], [boxes_to_arrays([as_truck])], 32.0)
+    assert got["av2_vehicle_ap"] == pytest.approx(1.0)  # one vehicle class: found
+    assert got["av2_ap"]["Car"] == 0.0 and got["av2_ap"]["Pedestrian"] == 0.0
+    assert got["av2_map"] == 0.0  # mean over the classes with ground truth, all missed
+
+
+def test_gap_closure_of_the_pooled_scores() -> None:
+    ap = {"supervised": 0.2, "oracle": 0.3, "student_concordance": 0.26}
+    assert gap_closure(ap) == pytest.approx(0.6)
+    assert gap_closure({**ap, "oracle": 0.2}) is None  # no room
+    assert gap_closure({**ap, "supervised": None}) == pytest.approx(0.26 / 0.3)
 
 
 def test_the_background_weight_is_the_best_on_validation_ties_to_the_larger() -> None:
