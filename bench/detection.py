@@ -17,9 +17,10 @@ labeled (``D^l``), the rest pseudo-labeled (``D^u``). Models, all the same detec
 Everything is evaluated once on the test drives (KITTI AP_R40 moderate 3D and BEV,
 Argoverse mAP, ``max_range`` = the grid's extent). Every choice is made on the validation
 drives: theta and lambda of each method by the F1 of its kept pseudo-boxes, the CT teacher
-by its 3D mAP, and the students' background weight in pseudo-labeled frames
-(``Scale.background_weights``) by the validation mAP of a concordance student trained with
-each. Pseudo-label precision / recall against theta compares each method's boxes on
+by its 3D mAP, and, where ``Scale.background_weights`` holds several, the students'
+background weight in pseudo-labeled frames by the validation mAP of a concordance student
+trained with each (the full run's one weight was chosen so by ``bench.detection_background``).
+Pseudo-label precision / recall against theta compares each method's boxes on
 ``D^u`` with the ground truth (a pseudo-box is right when it has the class and BEV IoU >= 0.5
 with a ground-truth box not already matched, strongest first). Intervals: a paired
 percentile bootstrap over the test drives and the seeds (``Scale.bootstrap`` draws).
@@ -109,10 +110,12 @@ class Scale:
     # sees D^l in 1 batch of 10 while the supervised model sees nothing else, and the few
     # right pseudo-boxes cannot make up for it (docs/DETECTION.md).
     student_labeled_fraction: float | None = 0.5
-    # Candidates for the students' background weight in pseudo-labeled frames, where the
-    # objects no teacher kept (most of them: kept pseudo-boxes recall about 15 %) are
-    # background in the target; chosen on validation, ties to the larger weight.
-    background_weights: tuple[float, ...] = (1.0, 0.3, 0.1, 0.0)
+    # The students' background weight in pseudo-labeled frames, where the objects no teacher
+    # kept (most of them: kept pseudo-boxes recall about 15 %) are background in the target.
+    # Several candidates: chosen in the run on validation, ties to the larger weight. The full
+    # run keeps 1: of 1, 0.3, 0.1 and 0, 1 scored best on world 7's validation drives
+    # (bench/results/detection-background.md), and the choice would cost about 15 minutes.
+    background_weights: tuple[float, ...] = (1.0,)
     # the segmentation benchmark's world: diverse drives, 30 % dropout (bench.world)
     synth: dict[str, Any] = field(default_factory=lambda: dict(WORLD))
 
@@ -125,8 +128,7 @@ QUICK = Scale("detection-quick", 2, 1, 1, 20, 12, 16, 256, steps=80, ranges=(1, 
 # model reached 0.22 and the room 0.07-0.10, and losses were still falling. 960 steps is the
 # largest budget that fits the 90-minute floor on 2 cores: about 6,000 CPU-seconds, half of
 # it the 14 trainings' second 480 steps. 3 validation drives for the choices and 12 test
-# drives for the intervals (1 and 4 before) cost about 10 minutes of it; the four students of
-# the background-weight choice about 14 more.
+# drives for the intervals (1 and 4 before) cost about 10 minutes of it.
 FULL = Scale("detection", 6, 3, 12, 30, 30, 32, 512, steps=960, ranges=(3, 4, 5),
              student_past=5, seeds=(0, 1), bootstrap=400)  # fmt: skip
 
@@ -510,6 +512,57 @@ def pseudo_label_job(
     return man, q
 
 
+def teacher_jobs(
+    scale: Scale, labeled: list[DetectionRef], work: Path, test: Path | None,
+    val: list[DetectionRef],
+) -> list[Job]:  # fmt: skip
+    """The teachers on D^l: ``T_{-n:n}`` of every range (seed 1), then the widest range's
+    second seed (seed 2) for the same-range ensemble; validated on ``val``."""
+    wide = scale.ranges[-1]
+    return [
+        *(Job(f"teacher-{n}", train_config(scale, n, n, 1), labeled, work, test, val)
+          for n in scale.ranges),
+        Job(f"teacher-{wide}-seed2", train_config(scale, wide, wide, 2), labeled, work, test,
+            val),
+    ]  # fmt: skip
+
+
+def student_refs(
+    labeled: list[DetectionRef], unlabeled: dict[Path, list[int]], pl: Path, theta: float
+) -> list[DetectionRef]:
+    """A student's frames: D^l with its human boxes, D^u with the pseudo-boxes under ``pl``
+    (boxes below ``theta`` are don't care)."""
+    return labeled + [
+        DetectionRef(root, i, pl / "sequences" / Sequence(root).name / "boxes"
+                     / f"{Sequence(root).frame_names[i]}.txt", theta)
+        for root, idx in unlabeled.items() for i in idx
+    ]  # fmt: skip
+
+
+def background_jobs(scale: Scale, refs: list[DetectionRef], work: Path) -> list[Job]:
+    """One concordance student (the first seed) per candidate of
+    ``scale.background_weights``; none of them reads the test drives."""
+    p, seed = scale.student_past, scale.seeds[0]
+    return [
+        Job(f"choice-background-{w:g}",
+            train_config(scale, p, 0, seed, student=True, background=w), refs, work, None)
+        for w in scale.background_weights
+    ]  # fmt: skip
+
+
+def validation_scores(
+    work: Path, jobs: list[Job], val: Path, extent: float
+) -> dict[str, dict[str, Any]]:
+    """Each trained job's :func:`score` on the validation drives ``val``, as the test drives
+    are scored (boxes within ``extent``)."""
+    out = {}
+    for job in jobs:
+        frames = predict_frames(load_model(work, job.name), val)
+        out[job.name] = score([g for d in frames for g in d[0]], [x for d in frames for x in d[1]],
+                              extent)  # fmt: skip
+    return out
+
+
 def run(
     scale: Scale, work: Path, world_seed: int = DEFAULT_WORLD_SEED, workers: int = 2
 ) -> dict[str, Any]:
@@ -528,10 +581,7 @@ def run(
     per_model: dict[str, list[list[Frames]]] = {}
     test = data["test"]
     wide = scale.ranges[-1]
-    jobs = [Job(f"teacher-{n}", train_config(scale, n, n, 1), labeled, work, test,
-                val) for n in scale.ranges]  # fmt: skip
-    jobs.append(Job(f"teacher-{wide}-seed2", train_config(scale, wide, wide, 2),
-                    labeled, work, test, val))  # fmt: skip
+    jobs = teacher_jobs(scale, labeled, work, test, val)
     t0 = time.perf_counter()
     for n, frames in zip(scale.ranges, fit_all(jobs, workers, doc), strict=False):
         per_model[f"teacher_{n}"] = [frames]
@@ -566,29 +616,23 @@ def run(
     doc["ct_teacher"] = scale.ranges[choice["ct_teacher"]]
     gt_all = [DetectionRef(s.root, i) for s in train_seqs for i in range(len(s))]
 
-    def student_refs(method: str) -> list[DetectionRef]:
-        theta = choice[method]["theta"]
-        return labeled + [
-            DetectionRef(root, i, work / "pl" / method / "sequences" / Sequence(root).name
-                         / "boxes" / f"{Sequence(root).frame_names[i]}.txt", theta)
-            for root, idx in unlabeled.items() for i in idx
-        ]  # fmt: skip
+    def refs_of(method: str) -> list[DetectionRef]:
+        return student_refs(labeled, unlabeled, work / "pl" / method, choice[method]["theta"])
 
     t0 = time.perf_counter()
-    seed0 = scale.seeds[0]
-    bg_jobs = [
-        Job(f"choice-background-{w:g}",
-            train_config(scale, p, 0, seed0, student=True, background=w),
-            student_refs("concordance"), work, None, val)
-        for w in scale.background_weights
-    ]  # fmt: skip
-    fit_all(bg_jobs, workers, doc)
-    val_map = {w: doc["training"][j.name]["val_map_av2"]
-               for w, j in zip(scale.background_weights, bg_jobs, strict=True)}  # fmt: skip
-    background = pick_background(val_map)
+    if len(scale.background_weights) > 1:
+        bg_jobs = background_jobs(scale, refs_of("concordance"), work)
+        fit_all(bg_jobs, workers, doc)
+        on_val = validation_scores(work, bg_jobs, data["val"], scale.extent)
+        val_map = {w: on_val[j.name]["av2_map"]
+                   for w, j in zip(scale.background_weights, bg_jobs, strict=True)}  # fmt: skip
+        background = pick_background(val_map)
+        by = f"student_concordance, seed {scale.seeds[0]}"
+    else:  # chosen ahead on validation (bench.detection_background)
+        (background,), val_map, by = scale.background_weights, {}, "bench.detection_background"
     choice["pseudo_background_weight"] = {
         "chosen": background, "val_map_av2": {f"{w:g}": v for w, v in val_map.items()},
-        "by": f"student_concordance, seed {seed0}"}  # fmt: skip
+        "by": by}  # fmt: skip
     doc["seconds"]["choice_of_background"] = time.perf_counter() - t0
     jobs, kinds = [], []
     for seed in scale.seeds:
@@ -600,7 +644,7 @@ def run(
                 Job(
                     f"student-{method}-s{seed}",
                     train_config(scale, p, 0, seed, student=True, background=background),
-                    student_refs(method),
+                    refs_of(method),
                     work,
                     test,
                 )
