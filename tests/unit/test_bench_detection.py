@@ -20,6 +20,7 @@ from bench.detection import (
     pick_background,
     pl_quality,
     score,
+    student_refs,
 )
 from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
 from models.sequence import write_sequence
@@ -84,6 +85,19 @@ def test_vehicle_ap_counts_a_car_found_as_a_truck() -> None:
     assert got["av2_vehicle_ap"] == pytest.approx(1.0)  # one vehicle class: found
     assert got["av2_ap"]["Car"] == 0.0 and got["av2_ap"]["Pedestrian"] == 0.0
     assert got["av2_map"] == 0.0  # mean over the classes with ground truth, all missed
+
+
+def test_a_students_frames_are_human_boxes_then_pseudo_boxes_with_theta(tmp_path: Path) -> None:
+    from models.detection_training import DetectionRef
+
+    seq = tmp_path / "data" / "sequences" / "03"
+    scans = [np.zeros((4, 4), np.float32)] * 3
+    write_sequence(seq, scans, None, np.repeat(np.eye(4)[None], 3, 0), np.eye(4), np.zeros(3))
+    labeled = [DetectionRef(seq, 0)]
+    refs = student_refs(labeled, {seq: [1, 2]}, tmp_path / "pl", 0.4)
+    assert refs[0] == labeled[0] and len(refs) == 3
+    assert refs[2].boxes == tmp_path / "pl" / "sequences" / "03" / "boxes" / "000002.txt"
+    assert (refs[2].index, refs[2].theta, refs[2].confidence) == (2, 0.4, refs[2].boxes)
 
 
 def test_gap_closure_of_the_pooled_scores() -> None:
