@@ -38,7 +38,7 @@ import os
 import resource
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -313,9 +313,8 @@ def bootstrap(
             use = sd if len(runs) == n_seeds else np.zeros(1, np.int64)
             vals[name] = pooled_map(runs, use, dd, extent)
             draws[name].append(vals[name])
-        room = vals["oracle"] - vals["supervised"]
-        gaps.append((vals["student_concordance"] - vals["supervised"]) / room
-                    if room else float("nan"))  # fmt: skip
+        g = gap_closure(vals)
+        gaps.append(float("nan") if g is None else g)
 
     def interval(v: list[float]) -> dict[str, float | None]:
         a = np.asarray(v)
@@ -679,7 +678,7 @@ def run(
     return doc
 
 
-def gap_closure(score: dict[str, float | None]) -> float | None:
+def gap_closure(score: Mapping[str, float | None]) -> float | None:
     """``(student_concordance - supervised) / (oracle - supervised)`` of the models' ``score``
     (``None`` counts as 0); ``None`` when the oracle does not lead the supervised model."""
     s = {k: v or 0.0 for k, v in score.items()}
