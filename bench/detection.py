@@ -64,6 +64,7 @@ from models.detection_inference import (
 from models.detection_training import DetectionRef, box_file, box_split, train_detector
 from models.formats.boxes import Box3D, BoxArrays, boxes_to_arrays, read_boxes
 from models.networks.config import BackboneConfig, EncoderConfig, NetworkConfig
+from models.networks.detection_head import DECODE_SCORE
 from models.sequence import Sequence, Window, find_sequences
 from models.synth.config import SynthConfig
 from models.synth.generate import generate_dataset
@@ -494,19 +495,31 @@ def throughput(
             "load_1min": [load, os.getloadavg()[0]]}  # fmt: skip
 
 
-def pseudo_label_job(
-    job: tuple[str, list[Path], dict[Path, list[int]], Path, float, float, float],
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """One method's box pseudo-labels of D^u (in a worker): the manifest and their precision
-    and recall against theta."""
+@dataclass(frozen=True)
+class PseudoLabelJob:
+    """One method's box pseudo-labels of ``frames`` (D^u), written under ``out``, by the
+    teachers at ``paths`` decoding at ``decode_score``."""
+
+    method: str
+    paths: list[Path]
+    frames: dict[Path, list[int]]
+    out: Path
+    lam: float
+    theta: float
+    extent: float
+    decode_score: float = DECODE_SCORE
+
+
+def pseudo_label_job(job: PseudoLabelJob) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run ``job`` (in a worker): the manifest and the pseudo-boxes' precision and recall
+    against theta."""
     torch.set_num_threads(1)
-    method, paths, frames, out, lam, theta, extent = job
     t0 = time.perf_counter()
-    teachers = [DetectionPredictor.load(p_, "cpu") for p_ in paths]
-    man = pseudo_label_boxes_dataset(teachers, frames, out, lam=lam, theta=theta,
-                                     method=method)  # type: ignore[arg-type]  # fmt: skip
-    q: dict[str, Any] = dict(pl_quality(out, frames, extent))
-    q.update(theta_used=theta, lambda_used=lam, counts=man["counts"],
+    teachers = [DetectionPredictor.load(p_, "cpu", job.decode_score) for p_ in job.paths]
+    man = pseudo_label_boxes_dataset(teachers, job.frames, job.out, lam=job.lam,
+                                     theta=job.theta, method=job.method)  # type: ignore[arg-type]  # fmt: skip
+    q: dict[str, Any] = dict(pl_quality(job.out, job.frames, job.extent))
+    q.update(theta_used=job.theta, lambda_used=job.lam, counts=man["counts"],
              seconds=time.perf_counter() - t0)  # fmt: skip
     return man, q
 
@@ -538,12 +551,15 @@ def student_refs(
     ]  # fmt: skip
 
 
-def background_jobs(scale: Scale, refs: list[DetectionRef], work: Path) -> list[Job]:
+def background_jobs(
+    scale: Scale, refs: list[DetectionRef], work: Path, suffix: str = ""
+) -> list[Job]:
     """One concordance student (the first seed) per candidate of
-    ``scale.background_weights``; none of them reads the test drives."""
+    ``scale.background_weights``, named ``choice-background-W`` + ``suffix``; none of them
+    reads the test drives."""
     p, seed = scale.student_past, scale.seeds[0]
     return [
-        Job(f"choice-background-{w:g}",
+        Job(f"choice-background-{w:g}{suffix}",
             train_config(scale, p, 0, seed, student=True, background=w), refs, work, None)
         for w in scale.background_weights
     ]  # fmt: skip
@@ -596,17 +612,10 @@ def run(
     sources = {"concordance": names, "ct": names,
                "ensemble": [names[-1], f"teacher-{wide}-seed2"]}  # fmt: skip
     pl_jobs = [
-        (
-            m,
-            [paths[n] for n in sources[m]],
-            unlabeled,
-            work / "pl" / m,
-            choice[m]["lambda"],
-            choice[m]["theta"],
-            scale.extent,
-        )
+        PseudoLabelJob(m, [paths[n] for n in sources[m]], unlabeled, work / "pl" / m,
+                       choice[m]["lambda"], choice[m]["theta"], scale.extent)
         for m in METHODS
-    ]
+    ]  # fmt: skip
     t0 = time.perf_counter()
     pl_out = in_processes(pseudo_label_job, pl_jobs, workers)
     doc["seconds"]["pseudo_labels"] = time.perf_counter() - t0

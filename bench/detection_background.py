@@ -1,19 +1,27 @@
-"""``python -m bench.detection_background [--world-seed N] [--weights 1 0.3 0.1 0]``: how much
-should a detection student trust the background of its pseudo-labeled frames? A probe on
-validation drives only (``bench/results/detection-background.{json,md}``).
+"""``python -m bench.detection_background [--world-seed N] [--weights 1 0.3 0.1 0]
+[--decode-scores 0.1 0.03]``: how much should a detection student trust the background of
+its pseudo-labeled frames? A probe on validation drives only
+(``bench/results/detection-background[-decode][-world-N].{json,md}``).
 
 The kept pseudo-boxes find about 15 % of the objects, so most objects of a pseudo-labeled
-frame are background in its target. ``TrainConfig.pseudo_background_weight`` below 1 trusts
-that background less. The probe runs the detection benchmark's protocol up to its students
-(its data, teachers, validation choices and concordance pseudo-labels of D^u), trains one
-concordance student per weight (the benchmark's first seed) and scores each on the
-validation drives as the benchmark scores its test drives (Argoverse mAP within the grid, per
-class). The test drives are not read. What it decides: the weight the full benchmark uses
-(``bench.detection.FULL.background_weights``).
+frame are background in its target. Two levers act on that background:
+
+- ``TrainConfig.pseudo_background_weight`` below 1 trusts all of it less;
+- a teachers' decode score below ``DECODE_SCORE`` (0.1) turns their fainter detections into
+  clusters, which the concordance keeps when ``c >= theta`` and otherwise marks don't care,
+  so the student is no longer told that a faintly seen object is background.
+
+The probe runs the detection benchmark's protocol up to its students (its data, teachers,
+validation choices and concordance pseudo-labels of D^u; theta and lambda are chosen again
+on validation for each decode score, with the teachers decoding at it), trains one
+concordance student per (decode score, weight) (the benchmark's first seed) and scores each
+on the validation drives as the benchmark scores its test drives (Argoverse mAP within the
+grid, per class). The test drives are not read. What it decides: the settings the full
+benchmark uses (``bench.detection.FULL``).
 
 Models already in ``--work`` with the same training config and frames are reused, and so are
-pseudo-labels made with the same theta and lambda: the benchmark's work folder (the default)
-holds the same teachers.
+pseudo-labels made with the same theta, lambda and decode score: the benchmark's work folder
+(the default) holds the same teachers.
 """
 
 from __future__ import annotations
@@ -33,14 +41,13 @@ from bench.detection import (
     FULL,
     RESULTS,
     Job,
+    PseudoLabelJob,
     all_refs,
     background_jobs,
     choose_on_validation,
     ensure_data,
     experiment,
     fit_all,
-    load_model,
-    pick_background,
     pseudo_label_job,
     student_refs,
     teacher_jobs,
@@ -49,7 +56,9 @@ from bench.detection import (
 from bench.world import DEFAULT_WORLD_SEED
 from models.atomic import atomic_write_text
 from models.checkpoint import load_checkpoint
+from models.detection_inference import DetectionPredictor
 from models.detection_training import box_split
+from models.networks.detection_head import DECODE_SCORE
 from models.sequence import find_sequences
 
 WEIGHTS = (1.0, 0.3, 0.1, 0.0)
@@ -73,7 +82,31 @@ def ensure_trained(jobs: list[Job], workers: int, doc: dict[str, Any]) -> None:
     fit_all(todo, workers, doc)
 
 
-def probe(world_seed: int, weights: tuple[float, ...], work: Path, workers: int) -> dict[str, Any]:
+def pseudo_labels(
+    decode: float, teachers_jobs: list[Job], data: dict[str, Path],
+    unlabeled: dict[Path, list[int]], work: Path, extent: float,
+) -> tuple[dict[str, Any], Path, dict[str, Any]]:  # fmt: skip
+    """The concordance's validation choice with the teachers decoding at ``decode``, the
+    folder of its pseudo-labels of D^u (made unless already there) and their manifest."""
+    paths = [work / "models" / f"{j.name}.pt" for j in teachers_jobs]
+    teachers = [DetectionPredictor.load(p, "cpu", decode) for p in paths]
+    c = choose_on_validation(teachers[:-1], teachers[-1], data["val"], extent)["concordance"]
+    tag = "" if decode == DECODE_SCORE else f"-decode-{decode:g}"
+    pl = work / "pl" / f"concordance{tag}"
+    manifest = pl / "manifest.json"
+    made = json.loads(manifest.read_text()) if manifest.is_file() else {}
+    wanted = (c["theta"], c["lambda"], [decode] * (len(paths) - 1))
+    if (made.get("theta"), made.get("lambda"), made.get("decode_scores")) != wanted:
+        job = PseudoLabelJob("concordance", paths[:-1], unlabeled, pl, c["lambda"], c["theta"],
+                             extent, decode)  # fmt: skip
+        made, _ = pseudo_label_job(job)
+    return c, pl, made
+
+
+def probe(
+    world_seed: int, weights: tuple[float, ...], decodes: tuple[float, ...], work: Path,
+    workers: int,
+) -> dict[str, Any]:  # fmt: skip
     scale = replace(experiment(FULL, world_seed, None)[0], background_weights=weights)
     data = ensure_data(work / "data", scale, world_seed)
     labeled, split, _ = box_split(find_sequences(data["train"]), scale.labeled_fraction)
@@ -82,60 +115,67 @@ def probe(world_seed: int, weights: tuple[float, ...], work: Path, workers: int)
     doc: dict[str, Any] = {"training": {}}
     teachers_jobs = teacher_jobs(scale, labeled, work, None, val)
     ensure_trained(teachers_jobs, workers, doc)
-    teachers = [load_model(work, j.name) for j in teachers_jobs]
-    choice = choose_on_validation(teachers[:-1], teachers[-1], data["val"], scale.extent)
-    c = choice["concordance"]
-    pl = work / "pl" / "concordance"
-    manifest = pl / "manifest.json"
-    made = json.loads(manifest.read_text()) if manifest.is_file() else {}
-    if (made.get("theta"), made.get("lambda")) != (c["theta"], c["lambda"]):
-        paths = [work / "models" / f"{j.name}.pt" for j in teachers_jobs[:-1]]
-        pseudo_label_job(("concordance", paths, unlabeled, pl, c["lambda"], c["theta"],
-                          scale.extent))  # fmt: skip
-    jobs = background_jobs(scale, student_refs(labeled, unlabeled, pl, c["theta"]), work)
+    rows: list[dict[str, Any]] = []
+    jobs: list[Job] = []
+    for decode in decodes:
+        c, pl, made = pseudo_labels(decode, teachers_jobs, data, unlabeled, work, scale.extent)
+        tag = "" if decode == DECODE_SCORE else f"-decode-{decode:g}"
+        for w, job in zip(weights, background_jobs(
+                scale, student_refs(labeled, unlabeled, pl, c["theta"]), work, tag),
+                strict=True):  # fmt: skip
+            counts = made["counts"]
+            rows.append({"decode_score": decode, "weight": w, "theta": c["theta"],
+                         "lambda": c["lambda"], "val_pl_f1": c["f1"],
+                         "clusters_per_frame": counts["boxes"] / counts["frames"],
+                         "kept_per_frame": counts["kept"] / counts["frames"],
+                         "job": job.name})  # fmt: skip
+            jobs.append(job)
+    # every candidate's student at once, so the workers stay busy across decode scores
     ensure_trained(jobs, workers, doc)
     scores = validation_scores(work, jobs, data["val"], scale.extent)
-    by_weight = {}
-    for w, job in zip(weights, jobs, strict=True):
-        s = scores[job.name]
-        loss = load_checkpoint(work / "models" / f"{job.name}.pt").metrics["loss"]
-        by_weight[f"{w:g}"] = {
-            "val_av2_map": s["av2_map"],
-            "val_av2_ap": s["av2_ap"],
-            "val_av2_vehicle_ap": s["av2_vehicle_ap"],
-            "final_loss": loss[-1],
-        }
-    chosen = pick_background(
-        {w: scores[j.name]["av2_map"] for w, j in zip(weights, jobs, strict=True)}
-    )
-    return {"world_seed": world_seed, "theta": c["theta"], "lambda": c["lambda"],
-            "by_weight": by_weight, "chosen": chosen, "reused": doc.get("reused", []),
-            "trained": doc["training"]}  # fmt: skip
+    for row in rows:
+        s = scores[row["job"]]
+        loss = load_checkpoint(work / "models" / f"{row['job']}.pt").metrics["loss"]
+        row.update(val_av2_map=s["av2_map"], val_av2_ap=s["av2_ap"],
+                   val_av2_vehicle_ap=s["av2_vehicle_ap"], final_loss=loss[-1])  # fmt: skip
+    # highest validation mAP; ties to the larger weight, then the larger decode score (the
+    # recipe of human-labeled frames and the benchmark's default)
+    best = max(rows, key=lambda r: (r["val_av2_map"] or 0.0, r["weight"], r["decode_score"]))
+    return {"world_seed": world_seed, "rows": rows,
+            "chosen": {"weight": best["weight"], "decode_score": best["decode_score"]},
+            "reused": doc.get("reused", []), "trained": doc["training"]}  # fmt: skip
 
 
 def markdown(doc: dict[str, Any]) -> str:
-    classes = list(next(iter(doc["by_weight"].values()))["val_av2_ap"])
+    classes = list(doc["rows"][0]["val_av2_ap"])
     lines = [
-        "# Detection: the students' background weight in pseudo-labeled frames (validation)",
+        "# Detection: how much a student trusts its pseudo-labeled frames' background "
+        "(validation)",
         "",
-        f"`{doc['command']}`: world seed {doc['world_seed']}, one concordance student per "
-        f"weight (seed 0, pseudo-labels at theta {doc['theta']:g}, lambda {doc['lambda']:g}), "
-        f"scored on {FULL.val_sequences} validation drives (boxes within {FULL.extent:g} m); "
+        f"`{doc['command']}`: world seed {doc['world_seed']}, one concordance student (seed 0) "
+        "per teachers' decode score and background weight; theta and lambda chosen on "
+        "validation for each decode score; every student scored on "
+        f"{FULL.val_sequences} validation drives (boxes within {FULL.extent:g} m); "
         f"{doc['minutes']:.1f} min, {len(doc['reused'])} models reused from the work folder.",
         "",
-        "| weight | Argoverse mAP | vehicle AP | "
-        + " | ".join(classes) + " | final loss |",
-        "|---" * (len(classes) + 4) + "|",
+        "| decode score | weight | theta / lambda | clusters / kept per frame | Argoverse mAP | "
+        "vehicle AP | " + " | ".join(classes) + " | final loss |",
+        "|---" * (len(classes) + 7) + "|",
     ]  # fmt: skip
 
     def f(x: float | None) -> str:
         return "-" if x is None else f"{x:.3f}"
 
-    for w, row in doc["by_weight"].items():
-        per = " | ".join(f(row["val_av2_ap"][c]) for c in classes)
-        lines.append(f"| {w} | {f(row['val_av2_map'])} | {f(row['val_av2_vehicle_ap'])} | "
-                     f"{per} | {row['final_loss']:.3f} |")  # fmt: skip
-    lines += ["", f"Chosen (highest validation mAP, ties to the larger weight): {doc['chosen']:g}."]
+    for r in doc["rows"]:
+        per = " | ".join(f(r["val_av2_ap"][c]) for c in classes)
+        lines.append(f"| {r['decode_score']:g} | {r['weight']:g} | {r['theta']:g} / "
+                     f"{r['lambda']:g} | {r['clusters_per_frame']:.1f} / "
+                     f"{r['kept_per_frame']:.1f} | {f(r['val_av2_map'])} | "
+                     f"{f(r['val_av2_vehicle_ap'])} | {per} | {r['final_loss']:.3f} |")  # fmt: skip
+    ch = doc["chosen"]
+    lines += ["", "Chosen (highest validation mAP; ties to the larger weight, then the larger "
+              f"decode score): decode score {ch['decode_score']:g}, "
+              f"weight {ch['weight']:g}."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -143,6 +183,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
     ap.add_argument("--weights", type=float, nargs="+", default=list(WEIGHTS))
+    ap.add_argument("--decode-scores", type=float, nargs="+", default=[DECODE_SCORE])
     ap.add_argument("--work", type=Path, default=None, help="default: the benchmark's")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
@@ -150,15 +191,19 @@ def main() -> None:
     scale, _ = experiment(FULL, args.world_seed, None)
     work = args.work or Path("bench") / "cache" / scale.name
     t0 = time.perf_counter()
-    doc = probe(args.world_seed, tuple(args.weights), work, args.workers)
+    decodes = tuple(args.decode_scores)
+    doc = probe(args.world_seed, tuple(args.weights), decodes, work, args.workers)
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
         resource.RUSAGE_CHILDREN)  # fmt: skip
     weights = " ".join(f"{w:g}" for w in args.weights)
+    scores = " ".join(f"{d:g}" for d in decodes)
     doc.update(minutes=(time.perf_counter() - t0) / 60, load_1min_end=os.getloadavg()[0],
                cpu_seconds=me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
                command=f"python -m bench.detection_background --world-seed {args.world_seed} "
-               f"--weights {weights}")  # fmt: skip
+               f"--weights {weights} --decode-scores {scores}")  # fmt: skip
     name = "detection-background"
+    if decodes != (DECODE_SCORE,):
+        name += "-decode"
     if args.world_seed != DEFAULT_WORLD_SEED:
         name += f"-world-{args.world_seed}"
     atomic_write_text(RESULTS / f"{name}.json", json.dumps(doc, indent=2) + "\n")

@@ -33,7 +33,7 @@ from models.formats.kitti_labels import write_kitti_labels
 from models.formats.semantickitti import read_calib
 from models.inference import Windowed
 from models.networks.config import NetworkConfig
-from models.networks.detection_head import Detections
+from models.networks.detection_head import DECODE_SCORE, Detections
 from models.networks.device import resolve_device
 from models.networks.registry import build_network
 from models.sequence import Sequence as LidarSequence
@@ -44,9 +44,15 @@ BOX_METHODS: tuple[str, ...] = ("concordance", "ct", "ensemble")
 
 
 class DetectionPredictor(Windowed):
-    """A loaded detector checkpoint: ``predict_window`` / ``predict_scan`` -> Detections."""
+    """A loaded detector checkpoint: ``predict_window`` / ``predict_scan`` -> Detections.
 
-    def __init__(self, ckpt: Checkpoint, device: str = "auto") -> None:
+    ``score_threshold``: the decoded heatmap peaks below it are dropped. As a teacher of box
+    concordance it sets the faintest detection that becomes a cluster (kept or don't care);
+    an object fainter than it is background in a pseudo-labeled frame."""
+
+    def __init__(
+        self, ckpt: Checkpoint, device: str = "auto", score_threshold: float = DECODE_SCORE
+    ) -> None:
         if ckpt.network.name != "concord_det":
             raise DataError("checkpoint", f"not a detector (network {ckpt.network.name!r})")
         self.checkpoint = ckpt
@@ -56,13 +62,18 @@ class DetectionPredictor(Windowed):
         self.net.load_state_dict(ckpt.state_dict)
         self.net.eval()
         self.classes: list[str] = ckpt.classmap().class_names[1:]
+        if not 0 <= score_threshold < 1:
+            raise DataError("score_threshold", f"must lie in [0, 1), got {score_threshold}")
+        self.score_threshold = score_threshold
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "auto") -> DetectionPredictor:
-        return cls(load_checkpoint(path), device)
+    def load(
+        cls, path: str | Path, device: str = "auto", score_threshold: float = DECODE_SCORE
+    ) -> DetectionPredictor:
+        return cls(load_checkpoint(path), device, score_threshold)
 
     def predict_prepared(self, prep: Prepared) -> Detections:
-        return detect(self.net, prep, self.device)
+        return detect(self.net, prep, self.device, self.score_threshold)
 
     def predict_window(self, window: Window) -> Detections:
         return self.predict_prepared(prepare_window(window, self.config))
@@ -227,6 +238,7 @@ def pseudo_label_boxes_dataset(
         "iou_threshold": iou_threshold,
         "classes": list(classes),
         "teachers": [t.config.window_name for t in teachers],
+        "decode_scores": [t.score_threshold for t in teachers],
         "ct_teacher": ct if method == "ct" else None,
         "frames": written,
         "counts": {"frames": done, "boxes": boxes_total, "kept": kept_total},

@@ -34,7 +34,13 @@ from models.detection_targets import BoxSet, Targets, box_targets
 from models.errors import DataError
 from models.formats.boxes import Box3D, BoxArrays, boxes_to_arrays, read_boxes
 from models.networks.config import NetworkConfig
-from models.networks.detection_head import ConcordDetNet, Detections, decode, rotated_nms
+from models.networks.detection_head import (
+    DECODE_SCORE,
+    ConcordDetNet,
+    Detections,
+    decode,
+    rotated_nms,
+)
 from models.networks.device import resolve_device
 from models.networks.registry import build_network
 from models.sequence import Sequence as LidarSequence
@@ -246,7 +252,7 @@ def detect(
     net: torch.nn.Module,
     prep: Prepared,
     device: torch.device,
-    score_threshold: float = 0.1,
+    score_threshold: float = DECODE_SCORE,
     nms_iou: float = 0.2,
 ) -> Detections:
     """Decoded, NMS-filtered boxes of one prepared window (eval mode)."""

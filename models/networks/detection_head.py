@@ -95,12 +95,17 @@ class Detections:
         return int(self.label.shape[0])
 
 
+# The heatmap score below which a peak is no detection: low enough to keep a teacher's
+# uncertain boxes for the concordance to weigh, high enough to skip the flat background.
+DECODE_SCORE = 0.1
+
+
 @torch.no_grad()
 def decode(
     out: dict[str, torch.Tensor],
     cfg: BackboneConfig,
     max_boxes: int = 100,
-    score_threshold: float = 0.1,
+    score_threshold: float = DECODE_SCORE,
 ) -> list[Detections]:
     """Peaks of the heatmap (3x3 local maxima, best ``max_boxes`` per scan above
     ``score_threshold``) -> boxes, one :class:`Detections` per scan of the batch."""

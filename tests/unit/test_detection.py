@@ -339,6 +339,29 @@ def test_box_fusion_methods() -> None:
     assert (pl.label.tolist(), pl.confidence.tolist()) == ([1], [pytest.approx(0.8)])
 
 
+def test_a_lower_decode_score_adds_only_fainter_boxes() -> None:
+    from models.checkpoint import Checkpoint
+    from models.detection_inference import DetectionPredictor
+    from models.detection_training import detection_classmap, detection_network
+    from models.errors import DataError
+
+    net_cfg = detection_network(CFG)
+    torch.manual_seed(0)  # an untrained head: many faint peaks
+    ckpt = Checkpoint(net_cfg, detection_classmap().to_yaml(), build_network(net_cfg).state_dict())
+    pts = surface_points(SCENE, 200, np.random.default_rng(3))
+    every = DetectionPredictor(ckpt, "cpu", 0.0).predict_scan(pts)
+    lo, hi = (float(q) for q in np.quantile(every.score, [0.3, 0.7]))
+    by = {s: DetectionPredictor(ckpt, "cpu", s).predict_scan(pts) for s in (lo, hi)}
+    assert len(every) > len(by[lo]) > len(by[hi]) > 0
+    # greedy NMS is strongest first, so the fainter peaks change no stronger box
+    for s, dets in by.items():
+        keep = every.score >= s
+        np.testing.assert_array_equal(dets.score, every.score[keep])
+        np.testing.assert_array_equal(dets.center, every.center[keep])
+    with pytest.raises(DataError, match="score_threshold"):
+        DetectionPredictor(ckpt, "cpu", 1.0)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_augmentation_moves_the_boxes_with_the_points(seed: int) -> None:
     from models.dataset import AugmentConfig, augment_with_transform
