@@ -166,8 +166,10 @@ def pseudo_boxes(
 
 
 def best_detector(teachers: list[DetectionPredictor]) -> int:
-    """The teacher with the highest validation 3D mAP (moderate), else the first."""
-    scores = [t.checkpoint.metrics.get("val_map_3d_moderate") for t in teachers]
+    """The teacher with the highest validation Argoverse mAP, else the first (ties: the
+    first). Not KITTI's 3D mAP: at IoU 0.7 it is near 0 for every teacher trained on a few
+    frames, so its argmax would be noise."""
+    scores = [t.checkpoint.metrics.get("val_map_av2") for t in teachers]
     if all(s is None for s in scores):
         return 0
     return int(np.argmax([-1.0 if s is None else float(s) for s in scores]))

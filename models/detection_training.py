@@ -247,6 +247,22 @@ def _val_frames(
     return gts, preds
 
 
+def validation_metrics(
+    net: torch.nn.Module, val: list[DetectionRef], classes: Sequence[str], device: torch.device
+) -> dict[str, float | None]:
+    """``val_map_3d_moderate`` (KITTI) and ``val_map_av2`` (Argoverse) of ``net`` on the
+    human boxes of ``val`` within the grid's extent (3D distance from the sensor, m): no
+    model can find a box beyond its grid. ``None`` where no box of any class is in range."""
+    if not isinstance(net, ConcordDetNet):
+        raise TypeError(f"not a detector: {type(net).__name__}")
+    gts, preds = _val_frames(net, DetectionDataset(val, net.cfg, classes), device)
+    res = evaluate_boxes(gts, preds, classes, max_range=net.cfg.backbone.extent)
+    return {
+        "val_map_3d_moderate": res["kitti"]["map"]["3d"]["moderate"],
+        "val_map_av2": res["argoverse"]["map"],
+    }
+
+
 @torch.no_grad()
 def detect(
     net: torch.nn.Module,
@@ -291,7 +307,7 @@ def train_detector(
     """Train ``config.network`` (made a ``concord_det`` of ``classes``) on ``data``.
 
     Returns its checkpoint; ``metrics`` holds the loss per epoch and, with ``val`` (frames
-    with human boxes), ``val_map_3d_moderate`` (KITTI) and ``val_map_av2``."""
+    with human boxes), :func:`validation_metrics`."""
     if not data:
         raise ValueError("no training frames")
     net_cfg = detection_network(config.network, classes)
@@ -319,10 +335,7 @@ def train_detector(
         progress=progress, checkpoint_path=checkpoint_path,
     )  # fmt: skip
     if val:
-        gts, preds = _val_frames(net, DetectionDataset(val, net_cfg, classes), device)
-        res = evaluate_boxes(gts, preds, classes)
-        ckpt.metrics["val_map_3d_moderate"] = res["kitti"]["map"]["3d"]["moderate"]
-        ckpt.metrics["val_map_av2"] = res["argoverse"]["map"]
+        ckpt.metrics.update(validation_metrics(net, val, classes, device))
     if checkpoint_path is not None:
         save_checkpoint(checkpoint_path, ckpt)
     return ckpt

@@ -181,8 +181,8 @@ def train_student(
     }
     path = out / STUDENT_FILE
     metrics = _train(cfg, refs, path, _boxed_refs(val), split, f"student {cfg.network.window_name}")
-    got = metrics.get("val_map_3d_moderate")
-    extra = f", val 3D mAP (moderate) {got:.3f}" if got is not None else ""
+    got = metrics.get("val_map_av2")
+    extra = f", val Argoverse mAP {got:.3f}" if got is not None else ""
     typer.echo(f"wrote {path} ({len(refs)} frames{extra})")
 
 

@@ -362,6 +362,26 @@ def test_a_lower_decode_score_adds_only_fainter_boxes() -> None:
         DetectionPredictor(ckpt, "cpu", 1.0)
 
 
+def test_ct_takes_the_teacher_with_the_best_validation_argoverse_map() -> None:
+    from models.checkpoint import Checkpoint
+    from models.detection_inference import DetectionPredictor, best_detector
+    from models.detection_training import detection_classmap, detection_network
+
+    net_cfg = detection_network(CFG)
+    state = build_network(net_cfg).state_dict()
+
+    def teacher(**metrics: float | None) -> DetectionPredictor:
+        ckpt = Checkpoint(net_cfg, detection_classmap().to_yaml(), state, metrics=dict(metrics))
+        return DetectionPredictor(ckpt, "cpu")
+
+    # KITTI's 3D mAP would pick the first; it is noise at these values
+    ranked = [teacher(val_map_3d_moderate=9e-5, val_map_av2=0.11),
+              teacher(val_map_3d_moderate=3e-5, val_map_av2=0.12),
+              teacher(val_map_3d_moderate=None, val_map_av2=None)]  # fmt: skip
+    assert best_detector(ranked) == 1
+    assert best_detector([teacher(), teacher()]) == 0  # nothing validated: the first
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_augmentation_moves_the_boxes_with_the_points(seed: int) -> None:
     from models.dataset import AugmentConfig, augment_with_transform

@@ -244,3 +244,26 @@ def test_segmentation_commands_refuse_a_detector(tmp_path: Path, command: str) -
     res = RUNNER.invoke(cli, [*args, "--device", "cpu"])
     assert res.exit_code == 2, res.output
     assert "is a detector: use it with --task detection" in res.stderr
+
+
+@pytest.mark.parametrize(("extent", "counted"), [(16.0, True), (3.0, False)])
+def test_validation_map_counts_only_boxes_within_the_grid(
+    tmp_path: Path, extent: float, counted: bool
+) -> None:
+    import torch
+
+    from models.box_metrics import CLASSES
+    from models.detection_training import DetectionRef, detection_network, validation_metrics
+    from models.networks import NetworkConfig, build_network
+    from models.networks.config import BackboneConfig
+
+    data = _dataset(tmp_path / "data")  # every object lies 4 to 8.5 m from the sensor
+    bb = BackboneConfig(cell_size=0.5, extent=extent, channels=(8,), point_channels=8,
+                        head_channels=8)  # fmt: skip
+    net = build_network(detection_network(NetworkConfig(backbone=bb)))
+    val = [DetectionRef(data / "sequences" / "00", i) for i in range(2)]
+    got = validation_metrics(net, val, CLASSES, torch.device("cpu"))
+    # an untrained net finds nothing; with the boxes in range that is a mAP of 0, and with
+    # every box beyond a 3 m grid there is nothing to measure
+    assert (got["val_map_av2"] is not None) is counted
+    assert (got["val_map_3d_moderate"] is not None) is counted
