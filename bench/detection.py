@@ -783,9 +783,11 @@ def markdown(doc: dict[str, Any]) -> str:
     bg = ch["pseudo_background_weight"]
     tried = ", ".join(f"{w}: {'-' if v is None else f'{v:.3f}'}"
                       for w, v in bg["val_map_av2"].items())  # fmt: skip
-    lines += ["", f"CT teacher (best validation KITTI 3D mAP): T{doc['ct_teacher']}.", "",
+    how = (f"validation Argoverse mAP of {bg['by']} with each: {tried}" if tried
+           else f"chosen ahead on validation by {bg['by']}")  # fmt: skip
+    lines += ["", f"CT teacher (best validation Argoverse mAP): T{doc['ct_teacher']}.", "",
               f"Background weight of the students' pseudo-labeled frames: {bg['chosen']:g} "
-              f"(validation Argoverse mAP of {bg['by']} with each: {tried}).", "",
+              f"({how}).", "",
               "## AP on the test drives", "",
               "| model | Argoverse mAP | 95 % CI (drives x seeds) | vehicle AP | KITTI 3D mod "
               "| KITTI BEV mod |", "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
