@@ -82,6 +82,12 @@ def ensure_trained(jobs: list[Job], workers: int, doc: dict[str, Any]) -> None:
     fit_all(todo, workers, doc)
 
 
+def decode_tag(decode: float) -> str:
+    """The suffix of the pseudo-label folder and student names made at ``decode``: none at
+    the default, so those are the benchmark's own."""
+    return "" if decode == DECODE_SCORE else f"-decode-{decode:g}"
+
+
 def pseudo_labels(
     decode: float, teachers_jobs: list[Job], data: dict[str, Path],
     unlabeled: dict[Path, list[int]], work: Path, extent: float,
@@ -91,8 +97,7 @@ def pseudo_labels(
     paths = [work / "models" / f"{j.name}.pt" for j in teachers_jobs]
     teachers = [DetectionPredictor.load(p, "cpu", decode) for p in paths]
     c = choose_on_validation(teachers[:-1], teachers[-1], data["val"], extent)["concordance"]
-    tag = "" if decode == DECODE_SCORE else f"-decode-{decode:g}"
-    pl = work / "pl" / f"concordance{tag}"
+    pl = work / "pl" / f"concordance{decode_tag(decode)}"
     manifest = pl / "manifest.json"
     made = json.loads(manifest.read_text()) if manifest.is_file() else {}
     wanted = (c["theta"], c["lambda"], [decode] * (len(paths) - 1))
@@ -119,11 +124,10 @@ def probe(
     jobs: list[Job] = []
     for decode in decodes:
         c, pl, made = pseudo_labels(decode, teachers_jobs, data, unlabeled, work, scale.extent)
-        tag = "" if decode == DECODE_SCORE else f"-decode-{decode:g}"
+        counts = made["counts"]
         for w, job in zip(weights, background_jobs(
-                scale, student_refs(labeled, unlabeled, pl, c["theta"]), work, tag),
-                strict=True):  # fmt: skip
-            counts = made["counts"]
+                scale, student_refs(labeled, unlabeled, pl, c["theta"]), work,
+                decode_tag(decode)), strict=True):  # fmt: skip
             rows.append({"decode_score": decode, "weight": w, "theta": c["theta"],
                          "lambda": c["lambda"], "val_pl_f1": c["f1"],
                          "clusters_per_frame": counts["boxes"] / counts["frames"],

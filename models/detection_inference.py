@@ -55,6 +55,9 @@ class DetectionPredictor(Windowed):
     ) -> None:
         if ckpt.network.name != "concord_det":
             raise DataError("checkpoint", f"not a detector (network {ckpt.network.name!r})")
+        if not 0 <= score_threshold < 1:
+            raise DataError("score_threshold", f"must lie in [0, 1), got {score_threshold}")
+        self.score_threshold = score_threshold
         self.checkpoint = ckpt
         self.config: NetworkConfig = ckpt.network
         self.device = resolve_device(device)
@@ -62,9 +65,6 @@ class DetectionPredictor(Windowed):
         self.net.load_state_dict(ckpt.state_dict)
         self.net.eval()
         self.classes: list[str] = ckpt.classmap().class_names[1:]
-        if not 0 <= score_threshold < 1:
-            raise DataError("score_threshold", f"must lie in [0, 1), got {score_threshold}")
-        self.score_threshold = score_threshold
 
     @classmethod
     def load(
