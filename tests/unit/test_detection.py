@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from models.box_concordance import Boxes, box_iou
+from models.checkpoint import Checkpoint
 from models.dataset import collate, prepare_window
 from models.detection_loss import detection_loss, stack_targets
 from models.detection_targets import BoxSet, box_targets, gaussian_radius, points_in_boxes
@@ -339,15 +340,21 @@ def test_box_fusion_methods() -> None:
     assert (pl.label.tolist(), pl.confidence.tolist()) == ([1], [pytest.approx(0.8)])
 
 
-def test_a_lower_decode_score_adds_only_fainter_boxes() -> None:
-    from models.checkpoint import Checkpoint
-    from models.detection_inference import DetectionPredictor
+def untrained_checkpoint(**metrics: float | None) -> Checkpoint:
+    """A detector checkpoint of ``CFG`` with seed-0 initial weights and ``metrics``."""
     from models.detection_training import detection_classmap, detection_network
-    from models.errors import DataError
 
     net_cfg = detection_network(CFG)
-    torch.manual_seed(0)  # an untrained head: many faint peaks
-    ckpt = Checkpoint(net_cfg, detection_classmap().to_yaml(), build_network(net_cfg).state_dict())
+    torch.manual_seed(0)
+    state = build_network(net_cfg).state_dict()
+    return Checkpoint(net_cfg, detection_classmap().to_yaml(), state, metrics=dict(metrics))
+
+
+def test_a_lower_decode_score_adds_only_fainter_boxes() -> None:
+    from models.detection_inference import DetectionPredictor
+    from models.errors import DataError
+
+    ckpt = untrained_checkpoint()  # an untrained head: many faint peaks
     pts = surface_points(SCENE, 200, np.random.default_rng(3))
     every = DetectionPredictor(ckpt, "cpu", 0.0).predict_scan(pts)
     lo, hi = (float(q) for q in np.quantile(every.score, [0.3, 0.7]))
@@ -363,16 +370,10 @@ def test_a_lower_decode_score_adds_only_fainter_boxes() -> None:
 
 
 def test_ct_takes_the_teacher_with_the_best_validation_argoverse_map() -> None:
-    from models.checkpoint import Checkpoint
     from models.detection_inference import DetectionPredictor, best_detector
-    from models.detection_training import detection_classmap, detection_network
-
-    net_cfg = detection_network(CFG)
-    state = build_network(net_cfg).state_dict()
 
     def teacher(**metrics: float | None) -> DetectionPredictor:
-        ckpt = Checkpoint(net_cfg, detection_classmap().to_yaml(), state, metrics=dict(metrics))
-        return DetectionPredictor(ckpt, "cpu")
+        return DetectionPredictor(untrained_checkpoint(**metrics), "cpu")
 
     # KITTI's 3D mAP would pick the first; it is noise at these values
     ranked = [teacher(val_map_3d_moderate=9e-5, val_map_av2=0.11),
