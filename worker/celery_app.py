@@ -1,8 +1,9 @@
 """The Celery app, configured from :mod:`app.settings` alone.
 
-Production: ``CONCORD_BROKER_URL=redis://...``. Embedded default: kombu's filesystem
-transport under ``<data_dir>/broker`` (works across processes on one host; it cannot
-redeliver a message whose worker died, which the reconciler covers from the database).
+Production: ``CONCORD_BROKER_URL=redis://...``. Embedded default: a filesystem transport
+under ``<data_dir>/broker`` (:mod:`app.loop.file_broker`; works across processes on one
+host; it cannot redeliver a message whose worker died, which the reconciler covers from
+the database).
 
 The broker only carries job ids; every task takes ``job_id`` and reads the rest from the
 database, so a lost or duplicated message is harmless (see ``docs/SERVICE.md``). Where a
@@ -25,6 +26,7 @@ from app.loop.enqueue import (
     RECONCILE_TASK,
     RETRAIN_TICK_TASK,
     CelerySender,
+    broker_transport,
     broker_transport_options,
     job_queue,
     queue_name,
@@ -65,6 +67,7 @@ def celery_config(settings: Settings) -> dict[str, Any]:
     routes[RETRAIN_TICK_TASK] = {"queue": control}
     return {
         "broker_url": settings.broker_url,
+        "broker_transport": broker_transport(settings),
         "broker_transport_options": broker_transport_options(settings),
         "broker_connection_retry_on_startup": True,
         # No result backend: job state lives in the database.

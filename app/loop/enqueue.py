@@ -77,6 +77,14 @@ def visibility_timeout_s(settings: Settings) -> int:
     return int(settings.task_hard_time_limit_s * 1.25) + 600
 
 
+def broker_transport(settings: Settings) -> str | None:
+    """Kombu transport of the configured broker: for the embedded filesystem broker, the
+    one whose messages appear whole (:mod:`app.loop.file_broker`); else the URL's own."""
+    if settings.broker_url.startswith("filesystem"):
+        return "app.loop.file_broker:Transport"
+    return None
+
+
 def broker_transport_options(settings: Settings) -> dict[str, Any]:
     """Kombu transport options of the configured broker (producer and consumer alike)."""
     if settings.broker_url.startswith("filesystem"):
@@ -117,6 +125,7 @@ def sender_for(settings: Settings) -> CelerySender:
             app = Celery("concord-producer")
             app.conf.update(
                 broker_url=settings.broker_url,
+                broker_transport=broker_transport(settings),
                 broker_transport_options=broker_transport_options(settings),
                 broker_connection_retry_on_startup=True,
                 task_serializer="json",

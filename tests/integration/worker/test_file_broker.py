@@ -1,0 +1,112 @@
+"""The embedded broker under concurrent producers and consumers in separate processes, as
+``concord up`` runs them: every message arrives whole, exactly once."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from pathlib import Path
+from queue import Empty
+from typing import Any
+
+import pytest
+from kombu import Connection
+
+from app.loop.enqueue import broker_transport, broker_transport_options
+from app.loop.file_broker import Transport
+from app.settings import Settings
+from worker.celery_app import make_celery
+
+PRODUCERS, CONSUMERS, PER_PRODUCER = 2, 3, 150
+# Large enough that writing one takes many write calls' worth of time next to a listdir.
+PAYLOAD_BYTES = 256 * 1024
+QUEUE = "q"
+
+
+def _connection(settings: Settings, transport: str) -> Connection:
+    return Connection(
+        settings.broker_url,
+        transport=transport,
+        transport_options=broker_transport_options(settings),
+    )
+
+
+def _produce(settings: Settings, transport: str, producer: int) -> None:
+    with _connection(settings, transport) as conn:
+        q = conn.SimpleQueue(QUEUE)
+        for i in range(PER_PRODUCER):
+            q.put({"id": f"{producer}-{i}", "pad": "x" * PAYLOAD_BYTES})
+        q.close()
+
+
+def _consume(settings: Settings, transport: str, out: Any, done: Any) -> None:
+    """Take messages and report each to ``out`` until ``done`` is set."""
+    with _connection(settings, transport) as conn:
+        q = conn.SimpleQueue(QUEUE)
+        while not done.is_set():
+            try:
+                msg = q.get(timeout=0.05)
+            except Empty:
+                continue
+            except Exception as exc:  # an empty or cut message fails to decode
+                out.put(("error", type(exc).__name__))
+                break
+            body = msg.payload
+            msg.ack()
+            if len(body["pad"]) != PAYLOAD_BYTES:
+                out.put(("error", "short payload"))
+            out.put(("id", body["id"]))
+        q.close()
+
+
+def _run(settings: Settings, transport: str) -> tuple[list[str], list[str]]:
+    """Ids taken by the consumers, and their errors, once all were taken or one failed."""
+    ctx = mp.get_context("spawn")
+    out, done = ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=_consume, args=(settings, transport, out, done))
+             for _ in range(CONSUMERS)]  # fmt: skip
+    procs += [ctx.Process(target=_produce, args=(settings, transport, p)) for p in range(PRODUCERS)]
+    for p in procs:
+        p.start()
+    ids: list[str] = []
+    errors: list[str] = []
+    while len(ids) < PRODUCERS * PER_PRODUCER and not errors:
+        try:
+            kind, value = out.get(timeout=60)
+        except Empty:
+            break
+        (ids if kind == "id" else errors).append(value)
+    done.set()
+    for p in procs:
+        p.join(timeout=30)
+        if p.is_alive():
+            p.kill()
+    # a duplicate delivery may still be in flight; collect what has arrived
+    while not out.empty():
+        kind, value = out.get()
+        (ids if kind == "id" else errors).append(value)
+    return ids, errors
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    return Settings(data_dir=tmp_path, broker_url="filesystem://")
+
+
+def test_every_message_arrives_whole_and_exactly_once(settings: Settings) -> None:
+    transport = broker_transport(settings)
+    assert transport is not None
+    ids, errors = _run(settings, transport)
+    assert errors == []
+    assert sorted(ids) == sorted(f"{p}-{i}" for p in range(PRODUCERS) for i in range(PER_PRODUCER))
+    data = settings.broker_dir / "data"
+    assert list(data.iterdir()) == []  # nothing half-written left behind
+    assert list((settings.broker_dir / "processed").iterdir()) == []
+
+
+def test_the_embedded_celery_app_and_producer_use_it(settings: Settings) -> None:
+    with make_celery(settings).connection_for_write() as conn:
+        assert isinstance(conn.transport, Transport)
+    redis = Settings(data_dir=settings.data_dir, broker_url="redis://127.0.0.1:6379/0")
+    assert broker_transport(redis) is None
+    with make_celery(redis).connection_for_write() as conn:
+        assert not isinstance(conn.transport, Transport)
