@@ -17,12 +17,15 @@ labeled (``D^l``), the rest pseudo-labeled (``D^u``). Models, all the same detec
 Everything is evaluated once on the test drives (KITTI AP_R40 moderate 3D and BEV,
 Argoverse mAP, ``max_range`` = the grid's extent). Every choice is made on the validation
 drives: theta and lambda of each method by the F1 of its kept pseudo-boxes, the CT teacher
-by its 3D mAP, and, where ``Scale.background_weights`` holds several, the students'
+by its Argoverse mAP, and, where ``Scale.background_weights`` holds several, the students'
 background weight in pseudo-labeled frames by the validation mAP of a concordance student
 trained with each (the full run's one weight was chosen so by ``bench.detection_background``).
-Pseudo-label precision / recall against theta compares each method's boxes on
-``D^u`` with the ground truth (a pseudo-box is right when it has the class and BEV IoU >= 0.5
-with a ground-truth box not already matched, strongest first). Intervals: a paired
+Pseudo-label precision / recall against theta compares each method's boxes with the ground
+truth (on the validation drives for the choice, on ``D^u`` for the report) under Argoverse 2's
+assignment, the one the students are scored by: a pseudo-box is right at a threshold when it
+is the highest-scoring claimant of its nearest ground-truth box of the class and within the
+threshold; precision and recall are means over 0.5, 1, 2 and 4 m. The stricter match (class
+and BEV IoU >= 0.5) is reported beside it. Intervals: a paired
 percentile bootstrap over the test drives and the seeds (``Scale.bootstrap`` draws).
 Throughput: box pseudo-labeling (voxelisation, the three teachers, concordance) of
 windows densified to ``speed_points`` points per scan.
@@ -51,7 +54,7 @@ import torch
 from bench.world import DEFAULT_WORLD_SEED, WORLD
 from models.atomic import atomic_write_bytes, atomic_write_text
 from models.box_concordance import Boxes, box_iou
-from models.box_metrics import argoverse_ap, evaluate_boxes
+from models.box_metrics import AV2_THRESHOLDS_M, argoverse_ap, argoverse_distances, evaluate_boxes
 from models.checkpoint import save_checkpoint
 from models.detection_inference import (
     DetectionPredictor,
@@ -76,6 +79,11 @@ THETAS = np.round(np.linspace(0.05, 0.95, 19), 3)
 LAMBDAS = (0.0, 0.05, 0.1, 0.2)  # concordance's candidates, chosen on validation
 METHODS = ("concordance", "ct", "ensemble")
 VEHICLES = ("Car", "Truck")
+# How a pseudo-box counts as right (match_pseudo_boxes): "centre" chooses theta and lambda
+# and draws the curves; the stricter IoU match is reported beside it.
+MATCHES = ("centre", "bev_iou_0.5")
+F64 = npt.NDArray[np.float64]
+Right = npt.NDArray[np.bool_]  # (boxes, thresholds)
 
 J = TypeVar("J")
 R = TypeVar("R")
@@ -337,33 +345,39 @@ def bootstrap(
     return out
 
 
-def match_pseudo_boxes(pl: list[Box3D], gt: list[Box3D]) -> tuple[list[float], list[bool]]:
-    """Scores of one frame's pseudo-boxes and whether each is right: it has the class and BEV
-    IoU >= 0.5 with a ground-truth box not already matched (greedy, strongest first)."""
+def match_pseudo_boxes(pl: list[Box3D], gt: list[Box3D]) -> tuple[F64, dict[str, Right]]:
+    """Scores of one frame's pseudo-boxes (file order) and, under each criterion of
+    ``MATCHES``, whether each is right: ``(n, k)``, one column per threshold.
+
+    ``centre``: Argoverse 2's assignment, the one the students are scored by (the box is
+    the highest-scoring claimant of its nearest ground truth of the class, within 0.5, 1, 2
+    and 4 m). ``bev_iou_0.5``: it has the class and BEV IoU >= 0.5 with a ground-truth box
+    not already matched (greedy, strongest first)."""
+    scores = np.array([b.score for b in pl], np.float64)
+    dist = argoverse_distances(boxes_to_arrays(gt), boxes_to_arrays(pl))
+    by_iou = np.zeros((len(pl), 1), bool)
     free = np.ones(len(gt), bool)
-    scores, right = [], []
-    for b in sorted(pl, key=lambda b: -b.score):
-        ok = False
+    for i in np.argsort(-scores, kind="stable"):
+        b = pl[i]
         cand = [j for j, g in enumerate(gt) if free[j] and g.type == b.type]
         if cand:
             ious = box_iou(_one(b), _many([gt[j] for j in cand]))
             j = int(np.argmax(ious))
             if ious[j] >= 0.5:
                 free[cand[j]] = False
-                ok = True
-        scores.append(b.score)
-        right.append(ok)
-    return scores, right
+                by_iou[i, 0] = True
+    centre = dist[:, None] < np.asarray(AV2_THRESHOLDS_M)[None, :]
+    return scores, {"centre": centre, "bev_iou_0.5": by_iou}
 
 
-def curve(scores: list[float], right: list[bool], n_gt: int) -> dict[str, list[float]]:
-    """Precision and recall of the pseudo-boxes kept at each theta of ``THETAS``."""
-    s, r = np.asarray(scores), np.asarray(right, bool)
+def curve(scores: F64, right: Right, n_gt: int) -> dict[str, list[float]]:
+    """Precision and recall of the pseudo-boxes kept at each theta of ``THETAS``, each the
+    mean over the columns (thresholds) of ``right`` ``(n, k)``."""
     precision, recall = [], []
     for th in THETAS:
-        kept = s >= th
-        precision.append(float(r[kept].mean()) if kept.any() else float("nan"))
-        recall.append(float(r[kept].sum() / max(n_gt, 1)))
+        kept = right[scores >= th]
+        precision.append(float(kept.mean()) if len(kept) else float("nan"))
+        recall.append(float(kept.sum(axis=0).mean() / max(n_gt, 1)))
     return {"theta": THETAS.tolist(), "precision": precision, "recall": recall}
 
 
@@ -371,12 +385,11 @@ def in_grid(boxes: list[Box3D], extent: float) -> list[Box3D]:
     return [b for b in boxes if max(abs(b.center[0]), abs(b.center[1])) < extent]
 
 
-def pl_quality(
-    pl_root: Path, frames: dict[Path, list[int]], extent: float
-) -> dict[str, list[float]]:
-    """Precision and recall of the written pseudo-boxes against the ground truth, per theta."""
-    scores: list[float] = []
-    right: list[bool] = []
+def pl_quality(pl_root: Path, frames: dict[Path, list[int]], extent: float) -> dict[str, Any]:
+    """Precision and recall of the written pseudo-boxes against the ground truth, per theta,
+    under the ``centre`` match (top level) and each other one of ``MATCHES`` (by name)."""
+    scores: list[F64] = []
+    right: dict[str, list[Right]] = {m: [] for m in MATCHES}
     n_gt = 0
     for root, idx in frames.items():
         seq = Sequence(root)
@@ -386,9 +399,13 @@ def pl_quality(
                             / f"{seq.frame_names[i]}.txt")  # fmt: skip
             n_gt += len(gt)
             sc, ok = match_pseudo_boxes(pl, gt)
-            scores += sc
-            right += ok
-    return curve(scores, right, n_gt)
+            scores.append(sc)
+            for m in MATCHES:
+                right[m].append(ok[m])
+    s = np.concatenate(scores) if scores else np.zeros(0)
+    q: dict[str, Any] = {m: curve(s, np.concatenate(r) if r else np.zeros((0, 1), bool), n_gt)
+                         for m, r in right.items()}  # fmt: skip
+    return {**q.pop("centre"), **q}
 
 
 def f1(q: dict[str, list[float]]) -> npt.NDArray[np.float64]:
@@ -410,11 +427,12 @@ def choose_on_validation(
 ) -> dict[str, Any]:
     """theta (and lambda for concordance) of each method, chosen on the validation drives:
     every method pseudo-labels the validation frames (their human boxes are the truth), and
-    the (theta, lambda) with the highest F1 of the kept pseudo-boxes wins (ties: the lowest
-    theta, then the lowest lambda). The test drives are not read."""
+    the (theta, lambda) with the highest F1 of the kept pseudo-boxes under the ``centre``
+    match wins (ties: the lowest theta, then the lowest lambda). The test drives are not
+    read."""
     classes = teachers[0].classes
     ct = best_detector(teachers)
-    runs: dict[str, dict[float, tuple[list[float], list[bool]]]] = {
+    runs: dict[str, dict[float, tuple[list[F64], list[Right]]]] = {
         m: {lam: ([], []) for lam in (LAMBDAS if m == "concordance" else (0.0,))} for m in METHODS
     }
     n_gt = 0
@@ -429,11 +447,12 @@ def choose_on_validation(
                 for lam, (sc, ok) in by_lam.items():
                     pl, used = fuse(sources[method], method, lam, None, ct_teacher=ct)  # type: ignore[arg-type]
                     a, b = match_pseudo_boxes(pseudo_boxes(pl, used, classes), gt)
-                    sc += a
-                    ok += b
+                    sc.append(a)
+                    ok.append(b["centre"])
     out: dict[str, Any] = {}
     for method, by_lam in runs.items():
-        curves = {lam: curve(sc, ok, n_gt) for lam, (sc, ok) in by_lam.items()}
+        curves = {lam: curve(np.concatenate(sc), np.concatenate(ok), n_gt)
+                  for lam, (sc, ok) in by_lam.items()}  # fmt: skip
         lam, j = pick(curves)
         best_f1 = float(f1(curves[lam])[j])
         out[method] = {"theta": float(THETAS[j]), "lambda": float(lam), "f1": best_f1,
@@ -442,6 +461,7 @@ def choose_on_validation(
                        "curves": {f"{k:g}": v for k, v in curves.items()},
                        "num_gt": n_gt}  # fmt: skip
     out["ct_teacher"] = ct
+    out["match"] = "centre"
     return out
 
 
@@ -699,20 +719,28 @@ def floors(doc: dict[str, Any]) -> dict[str, Any]:
     ap = {k: v["av2_map"] or 0.0 for k, v in doc["ap"].items()}
     pl = doc["pseudo_labels"]
 
-    def precision_at(method: str, recall: float) -> float | None:
-        r, pr = np.asarray(pl[method]["recall"]), np.asarray(pl[method]["precision"])
+    def precision_at(q: dict[str, list[float]], recall: float) -> float | None:
+        r, pr = np.asarray(q["recall"]), np.asarray(q["precision"])
         ok = r >= recall
         return float(np.nanmax(pr[ok])) if ok.any() else None
 
-    common = min(max(pl["concordance"]["recall"]), max(pl["ct"]["recall"]))
-    pc, pt = precision_at("concordance", common), precision_at("ct", common)
+    def equal_recall(match: str | None) -> dict[str, Any]:
+        qc, qt = ((pl["concordance"], pl["ct"]) if match is None
+                  else (pl["concordance"][match], pl["ct"][match]))  # fmt: skip
+        common = min(max(qc["recall"]), max(qt["recall"]))
+        pc, pt = precision_at(qc, common), precision_at(qt, common)
+        return {"recall": common, "concordance": pc, "ct": pt,
+                "met": pc is not None and pt is not None and pc > pt}  # fmt: skip
+
+    precise = equal_recall(None)
+    for match in MATCHES[1:]:  # beside the floor's match, never chosen by
+        if match in pl["concordance"]:
+            precise[match] = equal_recall(match)
     return {
         "concordance_beats_ensemble_beats_supervised":
             ap["student_concordance"] > ap["student_ensemble"] > ap["supervised"],
         "gap_closure_at_least_0.60": (doc["gap_closure"] or 0.0) >= 0.60,
-        "concordance_more_precise_than_ct_at_equal_recall": {
-            "recall": common, "concordance": pc, "ct": pt,
-            "met": pc is not None and pt is not None and pc > pt},
+        "concordance_more_precise_than_ct_at_equal_recall": precise,
         "throughput_at_least_0.5_scans_per_second":
             doc["throughput"]["scans_per_second"] >= 0.5,
     }  # fmt: skip
@@ -744,6 +772,14 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
     plt.close(fig)
 
 
+def _match_words(choice: dict[str, Any]) -> str:
+    """How the run's choice matched pseudo-boxes (runs before the centre match used IoU)."""
+    if choice.get("match") == "centre":
+        return ("Argoverse's centre-distance assignment, precision and recall averaged over "
+                "0.5, 1, 2 and 4 m")  # fmt: skip
+    return "class right, BEV IoU >= 0.5"
+
+
 def _mixing(frac: float | None) -> str:
     return "drawn uniformly from D^l + D^p" if frac is None else f"{frac:g} from D^l"
 
@@ -773,7 +809,7 @@ def markdown(doc: dict[str, Any]) -> str:
              "## Choices on the validation drives (never the test drives)", "",
              "Each method pseudo-labels the validation frames; theta (and lambda for "
              "concordance) with the highest F1 of the kept pseudo-boxes against the human "
-             "boxes (class right, BEV IoU >= 0.5) is used on D^u and by the student.", "",
+             f"boxes ({_match_words(ch)}) is used on D^u and by the student.", "",
              "| method | theta | lambda | val precision | val recall | val F1 |",
              "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for m in METHODS:

@@ -377,6 +377,19 @@ def _av2_ap(tps: NDArray[np.bool_], num_gt: int) -> float:
     return float(np.interp(grid, recall, precision, right=0).mean())
 
 
+def argoverse_distances(gt: BoxArrays, pred: BoxArrays, classes: Sequence[str] = CLASSES) -> F64:
+    """Argoverse 2's assignment in one frame, per predicted box in file order: the centre
+    distance (m) to the ground truth it is matched to, so that it is a TP at every threshold
+    above it; ``inf`` when it matches none (not the highest-scoring claimant of its nearest
+    ground truth of the class, a class outside ``classes``, beyond the 100 per class)."""
+    g, p = _check_pairs([gt], [pred])
+    out = np.full(len(pred.type), np.inf)
+    for cls in classes:
+        rows, dist, _, _ = _av2_assign(g, p, 1, cls.lower(), None)
+        out[rows] = dist
+    return out
+
+
 def argoverse_ap(
     gt: Sequence[BoxArrays],
     pred: Sequence[BoxArrays],

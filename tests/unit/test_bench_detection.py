@@ -39,14 +39,20 @@ def test_pseudo_label_precision_and_recall(tmp_path: Path) -> None:
     write_boxes(pl, [
         Box3D("Car", (5.1, 0.0, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.9),  # right
         Box3D("Car", (5.0, 0.1, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.8),  # a duplicate
+        Box3D("Car", (-5.0, 4.5, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.7),  # 1.5 m off
         Box3D("Truck", (-5.0, 3.0, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.6),  # wrong class
     ])  # fmt: skip
     q = pl_quality(tmp_path / "pl", {seq: [0]}, extent=32.0)
     at = {float(t): i for i, t in enumerate(THETAS)}
-    assert q["precision"][at[0.5]] == pytest.approx(1 / 3)
-    assert q["recall"][at[0.5]] == pytest.approx(1 / 2)
+    # centre match: the 1.5 m box is right at 2 and 4 m, half of the four thresholds
+    assert q["precision"][at[0.5]] == pytest.approx((1 + 0.5) / 4)
+    assert q["recall"][at[0.5]] == pytest.approx((1 + 0.5) / 2)
     assert q["precision"][at[0.85]] == 1.0 and q["recall"][at[0.85]] == pytest.approx(1 / 2)
     assert np.isnan(q["precision"][at[0.95]]) and q["recall"][at[0.95]] == 0.0
+    # BEV IoU >= 0.5: the 1.5 m box overlaps its car by an IoU of 0.09
+    iou = q["bev_iou_0.5"]
+    assert iou["precision"][at[0.5]] == pytest.approx(1 / 4)
+    assert iou["recall"][at[0.5]] == pytest.approx(1 / 2)
 
 
 def test_floors_read_the_measurements() -> None:
@@ -64,6 +70,11 @@ def test_floors_read_the_measurements() -> None:
     assert f["gap_closure_at_least_0.60"] is True
     eq = f["concordance_more_precise_than_ct_at_equal_recall"]
     assert eq["recall"] == 0.5 and eq["concordance"] == 0.7 and eq["ct"] == 0.6 and eq["met"]
+    assert "bev_iou_0.5" not in eq  # a run without the stricter match
+    pl["bev_iou_0.5"] = {"recall": [0.2, 0.1], "precision": [0.1, 0.2]}
+    doc["pseudo_labels"]["ct"]["bev_iou_0.5"] = {"recall": [0.3, 0.1], "precision": [0.2, 0.3]}
+    strict = floors(doc)["concordance_more_precise_than_ct_at_equal_recall"]["bev_iou_0.5"]
+    assert strict == {"recall": 0.2, "concordance": 0.1, "ct": 0.2, "met": False}
     assert f["throughput_at_least_0.5_scans_per_second"] is False
 
 

@@ -18,6 +18,7 @@ from models.box_metrics import (
     MIN_HEIGHT_PX,
     MIN_OVERLAP,
     argoverse_ap,
+    argoverse_distances,
     evaluate_boxes,
     kitti_ap,
 )
@@ -131,6 +132,23 @@ def test_difficulty_from_occlusion() -> None:
     # a prediction on an ignored box is neither TP nor FP
     pr = [[*p, Box3D("Car", (0.0, 12.0, -0.8), CAR, 0.0, score=0.99999)] for p in preds(41)]
     assert kitti_ap(gt, frames(pr), classes=("Car",))["3d"]["Car"]["easy"] == pytest.approx(1.0)
+
+
+def test_argoverse_distances_of_one_frame() -> None:
+    gt = boxes_to_arrays([car(10.0), car(-10.0)])
+    ped = Box3D("Pedestrian", (10.0, 0.0, -0.8), (0.6, 0.6, 1.7), 0.0, score=0.95)
+    pr = boxes_to_arrays([
+        car(10.3, score=0.5),  # second claimant of the first car: no match
+        car(10.0, 0.4, score=0.9),  # first claimant: 0.4 m
+        ped,  # no pedestrian in the ground truth
+        car(-13.0, score=0.2),  # the second car, 3 m off: a TP at 4 m only
+    ])  # fmt: skip
+    d = argoverse_distances(gt, pr)
+    assert d == pytest.approx([np.inf, 0.4, np.inf, 3.0])
+    # the same assignment as the AP: one TP at 0.5 m, two at 4 m, out of 2 cars
+    res = argoverse_ap([gt], [pr], classes=("Car",))
+    assert res["ap_by_threshold"]["Car"]["0.5"] < res["ap_by_threshold"]["Car"]["4"]
+    assert argoverse_distances(gt, pr, classes=("Pedestrian",)).tolist() == [np.inf] * 4
 
 
 def test_no_ground_truth_is_none_and_skipped_in_the_mean() -> None:
