@@ -28,7 +28,8 @@ threshold; precision and recall are means over 0.5, 1, 2 and 4 m. The stricter m
 and BEV IoU >= 0.5) is reported beside it. Intervals: a paired
 percentile bootstrap over the test drives and the seeds (``Scale.bootstrap`` draws).
 Throughput: box pseudo-labeling (voxelisation, the three teachers, concordance) of
-windows densified to ``speed_points`` points per scan.
+windows densified to ``speed_points`` points per scan, with 1 and 2 torch threads (the
+floor reads the 2-thread figure).
 """
 
 from __future__ import annotations
@@ -82,6 +83,9 @@ VEHICLES = ("Car", "Truck")
 # How a pseudo-box counts as right (match_pseudo_boxes): "centre" chooses theta and lambda
 # and draws the curves; the stricter IoU match is reported beside it.
 MATCHES = ("centre", "bev_iou_0.5")
+# Pseudo-labeling throughput is measured with 1 and 2 torch threads; the floor ("on 2 cores")
+# reads the 2-thread figure, as the segmentation benchmark's speed does.
+THROUGHPUT_THREADS = (1, 2)
 F64 = npt.NDArray[np.float64]
 Right = npt.NDArray[np.bool_]  # (boxes, thresholds)
 
@@ -487,8 +491,10 @@ def throughput(
     lam: float,
     theta: float,
     repeats: int = 3,
+    threads: tuple[int, ...] = THROUGHPUT_THREADS,
 ) -> dict[str, Any]:
-    """Scans per second of box pseudo-labeling on windows densified to ``points`` per scan."""
+    """Scans per second of box pseudo-labeling on windows densified to ``points`` per scan,
+    with each torch thread count of ``threads``; the top-level figures are the last's."""
     seq = find_sequences(data)[0]
     past = max(t.past for t in teachers)
     win = seq.window(len(seq) // 2, past, past)
@@ -503,15 +509,23 @@ def throughput(
         parts_t.append(np.full(len(dense), off, np.int16))
     p, t = np.concatenate(parts_p), np.concatenate(parts_t)
     dense_win = Window(0, p, t, t.astype(np.int32), None, np.zeros(len(p), bool))
-    teacher_detections(teachers, dense_win)  # warm-up
+    before = torch.get_num_threads()
+    by_threads: dict[str, float] = {}
     load = os.getloadavg()[0]
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fuse(teacher_detections(teachers, dense_win), "concordance", lam, theta)
-    sec = (time.perf_counter() - t0) / repeats
+    try:
+        for n in threads:
+            torch.set_num_threads(n)
+            teacher_detections(teachers, dense_win)  # warm-up
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                fuse(teacher_detections(teachers, dense_win), "concordance", lam, theta)
+            by_threads[str(n)] = repeats / (time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(before)
+    sps = by_threads[str(threads[-1])]
     return {"points_per_scan": points, "teachers": len(teachers), "window_frames":
-            len(np.unique(t)), "seconds_per_scan": sec, "scans_per_second": 1 / sec,
-            "threads": torch.get_num_threads(),
+            len(np.unique(t)), "seconds_per_scan": 1 / sps, "scans_per_second": sps,
+            "threads": threads[-1], "scans_per_second_by_threads": by_threads,
             "load_1min": [load, os.getloadavg()[0]]}  # fmt: skip
 
 
@@ -847,9 +861,11 @@ def markdown(doc: dict[str, Any]) -> str:
                 "concordance_minus_ct"):  # fmt: skip
         d = doc["ci"][key]
         lines.append(f"- {key.replace('_', ' ')}: 95 % CI {f(d['low'])} - {f(d['high'])}")
-    lines += ["", f"Throughput: {tp['scans_per_second']:.2f} scans/s ({tp['teachers']} teachers, "
+    by = tp.get("scans_per_second_by_threads", {str(tp["threads"]): tp["scans_per_second"]})
+    rates = ", ".join(f"{v:.2f} with {k} thread{'s' if k != '1' else ''}" for k, v in by.items())
+    lines += ["", f"Throughput: {rates} scans/s ({tp['teachers']} teachers, "
               f"{tp['points_per_scan']:,} points per scan, {tp['window_frames']}-frame "
-              f"window, {tp['threads']} thread, 1-min load {tp['load_1min'][0]:.2f} - "
+              f"window, 1-min load {tp['load_1min'][0]:.2f} - "
               f"{tp['load_1min'][1]:.2f}).", "",
               "## Training", "", "| model | steps | s/step | first -> last epoch loss |",
               "| --- | --- | --- | --- |"]  # fmt: skip
