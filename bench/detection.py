@@ -862,8 +862,9 @@ def markdown(doc: dict[str, Any]) -> str:
         d = doc["ci"][key]
         lines.append(f"- {key.replace('_', ' ')}: 95 % CI {f(d['low'])} - {f(d['high'])}")
     by = tp.get("scans_per_second_by_threads", {str(tp["threads"]): tp["scans_per_second"]})
-    rates = ", ".join(f"{v:.2f} with {k} thread{'s' if k != '1' else ''}" for k, v in by.items())
-    lines += ["", f"Throughput: {rates} scans/s ({tp['teachers']} teachers, "
+    rates = ", ".join(f"{v:.2f} scans/s with {k} thread{'s' if k != '1' else ''}"
+                      for k, v in by.items())  # fmt: skip
+    lines += ["", f"Throughput: {rates} ({tp['teachers']} teachers, "
               f"{tp['points_per_scan']:,} points per scan, {tp['window_frames']}-frame "
               f"window, 1-min load {tp['load_1min'][0]:.2f} - "
               f"{tp['load_1min'][1]:.2f}).", "",
