@@ -156,3 +156,25 @@ def test_another_world_or_budget_is_an_experiment_with_its_own_name() -> None:
     both, where = experiment(FULL, 8, n)
     assert (both.name, both.steps, where) == (f"detection-world-8-steps-{n}", n, EXPERIMENTS)
     assert both.ranges == FULL.ranges and both.seeds == FULL.seeds
+
+
+def test_throughput_times_each_thread_count_and_restores_torch(tmp_path: Path) -> None:
+    import torch
+
+    from bench.detection import throughput
+    from models.detection_inference import DetectionPredictor
+    from tests.unit.test_detection import untrained_checkpoint
+
+    rng = np.random.default_rng(0)
+    scans = [np.c_[rng.uniform(-10, 10, (300, 3)), rng.uniform(0, 1, 300)].astype(np.float32)
+             for _ in range(3)]  # fmt: skip
+    write_sequence(tmp_path / "sequences" / "00", scans, None, np.tile(np.eye(4), (3, 1, 1)),
+                   np.eye(4), np.arange(3) * 0.1)  # fmt: skip
+    teacher = DetectionPredictor(untrained_checkpoint(), "cpu")
+    before = torch.get_num_threads()
+    tp = throughput([teacher], tmp_path, 500, lam=0.0, theta=0.3, repeats=1, threads=(1, 2))
+    assert set(tp["scans_per_second_by_threads"]) == {"1", "2"}
+    assert tp["threads"] == 2
+    assert tp["scans_per_second"] == tp["scans_per_second_by_threads"]["2"] > 0
+    assert tp["points_per_scan"] == 500 and tp["window_frames"] >= 1
+    assert torch.get_num_threads() == before
