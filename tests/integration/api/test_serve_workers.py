@@ -28,9 +28,16 @@ pytestmark = pytest.mark.skipif(
 
 def _workers(parent: int) -> list[int]:
     out = subprocess.run(["pgrep", "-P", str(parent)], capture_output=True, text=True).stdout
-    kids = [int(p) for p in out.split()]
-    # uvicorn's workers (the resource tracker of multiprocessing is a child too)
-    return [k for k in kids if b"resource_tracker" not in Path(f"/proc/{k}/cmdline").read_bytes()]
+    workers = []
+    for k in (int(p) for p in out.split()):
+        try:
+            cmdline = Path(f"/proc/{k}/cmdline").read_bytes()
+        except FileNotFoundError:  # exited (the killed worker) between pgrep and here
+            continue
+        # uvicorn's workers (the resource tracker of multiprocessing is a child too)
+        if b"resource_tracker" not in cmdline:
+            workers.append(k)
+    return workers
 
 
 def _listening(port: int) -> list[str]:
