@@ -51,6 +51,7 @@ class Channel(filesystem.Channel):
         """The oldest message of ``queue``, claimed by renaming it out of the data folder."""
         wanted = f"{queue}.msg"
         claimed_dir = Path(self.processed_folder)
+        # so that a FileNotFoundError of the rename below means "taken", never "no folder"
         claimed_dir.mkdir(parents=True, exist_ok=True)
         for name in sorted(os.listdir(self.data_folder_in)):
             if name.partition(".")[2] != wanted:
