@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 from kombu import Connection
 
-from app.loop.enqueue import broker_transport, broker_transport_options
+from app.loop.enqueue import broker_transport, broker_transport_options, sender_for
 from app.loop.file_broker import Transport
 from app.settings import Settings
 from worker.celery_app import make_celery
@@ -104,8 +104,9 @@ def test_every_message_arrives_whole_and_exactly_once(settings: Settings) -> Non
 
 
 def test_the_embedded_celery_app_and_producer_use_it(settings: Settings) -> None:
-    with make_celery(settings).connection_for_write() as conn:
-        assert isinstance(conn.transport, Transport)
+    for app in (make_celery(settings), sender_for(settings).app):  # the worker's, the API's
+        with app.connection_for_write() as conn:
+            assert isinstance(conn.transport, Transport)
     redis = Settings(data_dir=settings.data_dir, broker_url="redis://127.0.0.1:6379/0")
     assert broker_transport(redis) is None
     with make_celery(redis).connection_for_write() as conn:
