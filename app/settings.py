@@ -152,6 +152,11 @@ class Settings(BaseSettings):
         return self.data_dir / "broker"
 
     @property
+    def is_filesystem_broker(self) -> bool:
+        """The broker is the embedded filesystem one (``filesystem://``)."""
+        return self.broker_url.startswith("filesystem:")
+
+    @property
     def is_sqlite(self) -> bool:
         return self.database_url.startswith("sqlite")
 

@@ -80,14 +80,14 @@ def visibility_timeout_s(settings: Settings) -> int:
 def broker_transport(settings: Settings) -> str | None:
     """Kombu transport of the configured broker: for the embedded filesystem broker, the
     one whose messages appear whole (:mod:`app.loop.file_broker`); else the URL's own."""
-    if settings.broker_url.startswith("filesystem"):
+    if settings.is_filesystem_broker:
         return "app.loop.file_broker:Transport"
     return None
 
 
 def broker_transport_options(settings: Settings) -> dict[str, Any]:
     """Kombu transport options of the configured broker (producer and consumer alike)."""
-    if settings.broker_url.startswith("filesystem"):
+    if settings.is_filesystem_broker:
         folders = broker_folders(settings)
         return {
             "data_folder_in": str(folders["data"]),

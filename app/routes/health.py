@@ -48,7 +48,7 @@ def check_broker(settings: Settings) -> str | None:
                 client.ping()
             finally:
                 client.close()
-        elif scheme == "filesystem":
+        elif settings.is_filesystem_broker:
             d = Path(settings.broker_dir)
             d.mkdir(parents=True, exist_ok=True)
             probe = d / ".readyz"

@@ -108,6 +108,7 @@ def test_the_embedded_celery_app_and_producer_use_it(settings: Settings) -> None
         with app.connection_for_write() as conn:
             assert isinstance(conn.transport, Transport)
     redis = Settings(data_dir=settings.data_dir, broker_url="redis://127.0.0.1:6379/0")
+    assert settings.is_filesystem_broker and not redis.is_filesystem_broker
     assert broker_transport(redis) is None
     with make_celery(redis).connection_for_write() as conn:
         assert not isinstance(conn.transport, Transport)
