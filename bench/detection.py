@@ -16,7 +16,8 @@ labeled (``D^l``), the rest pseudo-labeled (``D^u``). Models, all the same detec
 
 Everything is evaluated once on the test drives (KITTI AP_R40 moderate 3D and BEV,
 Argoverse mAP, ``max_range`` = the grid's extent). Every choice is made on the validation
-drives: theta and lambda of each method by the F1 of its kept pseudo-boxes, the CT teacher
+drives: theta (one per class, each by the F1 of the class's kept pseudo-boxes) and lambda
+(by the F1 of all kept pseudo-boxes) of each method, the CT teacher
 by its Argoverse mAP, and, where ``Scale.background_weights`` holds several, the students'
 background weight in pseudo-labeled frames by the validation mAP of a concordance student
 trained with each (the full run's one weight was chosen so by ``bench.detection_background``).
@@ -78,6 +79,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 EXPERIMENTS = RESULTS / "experiments"
 THETAS = np.round(np.linspace(0.05, 0.95, 19), 3)
 LAMBDAS = (0.0, 0.05, 0.1, 0.2)  # concordance's candidates, chosen on validation
+KEEP_NONE = 1.01  # a theta above every confidence (c <= 1): no box of the class is kept
 METHODS = ("concordance", "ct", "ensemble")
 VEHICLES = ("Car", "Truck")
 # How a pseudo-box counts as right (match_pseudo_boxes): "centre" chooses theta and lambda
@@ -129,6 +131,10 @@ class Scale:
     # run keeps 1: of 1, 0.3, 0.1 and 0, 1 scored best on world 7's validation drives
     # (bench/results/detection-background.md), and the choice would cost about 15 minutes.
     background_weights: tuple[float, ...] = (1.0,)
+    # theta per class (each class's own best F1 on validation) rather than one for all: the
+    # students are scored by the mean AP over classes, so each class's trade-off between
+    # wrong boxes and missed ones is chosen for that class.
+    theta_per_class: bool = True
     # the segmentation benchmark's world: diverse drives, 30 % dropout (bench.world)
     synth: dict[str, Any] = field(default_factory=lambda: dict(WORLD))
 
@@ -389,10 +395,17 @@ def in_grid(boxes: list[Box3D], extent: float) -> list[Box3D]:
     return [b for b in boxes if max(abs(b.center[0]), abs(b.center[1])) < extent]
 
 
-def pl_quality(pl_root: Path, frames: dict[Path, list[int]], extent: float) -> dict[str, Any]:
-    """Precision and recall of the written pseudo-boxes against the ground truth, per theta,
-    under the ``centre`` match (top level) and each other one of ``MATCHES`` (by name)."""
+def pl_quality(
+    pl_root: Path, frames: dict[Path, list[int]], extent: float,
+    theta: float | tuple[float, ...], classes: tuple[str, ...],
+) -> dict[str, Any]:  # fmt: skip
+    """Precision and recall of the written pseudo-boxes against the ground truth, per theta
+    of ``THETAS`` and at the ``theta`` used (``at_theta_used``; one per class of
+    ``classes``, or one for all), under the ``centre`` match (top level) and each other one
+    of ``MATCHES`` (by name)."""
+    index = {c: k for k, c in enumerate(classes)}
     scores: list[F64] = []
+    labels: list[npt.NDArray[np.int64]] = []
     right: dict[str, list[Right]] = {m: [] for m in MATCHES}
     n_gt = 0
     for root, idx in frames.items():
@@ -402,13 +415,19 @@ def pl_quality(pl_root: Path, frames: dict[Path, list[int]], extent: float) -> d
             pl = read_boxes(pl_root / "sequences" / seq.name / "boxes"
                             / f"{seq.frame_names[i]}.txt")  # fmt: skip
             n_gt += len(gt)
-            sc, ok = match_pseudo_boxes(pl, gt)
+            sc, by_match = match_pseudo_boxes(pl, gt)
             scores.append(sc)
+            labels.append(np.array([index[b.type] for b in pl], np.int64))
             for m in MATCHES:
-                right[m].append(ok[m])
+                right[m].append(by_match[m])
     s = np.concatenate(scores) if scores else np.zeros(0)
-    q: dict[str, Any] = {m: curve(s, np.concatenate(r) if r else np.zeros((0, 1), bool), n_gt)
-                         for m, r in right.items()}  # fmt: skip
+    lab = np.concatenate(labels) if labels else np.zeros(0, np.int64)
+    th = np.broadcast_to(np.asarray(theta, np.float64), (len(classes),))
+    q: dict[str, Any] = {}
+    for m, r in right.items():
+        ok = np.concatenate(r) if r else np.zeros((0, 1), bool)
+        at = kept_quality(s, ok, lab, th, n_gt)
+        q[m] = {**curve(s, ok, n_gt), "at_theta_used": {k: at[k] for k in ("precision", "recall")}}
     return {**q.pop("centre"), **q}
 
 
@@ -426,47 +445,143 @@ def pick(curves: dict[float, dict[str, list[float]]]) -> tuple[float, int]:
     return -best[2], int(best[3])
 
 
+def kept_quality(
+    scores: F64, right: Right, label: npt.NDArray[np.int64], theta: F64, n_gt: int
+) -> dict[str, float]:
+    """Precision, recall and F1 of the pseudo-boxes with ``score >= theta[label]`` (``theta``
+    ``(K,)``, one per class), each the mean over the columns of ``right``."""
+    kept = right[scores >= theta[label]]
+    p = float(kept.mean()) if len(kept) else 0.0
+    r = float(kept.sum(axis=0).mean() / max(n_gt, 1))
+    return {"precision": p, "recall": r, "f1": 2 * p * r / (p + r) if p + r > 0 else 0.0}
+
+
+def class_mean_f1(
+    scores: F64, label: npt.NDArray[np.int64], right: Right, theta: F64, n_gt: Mapping[int, int]
+) -> float:
+    """The mean over the classes with validation boxes (``n_gt``: count per class id) of the
+    F1 of each class's pseudo-boxes kept at its ``theta[k]``: what per-class thetas
+    maximise, as the students' mean AP over classes weighs every class alike."""
+    f1s = [kept_quality(scores[label == k], right[label == k], label[label == k], theta, n)["f1"]
+           for k, n in sorted(n_gt.items()) if n]  # fmt: skip
+    return float(np.mean(f1s)) if f1s else 0.0
+
+
+@dataclass
+class Matched:
+    """One method's pseudo-boxes on the validation drives at one lambda, frame by frame: each
+    box's score, class id and rightness ``(n, k)``."""
+
+    scores: list[F64] = field(default_factory=list)
+    labels: list[npt.NDArray[np.int64]] = field(default_factory=list)
+    right: list[Right] = field(default_factory=list)
+
+    def arrays(self) -> tuple[F64, npt.NDArray[np.int64], Right]:
+        return np.concatenate(self.scores), np.concatenate(self.labels), np.concatenate(self.right)
+
+
+def class_thetas(
+    scores: F64, label: npt.NDArray[np.int64], right: Right, n_gt: Mapping[int, int],
+    classes: tuple[str, ...], fallback: float,
+) -> dict[str, Any]:  # fmt: skip
+    """theta per class: the one with the highest F1 of the class's kept pseudo-boxes (ties:
+    the lowest). A class none of whose pseudo-boxes is right at any theta gets ``KEEP_NONE``
+    (its boxes are all don't care: the lowest theta would keep every one of them); a class
+    without a validation box (``n_gt``: count per class id) gets ``fallback``. Returns
+    ``{"theta": (K,), "by_class": {class: its curve's point}}``."""
+    theta = np.full(len(classes), fallback)
+    by_class: dict[str, Any] = {}
+    for k, name in enumerate(classes):
+        n = n_gt.get(k, 0)
+        if not n:
+            by_class[name] = {"theta": fallback, "num_gt": 0}
+            continue
+        q = curve(scores[label == k], right[label == k], n)
+        _, j = pick({0.0: q})
+        if not f1(q)[j]:
+            theta[k] = KEEP_NONE
+            by_class[name] = {"theta": KEEP_NONE, "num_gt": n, "f1": 0.0}
+            continue
+        theta[k] = THETAS[j]
+        by_class[name] = {"theta": float(THETAS[j]), "num_gt": n, "f1": float(f1(q)[j]),
+                          "precision": q["precision"][j], "recall": q["recall"][j]}  # fmt: skip
+    return {"theta": theta, "by_class": by_class}
+
+
 def choose_on_validation(
-    teachers: list[DetectionPredictor], twin: DetectionPredictor, val: Path, extent: float
-) -> dict[str, Any]:
+    teachers: list[DetectionPredictor], twin: DetectionPredictor, val: Path, extent: float,
+    per_class: bool = True,
+) -> dict[str, Any]:  # fmt: skip
     """theta (and lambda for concordance) of each method, chosen on the validation drives:
-    every method pseudo-labels the validation frames (their human boxes are the truth), and
-    the (theta, lambda) with the highest F1 of the kept pseudo-boxes under the ``centre``
-    match wins (ties: the lowest theta, then the lowest lambda). The test drives are not
-    read."""
-    classes = teachers[0].classes
+    every method pseudo-labels the validation frames (their human boxes are the truth). One
+    theta for all classes: the (theta, lambda) with the highest F1 of the kept pseudo-boxes
+    under the ``centre`` match (ties: the lowest theta, then the lowest lambda). With
+    ``per_class``, every lambda gets each class's own best theta (:func:`class_thetas`) and
+    the lambda with the highest :func:`class_mean_f1` wins (ties: the lowest); the one-theta
+    choice is reported beside it (``global``). The test drives are not read."""
+    classes = tuple(teachers[0].classes)
+    index = {c: k for k, c in enumerate(classes)}
     ct = best_detector(teachers)
-    runs: dict[str, dict[float, tuple[list[F64], list[Right]]]] = {
-        m: {lam: ([], []) for lam in (LAMBDAS if m == "concordance" else (0.0,))} for m in METHODS
+    runs: dict[str, dict[float, Matched]] = {
+        m: {lam: Matched() for lam in (LAMBDAS if m == "concordance" else (0.0,))} for m in METHODS
     }
-    n_gt = 0
+    n_gt: dict[int, int] = {}
     for seq in find_sequences(val):
         for i in range(len(seq)):
             gt = in_grid(read_boxes(box_file(seq, i)), extent)
-            n_gt += len(gt)
+            for g in gt:
+                n_gt[index[g.type]] = n_gt.get(index[g.type], 0) + 1
             # one voxelisation of the widest window for all four teachers
             dets = teacher_detections([*teachers, twin], seq.window(i, twin.past, twin.future))
             sources = {"concordance": dets[:-1], "ct": dets[:-1], "ensemble": dets[-2:]}
             for method, by_lam in runs.items():
-                for lam, (sc, ok) in by_lam.items():
+                for lam, m in by_lam.items():
                     pl, used = fuse(sources[method], method, lam, None, ct_teacher=ct)  # type: ignore[arg-type]
-                    a, b = match_pseudo_boxes(pseudo_boxes(pl, used, classes), gt)
-                    sc.append(a)
-                    ok.append(b["centre"])
+                    boxes = pseudo_boxes(pl, used, classes)
+                    a, b = match_pseudo_boxes(boxes, gt)
+                    m.scores.append(a)
+                    m.labels.append(np.array([index[x.type] for x in boxes], np.int64))
+                    m.right.append(b["centre"])
+    total = sum(n_gt.values())
     out: dict[str, Any] = {}
     for method, by_lam in runs.items():
-        curves = {lam: curve(np.concatenate(sc), np.concatenate(ok), n_gt)
-                  for lam, (sc, ok) in by_lam.items()}  # fmt: skip
+        arrays = {lam: m.arrays() for lam, m in by_lam.items()}
+        curves = {lam: curve(sc, ok, total) for lam, (sc, _, ok) in arrays.items()}
         lam, j = pick(curves)
-        best_f1 = float(f1(curves[lam])[j])
-        out[method] = {"theta": float(THETAS[j]), "lambda": float(lam), "f1": best_f1,
-                       "precision": curves[lam]["precision"][j],
-                       "recall": curves[lam]["recall"][j],
-                       "curves": {f"{k:g}": v for k, v in curves.items()},
-                       "num_gt": n_gt}  # fmt: skip
+        q = curves[lam]
+        one = {"theta": float(THETAS[j]), "lambda": float(lam), "f1": float(f1(q)[j]),
+               "precision": q["precision"][j], "recall": q["recall"][j]}  # fmt: skip
+        common = {"curves": {f"{k:g}": v for k, v in curves.items()}, "num_gt": total}
+        if not per_class:
+            out[method] = {**one, **common}
+            continue
+        sc, lab, ok = arrays[lam]
+        one["class_mean_f1"] = class_mean_f1(sc, lab, ok, np.full(len(classes), one["theta"]),
+                                             n_gt)  # fmt: skip
+        best: tuple[float, float, dict[str, Any]] | None = None
+        for lam_k, (sc, lab, ok) in arrays.items():  # lambdas ascending: ties keep the lowest
+            th = class_thetas(sc, lab, ok, n_gt, classes, one["theta"])
+            mean = class_mean_f1(sc, lab, ok, th["theta"], n_gt)
+            if best is None or mean > best[1]:
+                best = (lam_k, mean, th)
+        assert best is not None
+        lam_k, mean, th = best
+        sc, lab, ok = arrays[lam_k]
+        out[method] = {"theta": dict(zip(classes, th["theta"].tolist(), strict=True)),
+                       "lambda": float(lam_k), **kept_quality(sc, ok, lab, th["theta"], total),
+                       "class_mean_f1": mean, "by_class": th["by_class"], "global": one,
+                       **common}  # fmt: skip
     out["ct_teacher"] = ct
     out["match"] = "centre"
+    out["per_class"] = per_class
     return out
+
+
+def used_theta(choice: Mapping[str, Any], classes: tuple[str, ...]) -> float | tuple[float, ...]:
+    """A method's chosen theta as the pseudo-labeler and the student take it: one number, or
+    one per class in the order of ``classes``."""
+    th = choice["theta"]
+    return tuple(float(th[c]) for c in classes) if isinstance(th, Mapping) else float(th)
 
 
 def pick_background(val_map: dict[float, float | None]) -> float:
@@ -489,7 +604,7 @@ def throughput(
     data: Path,
     points: int,
     lam: float,
-    theta: float,
+    theta: float | tuple[float, ...],
     repeats: int = 3,
     threads: tuple[int, ...] = THROUGHPUT_THREADS,
 ) -> dict[str, Any]:
@@ -518,7 +633,8 @@ def throughput(
             teacher_detections(teachers, dense_win)  # warm-up
             t0 = time.perf_counter()
             for _ in range(repeats):
-                fuse(teacher_detections(teachers, dense_win), "concordance", lam, theta)
+                fuse(teacher_detections(teachers, dense_win), "concordance", lam,
+                     np.asarray(theta, np.float32))  # fmt: skip
             by_threads[str(n)] = repeats / (time.perf_counter() - t0)
     finally:
         torch.set_num_threads(before)
@@ -539,7 +655,7 @@ class PseudoLabelJob:
     frames: dict[Path, list[int]]
     out: Path
     lam: float
-    theta: float
+    theta: float | tuple[float, ...]  # one for all classes, or one per class
     extent: float
     decode_score: float = DECODE_SCORE
 
@@ -552,8 +668,11 @@ def pseudo_label_job(job: PseudoLabelJob) -> tuple[dict[str, Any], dict[str, Any
     teachers = [DetectionPredictor.load(p_, "cpu", job.decode_score) for p_ in job.paths]
     man = pseudo_label_boxes_dataset(teachers, job.frames, job.out, lam=job.lam,
                                      theta=job.theta, method=job.method)  # type: ignore[arg-type]  # fmt: skip
-    q: dict[str, Any] = dict(pl_quality(job.out, job.frames, job.extent))
-    q.update(theta_used=job.theta, lambda_used=job.lam, counts=man["counts"],
+    q: dict[str, Any] = dict(pl_quality(job.out, job.frames, job.extent, job.theta,
+                                        tuple(man["classes"])))  # fmt: skip
+    used = (job.theta if isinstance(job.theta, float)
+            else dict(zip(man["classes"], job.theta, strict=True)))  # fmt: skip
+    q.update(theta_used=used, lambda_used=job.lam, counts=man["counts"],
              seconds=time.perf_counter() - t0)  # fmt: skip
     return man, q
 
@@ -574,10 +693,11 @@ def teacher_jobs(
 
 
 def student_refs(
-    labeled: list[DetectionRef], unlabeled: dict[Path, list[int]], pl: Path, theta: float
-) -> list[DetectionRef]:
+    labeled: list[DetectionRef], unlabeled: dict[Path, list[int]], pl: Path,
+    theta: float | tuple[float, ...],
+) -> list[DetectionRef]:  # fmt: skip
     """A student's frames: D^l with its human boxes, D^u with the pseudo-boxes under ``pl``
-    (boxes below ``theta`` are don't care)."""
+    (boxes below ``theta``, one for all classes or one per class, are don't care)."""
     return labeled + [
         DetectionRef(root, i, pl / "sequences" / Sequence(root).name / "boxes"
                      / f"{Sequence(root).frame_names[i]}.txt", theta)
@@ -638,7 +758,9 @@ def run(
     teachers = [load_model(work, f"teacher-{n}") for n in scale.ranges]
     twin = load_model(work, f"teacher-{wide}-seed2")
     t0 = time.perf_counter()
-    choice = choose_on_validation(teachers, twin, data["val"], scale.extent)
+    classes = tuple(teachers[0].classes)
+    choice = choose_on_validation(teachers, twin, data["val"], scale.extent,
+                                  scale.theta_per_class)  # fmt: skip
     doc["seconds"]["choice_on_validation"] = time.perf_counter() - t0
     doc["choice"] = choice
     paths = {n: work / "models" / f"{n}.pt" for n in [j.name for j in jobs]}
@@ -647,7 +769,7 @@ def run(
                "ensemble": [names[-1], f"teacher-{wide}-seed2"]}  # fmt: skip
     pl_jobs = [
         PseudoLabelJob(m, [paths[n] for n in sources[m]], unlabeled, work / "pl" / m,
-                       choice[m]["lambda"], choice[m]["theta"], scale.extent)
+                       choice[m]["lambda"], used_theta(choice[m], classes), scale.extent)
         for m in METHODS
     ]  # fmt: skip
     t0 = time.perf_counter()
@@ -659,7 +781,8 @@ def run(
     gt_all = [DetectionRef(s.root, i) for s in train_seqs for i in range(len(s))]
 
     def refs_of(method: str) -> list[DetectionRef]:
-        return student_refs(labeled, unlabeled, work / "pl" / method, choice[method]["theta"])
+        return student_refs(labeled, unlabeled, work / "pl" / method,
+                            used_theta(choice[method], classes))  # fmt: skip
 
     t0 = time.perf_counter()
     if len(scale.background_weights) > 1:
@@ -710,7 +833,7 @@ def run(
     # reported beside the floor's mAP, never chosen by: the paper's 0.63 divides vehicle AP
     doc["gap_closure_vehicle"] = gap_closure({k: v["av2_vehicle_ap"] for k, v in doc["ap"].items()})
     doc["throughput"] = throughput(teachers, test, scale.speed_points, choice[
-        "concordance"]["lambda"], choice["concordance"]["theta"])  # fmt: skip
+        "concordance"]["lambda"], used_theta(choice["concordance"], classes))  # fmt: skip
     doc["floors"] = floors(doc)
     doc["seconds"]["total"] = time.perf_counter() - t_start
     doc["load_1min_end"] = os.getloadavg()[0]
@@ -770,8 +893,11 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
     for method, q in doc["pseudo_labels"].items():
         line = ax[0].plot(q["theta"], q["precision"], marker=".", label=method)[0]
         ax[1].plot(q["theta"], q["recall"], marker=".", label=method)
-        j = int(np.argmin(np.abs(np.asarray(q["theta"]) - q["theta_used"])))
         for a, what in zip(ax, ("precision", "recall"), strict=True):
+            if isinstance(q["theta_used"], dict):  # per class: the kept boxes' level
+                a.axhline(q["at_theta_used"][what], ls=":", color=line.get_color())
+                continue
+            j = int(np.argmin(np.abs(np.asarray(q["theta"]) - q["theta_used"])))
             a.plot([q["theta"][j]], [q[what][j]], "o", ms=9, color=line.get_color())
     for a, what in zip(ax, ("precision", "recall"), strict=True):
         a.set_xlabel("theta")
@@ -792,6 +918,19 @@ def _match_words(choice: dict[str, Any]) -> str:
         return ("Argoverse's centre-distance assignment, precision and recall averaged over "
                 "0.5, 1, 2 and 4 m")  # fmt: skip
     return "class right, BEV IoU >= 0.5"
+
+
+def _per_class_words(choice: dict[str, Any]) -> str:
+    if not choice.get("per_class"):
+        return ""
+    return (": one theta per class, each class's best F1, and the lambda with the best mean "
+            "of the classes' F1")  # fmt: skip
+
+
+def theta_words(theta: float | dict[str, float]) -> str:
+    if isinstance(theta, dict):  # above 1: none of the class is kept
+        return ", ".join(f"{k} {'none' if v > 1 else f'{v:.2f}'}" for k, v in theta.items())
+    return f"{theta:.2f}"
 
 
 def _mixing(frac: float | None) -> str:
@@ -823,13 +962,22 @@ def markdown(doc: dict[str, Any]) -> str:
              "## Choices on the validation drives (never the test drives)", "",
              "Each method pseudo-labels the validation frames; theta (and lambda for "
              "concordance) with the highest F1 of the kept pseudo-boxes against the human "
-             f"boxes ({_match_words(ch)}) is used on D^u and by the student.", "",
-             "| method | theta | lambda | val precision | val recall | val F1 |",
-             "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
-    for m in METHODS:
-        c = ch[m]
-        lines.append(f"| {m} | {c['theta']:.2f} | {c['lambda']:g} | {c['precision']:.3f} | "
-                     f"{c['recall']:.3f} | {c['f1']:.3f} |")  # fmt: skip
+             f"boxes ({_match_words(ch)}) is used on D^u and by the student"
+             f"{_per_class_words(ch)}.", "",
+             "| method | theta | lambda | val precision | val recall | val F1 | "
+             "val class-mean F1 |", "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+
+    def row(m: str, c: dict[str, Any]) -> str:
+        mean = "-" if c.get("class_mean_f1") is None else f"{c['class_mean_f1']:.3f}"
+        return (f"| {m} | {theta_words(c['theta'])} | {c['lambda']:g} | {c['precision']:.3f} | "
+                f"{c['recall']:.3f} | {c['f1']:.3f} | {mean} |")  # fmt: skip
+
+    lines += [row(m, ch[m]) for m in METHODS]
+    if ch.get("per_class"):
+        lines += ["", "One theta for all classes instead (reported, not used):", "",
+                  "| method | theta | lambda | val precision | val recall | val F1 | "
+                  "val class-mean F1 |", "| --- | --- | --- | --- | --- | --- | --- |",
+                  *(row(m, ch[m]["global"]) for m in METHODS)]  # fmt: skip
     bg = ch["pseudo_background_weight"]
     tried = ", ".join(f"{w}: {'-' if v is None else f'{v:.3f}'}"
                       for w, v in bg["val_map_av2"].items())  # fmt: skip

@@ -51,6 +51,8 @@ from bench.detection import (
     pseudo_label_job,
     student_refs,
     teacher_jobs,
+    theta_words,
+    used_theta,
     validation_scores,
 )
 from bench.world import DEFAULT_WORLD_SEED
@@ -90,19 +92,23 @@ def decode_tag(decode: float) -> str:
 
 def pseudo_labels(
     decode: float, teachers_jobs: list[Job], data: dict[str, Path],
-    unlabeled: dict[Path, list[int]], work: Path, extent: float,
+    unlabeled: dict[Path, list[int]], work: Path, extent: float, per_class: bool,
 ) -> tuple[dict[str, Any], Path, dict[str, Any]]:  # fmt: skip
-    """The concordance's validation choice with the teachers decoding at ``decode``, the
-    folder of its pseudo-labels of D^u (made unless already there) and their manifest."""
+    """The concordance's validation choice with the teachers decoding at ``decode`` (theta
+    per class or not), the folder of its pseudo-labels of D^u (made unless already there)
+    and their manifest."""
     paths = [work / "models" / f"{j.name}.pt" for j in teachers_jobs]
     teachers = [DetectionPredictor.load(p, "cpu", decode) for p in paths]
-    c = choose_on_validation(teachers[:-1], teachers[-1], data["val"], extent)["concordance"]
+    c = choose_on_validation(teachers[:-1], teachers[-1], data["val"], extent,
+                             per_class)["concordance"]  # fmt: skip
+    theta = used_theta(c, tuple(teachers[0].classes))
     pl = work / "pl" / f"concordance{decode_tag(decode)}"
     manifest = pl / "manifest.json"
     made = json.loads(manifest.read_text()) if manifest.is_file() else {}
-    wanted = (c["theta"], c["lambda"], [decode] * (len(paths) - 1))
+    as_written = list(theta) if isinstance(theta, tuple) else theta
+    wanted = (as_written, c["lambda"], [decode] * (len(paths) - 1))
     if (made.get("theta"), made.get("lambda"), made.get("decode_scores")) != wanted:
-        job = PseudoLabelJob("concordance", paths[:-1], unlabeled, pl, c["lambda"], c["theta"],
+        job = PseudoLabelJob("concordance", paths[:-1], unlabeled, pl, c["lambda"], theta,
                              extent, decode)  # fmt: skip
         made, _ = pseudo_label_job(job)
     return c, pl, made
@@ -123,10 +129,12 @@ def probe(
     rows: list[dict[str, Any]] = []
     jobs: list[Job] = []
     for decode in decodes:
-        c, pl, made = pseudo_labels(decode, teachers_jobs, data, unlabeled, work, scale.extent)
+        c, pl, made = pseudo_labels(decode, teachers_jobs, data, unlabeled, work, scale.extent,
+                                    scale.theta_per_class)  # fmt: skip
         counts = made["counts"]
+        theta = used_theta(c, tuple(made["classes"]))
         for w, job in zip(weights, background_jobs(
-                scale, student_refs(labeled, unlabeled, pl, c["theta"]), work,
+                scale, student_refs(labeled, unlabeled, pl, theta), work,
                 decode_tag(decode)), strict=True):  # fmt: skip
             rows.append({"decode_score": decode, "weight": w, "theta": c["theta"],
                          "lambda": c["lambda"], "val_pl_f1": c["f1"],
@@ -172,7 +180,7 @@ def markdown(doc: dict[str, Any]) -> str:
 
     for r in doc["rows"]:
         per = " | ".join(f(r["val_av2_ap"][c]) for c in classes)
-        lines.append(f"| {r['decode_score']:g} | {r['weight']:g} | {r['theta']:g} / "
+        lines.append(f"| {r['decode_score']:g} | {r['weight']:g} | {theta_words(r['theta'])} / "
                      f"{r['lambda']:g} | {r['clusters_per_frame']:.1f} / "
                      f"{r['kept_per_frame']:.1f} | {f(r['val_av2_map'])} | "
                      f"{f(r['val_av2_vehicle_ap'])} | {per} | {r['final_loss']:.3f} |")  # fmt: skip

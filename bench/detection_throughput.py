@@ -18,7 +18,14 @@ import statistics
 from pathlib import Path
 from typing import Any
 
-from bench.detection import FULL, RESULTS, THROUGHPUT_THREADS, load_model, throughput
+from bench.detection import (
+    FULL,
+    RESULTS,
+    THROUGHPUT_THREADS,
+    load_model,
+    throughput,
+    used_theta,
+)
 from bench.world import DEFAULT_WORLD_SEED
 from models.atomic import atomic_write_text
 
@@ -31,7 +38,7 @@ def measure(work: Path, run: dict[str, Any], repeats: int) -> dict[str, Any]:
     samples: dict[str, list[float]] = {str(n): [] for n in THROUGHPUT_THREADS}
     for _ in range(repeats):
         r = throughput(teachers, test, run["scale"]["speed_points"], chosen["lambda"],
-                       chosen["theta"])  # fmt: skip
+                       used_theta(chosen, tuple(teachers[0].classes)))  # fmt: skip
         for n, v in r["scans_per_second_by_threads"].items():
             samples[n].append(v)
     return {"run": "detection", "world_seed": run["world_seed"], "repeats": repeats,

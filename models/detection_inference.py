@@ -111,7 +111,7 @@ def fuse(
     dets: Sequence[Detections],
     method: BoxMethod = "concordance",
     lam: float = 0.1,
-    theta: float | None = None,
+    theta: float | npt.NDArray[np.float32] | None = None,
     iou_threshold: float = 0.5,
     ct_teacher: int = 0,
 ) -> tuple[BoxPseudoLabels, list[Boxes]]:
@@ -191,14 +191,15 @@ def pseudo_label_boxes_dataset(
     frames: dict[Path, list[int]],
     out_root: str | Path,
     lam: float = 0.1,
-    theta: float | None = 0.5,
+    theta: float | Sequence[float] | None = 0.5,
     method: BoxMethod = "concordance",
     iou_threshold: float = 0.5,
     progress: Callable[[int, int], None] | None = None,
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Pseudo-label the ``frames`` (sequence root -> frame indices) and write the box files
-    and ``manifest.json`` under ``out_root``; returns the manifest."""
+    and ``manifest.json`` under ``out_root``; returns the manifest. ``theta``: one threshold,
+    or one per class in the teachers' class order (the manifest keeps either)."""
     if not teachers:
         raise ValueError("at least one teacher is needed")
     out = Path(out_root)
@@ -207,6 +208,9 @@ def pseudo_label_boxes_dataset(
         raise ValueError("the teachers were trained on different box classes")
     past, future = max(t.past for t in teachers), max(t.future for t in teachers)
     ct = best_detector(teachers)
+    th = None if theta is None else np.asarray(theta, np.float32)
+    if th is not None and th.ndim == 1 and th.shape != (len(classes),):
+        raise ValueError(f"theta has {th.size} entries for {len(classes)} classes")
     total = sum(len(v) for v in frames.values())
     done = boxes_total = kept_total = 0
     written: dict[str, list[int]] = {}
@@ -216,7 +220,7 @@ def pseudo_label_boxes_dataset(
         cal = calibration(seq)
         for i in indices:
             dets = teacher_detections(teachers, seq.window(i, past, future))
-            pl, used = fuse(dets, method, lam, theta, iou_threshold, ct)
+            pl, used = fuse(dets, method, lam, th, iou_threshold, ct)
             boxes = pseudo_boxes(pl, used, classes)
             name = seq.frame_names[i]
             base = out / "sequences" / seq.name
@@ -236,7 +240,7 @@ def pseudo_label_boxes_dataset(
         "task": "detection",
         "method": method,
         "lambda": lam,
-        "theta": theta,
+        "theta": None if theta is None else np.asarray(theta, np.float64).tolist(),
         "iou_threshold": iou_threshold,
         "classes": list(classes),
         "teachers": [t.config.window_name for t in teachers],

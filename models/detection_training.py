@@ -78,12 +78,13 @@ def detection_network(base: NetworkConfig, classes: Sequence[str] = CLASSES) -> 
 class DetectionRef:
     """Frame ``index`` of the sequence at ``sequence``, supervised by the box file ``boxes``
     (``None``: the sequence's own ``boxes/NNNNNN.txt``); ``theta``: for a pseudo-label file,
-    the threshold below which a box is don't care (``None``: every box is a human box)."""
+    the threshold below which a box is don't care, one for every class or one per class in
+    the order of the dataset's classes (``None``: every box is a human box)."""
 
     sequence: Path
     index: int
     boxes: Path | None = None
-    theta: float | None = None
+    theta: float | tuple[float, ...] | None = None
 
     @property
     def confidence(self) -> Path | None:
@@ -153,6 +154,21 @@ def box_set(boxes: list[Box3D], classes: Sequence[str], path: Path | str) -> Box
     )  # fmt: skip
 
 
+def per_box_theta(
+    theta: float | tuple[float, ...], label: npt.NDArray[np.int64], classes: Sequence[str],
+    path: Path | str,
+) -> npt.NDArray[np.float32]:  # fmt: skip
+    """``(M,)`` the threshold of each box of class ids ``label``: ``theta`` itself, or its
+    entry for the box's class; :class:`DataError` naming ``path`` when a per-class ``theta``
+    does not have one entry per class."""
+    th = np.asarray(theta, np.float32)
+    if th.ndim == 0:
+        return np.full(len(label), th, np.float32)
+    if th.shape != (len(classes),):
+        raise DataError(path, f"theta has {th.size} entries for {len(classes)} classes")
+    return th[label]
+
+
 class DetectionDataset:
     """Prepared windows plus box targets for a list of :class:`DetectionRef` (cached)."""
 
@@ -196,7 +212,7 @@ class DetectionDataset:
         if ref.theta is None:  # human boxes
             b = BoxSet(b.center, b.size, b.yaw, b.label, np.ones(len(b), np.float32))
         else:
-            kept = b.weight >= ref.theta
+            kept = b.weight >= per_box_theta(ref.theta, b.label, self.classes, path)
             b, dont_care = b.take(kept), b.take(~kept)
         self._cache[i] = (prep, b, dont_care)
         return self._cache[i]

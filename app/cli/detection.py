@@ -151,6 +151,14 @@ def pseudo_label(
         typer.echo(f"warning: no kept pseudo-box of: {', '.join(none)}", err=True)
 
 
+def student_theta(theta: float | list[float] | None) -> float | tuple[float, ...]:
+    """A manifest's theta as the student's frames take it: one for every class or one per
+    class (``None``, no threshold, keeps every box)."""
+    if theta is None:
+        return 0.0
+    return tuple(theta) if isinstance(theta, list) else theta
+
+
 def train_student(
     data: Path, pl_dir: Path, manifest: dict[str, Any], out: Path, past: int,
     over: dict[str, Any], config: Path | None, val: Path | None,
@@ -168,7 +176,7 @@ def train_student(
             refs.append(DetectionRef(seq.root, i))
             continue
         path = pl_dir / "sequences" / seq.name / "boxes" / f"{seq.frame_names[i]}.txt"
-        refs.append(DetectionRef(seq.root, i, path, 0.0 if theta is None else theta))
+        refs.append(DetectionRef(seq.root, i, path, student_theta(theta)))
     if not refs:
         raise fail(f"{data}: no frame is labeled or pseudo-labeled by {pl_dir}")
     base = load_train_config(config, detection_classmap().num_classes)

@@ -10,17 +10,23 @@ import pytest
 from bench.detection import (
     EXPERIMENTS,
     FULL,
+    KEEP_NONE,
     RESULTS,
     THETAS,
     bootstrap,
+    class_mean_f1,
+    class_thetas,
     experiment,
     floors,
     gap_closure,
+    kept_quality,
     pick,
     pick_background,
     pl_quality,
     score,
     student_refs,
+    theta_words,
+    used_theta,
 )
 from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
 from models.sequence import write_sequence
@@ -42,7 +48,7 @@ def test_pseudo_label_precision_and_recall(tmp_path: Path) -> None:
         Box3D("Car", (-5.0, 4.5, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.7),  # 1.5 m off
         Box3D("Truck", (-5.0, 3.0, -0.9), (4.0, 1.8, 1.5), 0.0, score=0.6),  # wrong class
     ])  # fmt: skip
-    q = pl_quality(tmp_path / "pl", {seq: [0]}, extent=32.0)
+    q = pl_quality(tmp_path / "pl", {seq: [0]}, 32.0, theta=(0.75, 0.5), classes=("Car", "Truck"))
     at = {float(t): i for i, t in enumerate(THETAS)}
     # centre match: the 1.5 m box is right at 2 and 4 m, half of the four thresholds
     assert q["precision"][at[0.5]] == pytest.approx((1 + 0.5) / 4)
@@ -53,6 +59,40 @@ def test_pseudo_label_precision_and_recall(tmp_path: Path) -> None:
     iou = q["bev_iou_0.5"]
     assert iou["precision"][at[0.5]] == pytest.approx(1 / 4)
     assert iou["recall"][at[0.5]] == pytest.approx(1 / 2)
+    # per class: cars kept from 0.75 (the right box and the duplicate), the truck from 0.5
+    assert q["at_theta_used"] == pytest.approx({"precision": 1 / 3, "recall": 1 / 2})
+    assert iou["at_theta_used"] == pytest.approx({"precision": 1 / 3, "recall": 1 / 2})
+
+
+def test_theta_per_class_is_each_classs_best_f1_and_lambda_the_best_of_all_kept() -> None:
+    # class 0: two right boxes above 0.6, a wrong one at 0.3; class 1: a wrong box at 0.9
+    # and a right one at 0.5; class 2: one wrong box; class 3 has no validation box
+    scores = np.array([0.9, 0.7, 0.3, 0.9, 0.5, 0.8])
+    label = np.array([0, 0, 0, 1, 1, 2])
+    right = np.array([[True], [True], [False], [False], [True], [False]])
+    n_gt = {0: 2, 1: 1, 2: 1}
+    classes = ("Car", "Truck", "Pedestrian", "Cyclist")
+    th = class_thetas(scores, label, right, n_gt, classes, fallback=0.4)
+    # Car: F1 1 from theta 0.35 up to 0.7 (the lowest wins); Truck: F1 2/3 up to 0.5;
+    # Pedestrian: never right, so none is kept (not all, as the lowest theta would)
+    np.testing.assert_allclose(th["theta"], [0.35, 0.05, KEEP_NONE, 0.4])
+    assert th["by_class"]["Car"]["f1"] == pytest.approx(1.0)
+    assert th["by_class"]["Truck"]["f1"] == pytest.approx(2 / 3)
+    assert th["by_class"]["Pedestrian"] == {"theta": KEEP_NONE, "num_gt": 1, "f1": 0.0}
+    assert th["by_class"]["Cyclist"] == {"theta": 0.4, "num_gt": 0}
+    q = kept_quality(scores, right, label, th["theta"][:3], n_gt=4)
+    assert q == pytest.approx({"precision": 3 / 4, "recall": 3 / 4, "f1": 3 / 4})
+    # one theta for all classes cannot do as well: 0.55 keeps the wrong truck and pedestrian
+    one = kept_quality(scores, right, label, np.full(3, 0.55), n_gt=4)
+    assert one["f1"] < q["f1"]
+    # the classes' mean F1 (Car 1, Truck 2/3, Pedestrian 0; Cyclist has no box): what the
+    # per-class thetas maximise
+    assert class_mean_f1(scores, label, right, th["theta"], n_gt) == pytest.approx(5 / 9)
+    assert class_mean_f1(scores, label, right, np.full(4, 0.55), n_gt) == pytest.approx(1 / 3)
+    assert used_theta({"theta": {"Car": 0.35, "Truck": 0.05}}, ("Truck", "Car")) == (0.05, 0.35)
+    assert used_theta({"theta": 0.45}, ("Car",)) == 0.45
+    assert theta_words({"Car": 0.35, "Truck": KEEP_NONE}) == "Car 0.35, Truck none"
+    assert theta_words(0.4) == "0.40"
 
 
 def test_floors_read_the_measurements() -> None:

@@ -267,3 +267,36 @@ def test_validation_map_counts_only_boxes_within_the_grid(
     # every box beyond a 3 m grid there is nothing to measure
     assert (got["val_map_av2"] is not None) is counted
     assert (got["val_map_3d_moderate"] is not None) is counted
+
+
+def test_a_per_class_theta_keeps_each_class_at_its_own_threshold(tmp_path: Path) -> None:
+    from app.cli.detection import student_theta
+    from models.detection_inference import DetectionPredictor, pseudo_label_boxes_dataset
+    from models.detection_training import per_box_theta
+    from models.errors import DataError
+    from tests.unit.test_detection import untrained_checkpoint
+
+    data = _dataset(tmp_path / "data")
+    teacher = DetectionPredictor(untrained_checkpoint(), "cpu", 0.0)  # many faint boxes
+    frames = {data / "sequences" / "00": [2, 3]}
+    keep = {"Car": 0.0, "Truck": 1.01, "Pedestrian": 1.01, "Cyclist": 1.01}  # only cars
+    theta = [keep[c] for c in teacher.classes]
+    man = pseudo_label_boxes_dataset([teacher], frames, tmp_path / "pl", lam=0.0, theta=theta)
+    assert man["theta"] == theta
+    written = [b for i in (2, 3) for b in read_boxes(
+        tmp_path / "pl" / "sequences" / "00" / "boxes" / f"{i:06d}.txt")]  # fmt: skip
+    cars = sum(b.type == "Car" for b in written)
+    assert 0 < cars < len(written)  # the untrained head gives boxes of several classes
+    assert man["counts"]["kept"] == man["class_boxes"]["Car"] == cars
+    assert sum(man["class_boxes"].values()) == cars
+    with pytest.raises(ValueError, match="2 entries for 4 classes"):
+        pseudo_label_boxes_dataset([teacher], frames, tmp_path / "bad", theta=[0.1, 0.2])
+    # the student reads the manifest's theta back, per class or not
+    assert student_theta(theta) == tuple(theta)
+    assert student_theta(0.4) == 0.4 and student_theta(None) == 0.0
+    label = np.array([0, 2, 2, 1])
+    np.testing.assert_allclose(per_box_theta((0.2, 0.9, 0.5, 0.7), label, teacher.classes, "f"),
+                               [0.2, 0.5, 0.5, 0.9])  # fmt: skip
+    np.testing.assert_allclose(per_box_theta(0.3, label, teacher.classes, "f"), [0.3] * 4)
+    with pytest.raises(DataError, match=r"pl\.txt.*3 entries for 4 classes"):
+        per_box_theta((0.1, 0.2, 0.3), label, teacher.classes, "pl.txt")
