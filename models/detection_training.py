@@ -95,7 +95,8 @@ class DetectionRef:
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"sequence": str(self.sequence), "index": self.index}
         if self.boxes is not None:
-            out.update(boxes=str(self.boxes), theta=self.theta)
+            theta = list(self.theta) if isinstance(self.theta, tuple) else self.theta
+            out.update(boxes=str(self.boxes), theta=theta)
         return out
 
 

@@ -218,3 +218,19 @@ def test_throughput_times_each_thread_count_and_restores_torch(tmp_path: Path) -
     assert tp["scans_per_second"] == tp["scans_per_second_by_threads"]["2"] > 0
     assert tp["points_per_scan"] == 500 and tp["window_frames"] >= 1
     assert torch.get_num_threads() == before
+
+
+def test_the_theta_probe_reuses_pseudo_labels_made_with_the_same_choice(tmp_path: Path) -> None:
+    import json
+
+    from bench.detection_theta import _made
+
+    classes = ("Car", "Truck")
+    per_class = {"theta": {"Car": 0.4, "Truck": KEEP_NONE}, "lambda": 0.05}
+    one = {"theta": 0.4, "lambda": 0.05}
+    assert not _made(tmp_path, one, classes)  # nothing written yet
+    (tmp_path / "manifest.json").write_text(json.dumps({"theta": [0.4, KEEP_NONE],
+                                                        "lambda": 0.05}))  # fmt: skip
+    assert _made(tmp_path, per_class, classes)
+    assert not _made(tmp_path, one, classes)
+    assert not _made(tmp_path, {**per_class, "lambda": 0.0}, classes)

@@ -272,7 +272,7 @@ def test_validation_map_counts_only_boxes_within_the_grid(
 def test_a_per_class_theta_keeps_each_class_at_its_own_threshold(tmp_path: Path) -> None:
     from app.cli.detection import student_theta
     from models.detection_inference import DetectionPredictor, pseudo_label_boxes_dataset
-    from models.detection_training import per_box_theta
+    from models.detection_training import DetectionRef, per_box_theta
     from models.errors import DataError
     from tests.unit.test_detection import untrained_checkpoint
 
@@ -294,6 +294,9 @@ def test_a_per_class_theta_keeps_each_class_at_its_own_threshold(tmp_path: Path)
     # the student reads the manifest's theta back, per class or not
     assert student_theta(theta) == tuple(theta)
     assert student_theta(0.4) == 0.4 and student_theta(None) == 0.0
+    # a student's frames are recorded in its checkpoint as JSON: the same list comes back
+    ref = DetectionRef(data, 2, tmp_path / "pl.txt", student_theta(theta))
+    assert json.loads(json.dumps(ref.to_json())) == ref.to_json()
     label = np.array([0, 2, 2, 1])
     np.testing.assert_allclose(per_box_theta((0.2, 0.9, 0.5, 0.7), label, teacher.classes, "f"),
                                [0.2, 0.5, 0.5, 0.9])  # fmt: skip

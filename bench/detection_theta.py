@@ -1,0 +1,170 @@
+"""``python -m bench.detection_theta [--world-seed N]``: box pseudo-labels kept by one theta
+per class or by one theta for all classes? A probe on validation drives only
+(``bench/results/detection-theta[-world-N].{json,md}``).
+
+The detection benchmark chooses theta per class (each class's best F1 of its kept
+pseudo-boxes on the validation drives). This probe asks whether that helps the students,
+on the benchmark's own drives, models and recipe: for each method (concordance, CT,
+ensemble) it trains the seed-0 student on the pseudo-labels kept by the per-class thetas
+and another on those kept by the one-theta choice (both chosen on validation by
+``bench.detection.choose_on_validation``), and scores both, with the supervised model
+beside them, on the validation drives as the test drives are scored. The test drives are
+not read. Models already in the work folder with the same config and frames are reused
+(a finished ``bench.detection`` run leaves the teachers, the supervised model and the
+per-class students); the rest are trained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bench.detection import (
+    FULL,
+    METHODS,
+    RESULTS,
+    Job,
+    PseudoLabelJob,
+    all_refs,
+    choose_on_validation,
+    ensure_data,
+    experiment,
+    in_processes,
+    load_model,
+    pseudo_label_job,
+    student_refs,
+    teacher_jobs,
+    theta_words,
+    train_config,
+    used_theta,
+    validation_scores,
+)
+from bench.detection_background import ensure_trained
+from bench.world import DEFAULT_WORLD_SEED
+from models.atomic import atomic_write_text
+from models.detection_training import box_split
+from models.sequence import find_sequences
+
+MODES = ("per_class", "one_theta")
+
+
+def probe(world_seed: int, work: Path, workers: int) -> dict[str, Any]:
+    scale, _ = experiment(FULL, world_seed, None)
+    data = ensure_data(work / "data", scale, world_seed)
+    labeled, split, _ = box_split(find_sequences(data["train"]), scale.labeled_fraction)
+    unlabeled = {Path(k): v for k, v in split["unlabeled"].items()}
+    doc: dict[str, Any] = {"world_seed": world_seed, "training": {}}
+    teachers_jobs = teacher_jobs(scale, labeled, work, None, all_refs(data["val"]))
+    ensure_trained(teachers_jobs, workers, doc)
+    wide = scale.ranges[-1]
+    teachers = [load_model(work, f"teacher-{n}") for n in scale.ranges]
+    classes = tuple(teachers[0].classes)
+    choice = choose_on_validation(teachers, load_model(work, f"teacher-{wide}-seed2"),
+                                  data["val"], scale.extent, per_class=True)  # fmt: skip
+    paths = {j.name: work / "models" / f"{j.name}.pt" for j in teachers_jobs}
+    names = [f"teacher-{n}" for n in scale.ranges]
+    sources = {"concordance": names, "ct": names,
+               "ensemble": [names[-1], f"teacher-{wide}-seed2"]}  # fmt: skip
+    picked = {(m, mode): choice[m] if mode == "per_class" else choice[m]["global"]
+              for m in METHODS for mode in MODES}  # fmt: skip
+    folder = {(m, mode): work / "pl" / (m if mode == "per_class" else f"{m}-one-theta")
+              for m, mode in picked}  # fmt: skip
+    todo = [(m, mode) for (m, mode), c in picked.items() if not _made(folder[m, mode], c, classes)]
+    pl_jobs = [PseudoLabelJob(m, [paths[n] for n in sources[m]], unlabeled, folder[m, mode],
+                              picked[m, mode]["lambda"], used_theta(picked[m, mode], classes),
+                              scale.extent) for m, mode in todo]  # fmt: skip
+    in_processes(pseudo_label_job, pl_jobs, workers)
+    p, seed = scale.student_past, scale.seeds[0]
+    background = scale.background_weights[0]
+    jobs = {("supervised", "-"): Job(f"supervised-s{seed}", train_config(scale, p, 0, seed),
+                                     labeled, work, None)}  # fmt: skip
+    for (m, mode), c in picked.items():
+        tag = "" if mode == "per_class" else "-one-theta"
+        refs = student_refs(labeled, unlabeled, folder[m, mode], used_theta(c, classes))
+        cfg = train_config(scale, p, 0, seed, student=True, background=background)
+        jobs[m, mode] = Job(f"student-{m}{tag}-s{seed}", cfg, refs, work, None)
+    ensure_trained(list(jobs.values()), workers, doc)
+    scores = validation_scores(work, list(jobs.values()), data["val"], scale.extent)
+    rows = []
+    for (m, mode), job in jobs.items():
+        c = picked.get((m, mode), {})
+        s = scores[job.name]
+        rows.append({"method": m, "theta_mode": mode, "model": job.name,
+                     "theta": c.get("theta"), "lambda": c.get("lambda"),
+                     "val_pl_class_mean_f1": c.get("class_mean_f1"),
+                     "val_av2_map": s["av2_map"], "val_av2_ap": s["av2_ap"],
+                     "val_av2_vehicle_ap": s["av2_vehicle_ap"]})  # fmt: skip
+    doc.update(choice={m: choice[m] for m in METHODS}, rows=rows, val_drives=scale.val_sequences)
+    return doc
+
+
+def _made(folder: Path, c: dict[str, Any], classes: tuple[str, ...]) -> bool:
+    """Whether ``folder`` already holds pseudo-labels made with the choice ``c``."""
+    manifest = folder / "manifest.json"
+    if not manifest.is_file():
+        return False
+    made = json.loads(manifest.read_text())
+    theta = used_theta(c, classes)
+    return (made.get("theta"), made.get("lambda")) == (
+        list(theta) if isinstance(theta, tuple) else theta, c["lambda"])  # fmt: skip
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    classes = list(doc["rows"][0]["val_av2_ap"])
+    lines = [
+        f"# Detection: one theta per class or one for all (validation, world seed "
+        f"{doc['world_seed']})", "",
+        f"`{doc['command']}`: seed-0 students of each method on the pseudo-labels kept by "
+        "each choice of theta (both chosen on validation), scored on "
+        f"{doc['val_drives']} validation drives; {doc['minutes']:.1f} min, "
+        f"{len(doc['reused'])} models reused from the work folder.", "",
+        "| method | theta | lambda | val PL class-mean F1 | Argoverse mAP | vehicle AP | "
+        + " | ".join(classes) + " |",
+        "|---" * (len(classes) + 6) + "|",
+    ]  # fmt: skip
+
+    def f(x: float | None) -> str:
+        return "-" if x is None else f"{x:.3f}"
+
+    for r in doc["rows"]:
+        theta = "-" if r["theta"] is None else theta_words(r["theta"])
+        lam = "-" if r["lambda"] is None else f"{r['lambda']:g}"
+        per = " | ".join(f(r["val_av2_ap"][c]) for c in classes)
+        lines.append(f"| {r['method']} | {theta} | {lam} | {f(r['val_pl_class_mean_f1'])} | "
+                     f"{f(r['val_av2_map'])} | {f(r['val_av2_vehicle_ap'])} | {per} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
+    ap.add_argument("--work", type=Path, default=None, help="default: the benchmark's")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    scale, _ = experiment(FULL, args.world_seed, None)
+    work = args.work or Path("bench") / "cache" / scale.name
+    t0 = time.perf_counter()
+    doc = probe(args.world_seed, work, args.workers)
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+        resource.RUSAGE_CHILDREN)  # fmt: skip
+    doc.update(minutes=(time.perf_counter() - t0) / 60, load_1min_end=os.getloadavg()[0],
+               cpu_seconds=me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
+               command="python -m bench.detection_theta --world-seed "
+               f"{args.world_seed}")  # fmt: skip
+    name = "detection-theta" + ("" if args.world_seed == DEFAULT_WORLD_SEED
+                                else f"-world-{args.world_seed}")  # fmt: skip
+    atomic_write_text(RESULTS / f"{name}.json", json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(RESULTS / f"{name}.md", markdown(doc))
+    print(markdown(doc))
+
+
+if __name__ == "__main__":
+    main()
