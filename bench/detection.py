@@ -837,11 +837,31 @@ def run(
     doc["floors"] = floors(doc)
     doc["seconds"]["total"] = time.perf_counter() - t_start
     doc["load_1min_end"] = os.getloadavg()[0]
-    # CPU time of this process and its workers: what the run would take on idle cores
+    doc["cpu_seconds"] = cpu_seconds()
+    return doc
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process and its finished workers: what a run would take on idle
+    cores."""
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
         resource.RUSAGE_CHILDREN)  # fmt: skip
-    doc["cpu_seconds"] = me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
-    return doc
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def probe_parser(description: str) -> argparse.ArgumentParser:
+    """The arguments of a probe over the benchmark's work folder: ``--world-seed``,
+    ``--work`` (:func:`work_folder`) and ``--workers``."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
+    ap.add_argument("--work", type=Path, default=None, help="default: the benchmark's")
+    ap.add_argument("--workers", type=int, default=2)
+    return ap
+
+
+def work_folder(world_seed: int, work: Path | None = None) -> Path:
+    """``work``, else the full benchmark's work folder on ``world_seed``."""
+    return work or Path("bench") / "cache" / experiment(FULL, world_seed, None)[0].name
 
 
 def gap_closure(score: Mapping[str, float | None]) -> float | None:

@@ -26,10 +26,8 @@ pseudo-labels made with the same theta, lambda and decode score: the benchmark's
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import resource
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -45,15 +43,18 @@ from bench.detection import (
     all_refs,
     background_jobs,
     choose_on_validation,
+    cpu_seconds,
     ensure_data,
     experiment,
     fit_all,
+    probe_parser,
     pseudo_label_job,
     student_refs,
     teacher_jobs,
     theta_words,
     used_theta,
     validation_scores,
+    work_folder,
 )
 from bench.world import DEFAULT_WORLD_SEED
 from models.atomic import atomic_write_text
@@ -192,25 +193,19 @@ def markdown(doc: dict[str, Any]) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
+    ap = probe_parser(__doc__.splitlines()[0])
     ap.add_argument("--weights", type=float, nargs="+", default=list(WEIGHTS))
     ap.add_argument("--decode-scores", type=float, nargs="+", default=[DECODE_SCORE])
-    ap.add_argument("--work", type=Path, default=None, help="default: the benchmark's")
-    ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    scale, _ = experiment(FULL, args.world_seed, None)
-    work = args.work or Path("bench") / "cache" / scale.name
+    work = work_folder(args.world_seed, args.work)
     t0 = time.perf_counter()
     decodes = tuple(args.decode_scores)
     doc = probe(args.world_seed, tuple(args.weights), decodes, work, args.workers)
-    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
-        resource.RUSAGE_CHILDREN)  # fmt: skip
     weights = " ".join(f"{w:g}" for w in args.weights)
     scores = " ".join(f"{d:g}" for d in decodes)
     doc.update(minutes=(time.perf_counter() - t0) / 60, load_1min_end=os.getloadavg()[0],
-               cpu_seconds=me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
+               cpu_seconds=cpu_seconds(),
                command=f"python -m bench.detection_background --world-seed {args.world_seed} "
                f"--weights {weights} --decode-scores {scores}")  # fmt: skip
     name = "detection-background"

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -28,7 +27,17 @@ from typing import Any
 
 import torch
 
-from bench.detection import FULL, RESULTS, Job, all_refs, ensure_data, fit_all, score, train_config
+from bench.detection import (
+    FULL,
+    RESULTS,
+    Job,
+    all_refs,
+    cpu_seconds,
+    ensure_data,
+    fit_all,
+    score,
+    train_config,
+)
 from models.atomic import atomic_write_text
 from models.detection_training import box_split
 from models.sequence import find_sequences
@@ -110,11 +119,9 @@ def main() -> None:
     t0 = time.perf_counter()
     worlds = {str(w): probe_world(w, args.steps, args.work, args.workers)
               for w in args.world_seeds}  # fmt: skip
-    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
-        resource.RUSAGE_CHILDREN)  # fmt: skip
     doc = {"scale": FULL.name, "val_drives": FULL.val_sequences, "workers": args.workers,
            "minutes": (time.perf_counter() - t0) / 60, "load_1min_end": os.getloadavg()[0],
-           "cpu_seconds": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
+           "cpu_seconds": cpu_seconds(),
            "worlds": worlds}  # fmt: skip
     RESULTS.mkdir(parents=True, exist_ok=True)
     atomic_write_text(RESULTS / "detection-budget.json", json.dumps(doc, indent=2) + "\n")

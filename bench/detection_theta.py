@@ -16,10 +16,8 @@ per-class students); the rest are trained.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import resource
 import time
 from pathlib import Path
 from typing import Any
@@ -34,10 +32,12 @@ from bench.detection import (
     PseudoLabelJob,
     all_refs,
     choose_on_validation,
+    cpu_seconds,
     ensure_data,
     experiment,
     in_processes,
     load_model,
+    probe_parser,
     pseudo_label_job,
     student_refs,
     teacher_jobs,
@@ -45,6 +45,7 @@ from bench.detection import (
     train_config,
     used_theta,
     validation_scores,
+    work_folder,
 )
 from bench.detection_background import ensure_trained
 from bench.world import DEFAULT_WORLD_SEED
@@ -143,20 +144,12 @@ def markdown(doc: dict[str, Any]) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
-    ap.add_argument("--work", type=Path, default=None, help="default: the benchmark's")
-    ap.add_argument("--workers", type=int, default=2)
-    args = ap.parse_args()
+    args = probe_parser(__doc__.splitlines()[0]).parse_args()
     torch.set_num_threads(1)
-    scale, _ = experiment(FULL, args.world_seed, None)
-    work = args.work or Path("bench") / "cache" / scale.name
     t0 = time.perf_counter()
-    doc = probe(args.world_seed, work, args.workers)
-    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
-        resource.RUSAGE_CHILDREN)  # fmt: skip
+    doc = probe(args.world_seed, work_folder(args.world_seed, args.work), args.workers)
     doc.update(minutes=(time.perf_counter() - t0) / 60, load_1min_end=os.getloadavg()[0],
-               cpu_seconds=me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
+               cpu_seconds=cpu_seconds(),
                command="python -m bench.detection_theta --world-seed "
                f"{args.world_seed}")  # fmt: skip
     name = "detection-theta" + ("" if args.world_seed == DEFAULT_WORLD_SEED
