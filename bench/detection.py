@@ -16,8 +16,8 @@ labeled (``D^l``), the rest pseudo-labeled (``D^u``). Models, all the same detec
 
 Everything is evaluated once on the test drives (KITTI AP_R40 moderate 3D and BEV,
 Argoverse mAP, ``max_range`` = the grid's extent). Every choice is made on the validation
-drives: theta (one per class, each by the F1 of the class's kept pseudo-boxes) and lambda
-(by the F1 of all kept pseudo-boxes) of each method, the CT teacher
+drives: theta and lambda of each method by the F1 of its kept pseudo-boxes (with
+``Scale.theta_per_class``, theta per class by each class's F1), the CT teacher
 by its Argoverse mAP, and, where ``Scale.background_weights`` holds several, the students'
 background weight in pseudo-labeled frames by the validation mAP of a concordance student
 trained with each (the full run's one weight was chosen so by ``bench.detection_background``).
@@ -131,10 +131,10 @@ class Scale:
     # run keeps 1: of 1, 0.3, 0.1 and 0, 1 scored best on world 7's validation drives
     # (bench/results/detection-background.md), and the choice would cost about 15 minutes.
     background_weights: tuple[float, ...] = (1.0,)
-    # theta per class (each class's own best F1 on validation) rather than one for all: the
-    # students are scored by the mean AP over classes, so each class's trade-off between
-    # wrong boxes and missed ones is chosen for that class.
-    theta_per_class: bool = True
+    # theta per class (each class's own best F1 on validation) instead of one for all
+    # classes. Off: on world 7's validation drives it raised the pseudo-boxes' class-mean F1
+    # but not the students (bench/results/detection-theta.md).
+    theta_per_class: bool = False
     # the segmentation benchmark's world: diverse drives, 30 % dropout (bench.world)
     synth: dict[str, Any] = field(default_factory=lambda: dict(WORLD))
 
@@ -983,20 +983,20 @@ def markdown(doc: dict[str, Any]) -> str:
              "Each method pseudo-labels the validation frames; theta (and lambda for "
              "concordance) with the highest F1 of the kept pseudo-boxes against the human "
              f"boxes ({_match_words(ch)}) is used on D^u and by the student"
-             f"{_per_class_words(ch)}.", "",
-             "| method | theta | lambda | val precision | val recall | val F1 | "
-             "val class-mean F1 |", "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+             f"{_per_class_words(ch)}.", ""]  # fmt: skip
+    per_class = bool(ch.get("per_class"))
+    header = ["| method | theta | lambda | val precision | val recall | val F1 |"
+              + (" val class-mean F1 |" if per_class else ""),
+              "| --- " * (7 if per_class else 6) + "|"]  # fmt: skip
 
     def row(m: str, c: dict[str, Any]) -> str:
-        mean = "-" if c.get("class_mean_f1") is None else f"{c['class_mean_f1']:.3f}"
+        mean = f" {c['class_mean_f1']:.3f} |" if per_class else ""
         return (f"| {m} | {theta_words(c['theta'])} | {c['lambda']:g} | {c['precision']:.3f} | "
-                f"{c['recall']:.3f} | {c['f1']:.3f} | {mean} |")  # fmt: skip
+                f"{c['recall']:.3f} | {c['f1']:.3f} |{mean}")  # fmt: skip
 
-    lines += [row(m, ch[m]) for m in METHODS]
-    if ch.get("per_class"):
-        lines += ["", "One theta for all classes instead (reported, not used):", "",
-                  "| method | theta | lambda | val precision | val recall | val F1 | "
-                  "val class-mean F1 |", "| --- | --- | --- | --- | --- | --- | --- |",
+    lines += [*header, *(row(m, ch[m]) for m in METHODS)]
+    if per_class:
+        lines += ["", "One theta for all classes instead (reported, not used):", "", *header,
                   *(row(m, ch[m]["global"]) for m in METHODS)]  # fmt: skip
     bg = ch["pseudo_background_weight"]
     tried = ", ".join(f"{w}: {'-' if v is None else f'{v:.3f}'}"
