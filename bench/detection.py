@@ -525,12 +525,14 @@ def choose_on_validation(
     runs: dict[str, dict[float, Matched]] = {
         m: {lam: Matched() for lam in (LAMBDAS if m == "concordance" else (0.0,))} for m in METHODS
     }
-    n_gt: dict[int, int] = {}
+    n_gt: dict[int, int] = {}  # per class id; boxes of other types (a bus) count in total only
+    total = 0
     for seq in find_sequences(val):
         for i in range(len(seq)):
             gt = in_grid(read_boxes(box_file(seq, i)), extent)
-            for g in gt:
-                n_gt[index[g.type]] = n_gt.get(index[g.type], 0) + 1
+            total += len(gt)
+            for k in (index[g.type] for g in gt if g.type in index):
+                n_gt[k] = n_gt.get(k, 0) + 1
             # one voxelisation of the widest window for all four teachers
             dets = teacher_detections([*teachers, twin], seq.window(i, twin.past, twin.future))
             sources = {"concordance": dets[:-1], "ct": dets[:-1], "ensemble": dets[-2:]}
@@ -542,7 +544,6 @@ def choose_on_validation(
                     m.scores.append(a)
                     m.labels.append(np.array([index[x.type] for x in boxes], np.int64))
                     m.right.append(b["centre"])
-    total = sum(n_gt.values())
     out: dict[str, Any] = {}
     for method, by_lam in runs.items():
         arrays = {lam: m.arrays() for lam, m in by_lam.items()}
@@ -857,6 +858,17 @@ def probe_parser(description: str) -> argparse.ArgumentParser:
     ap.add_argument("--work", type=Path, default=None, help="default: the benchmark's")
     ap.add_argument("--workers", type=int, default=2)
     return ap
+
+
+def write_probe(
+    name: str, world_seed: int, doc: dict[str, Any], markdown: Callable[[dict[str, Any]], str]
+) -> None:
+    """Write a probe's ``doc`` and its ``markdown`` as ``RESULTS/NAME[-world-N].{json,md}``
+    (the suffix on a world other than the default) and print the markdown."""
+    stem = name + ("" if world_seed == DEFAULT_WORLD_SEED else f"-world-{world_seed}")
+    atomic_write_text(RESULTS / f"{stem}.json", json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(RESULTS / f"{stem}.md", markdown(doc))
+    print(markdown(doc))
 
 
 def work_folder(world_seed: int, work: Path | None = None) -> Path:

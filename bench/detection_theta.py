@@ -27,7 +27,6 @@ import torch
 from bench.detection import (
     FULL,
     METHODS,
-    RESULTS,
     Job,
     PseudoLabelJob,
     all_refs,
@@ -46,10 +45,9 @@ from bench.detection import (
     used_theta,
     validation_scores,
     work_folder,
+    write_probe,
 )
 from bench.detection_background import ensure_trained
-from bench.world import DEFAULT_WORLD_SEED
-from models.atomic import atomic_write_text
 from models.detection_training import box_split
 from models.sequence import find_sequences
 
@@ -152,11 +150,7 @@ def main() -> None:
                cpu_seconds=cpu_seconds(),
                command="python -m bench.detection_theta --world-seed "
                f"{args.world_seed}")  # fmt: skip
-    name = "detection-theta" + ("" if args.world_seed == DEFAULT_WORLD_SEED
-                                else f"-world-{args.world_seed}")  # fmt: skip
-    atomic_write_text(RESULTS / f"{name}.json", json.dumps(doc, indent=2) + "\n")
-    atomic_write_text(RESULTS / f"{name}.md", markdown(doc))
-    print(markdown(doc))
+    write_probe("detection-theta", args.world_seed, doc, markdown)
 
 
 if __name__ == "__main__":

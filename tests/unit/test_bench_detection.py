@@ -234,3 +234,26 @@ def test_the_theta_probe_reuses_pseudo_labels_made_with_the_same_choice(tmp_path
     assert _made(tmp_path, per_class, classes)
     assert not _made(tmp_path, one, classes)
     assert not _made(tmp_path, {**per_class, "lambda": 0.0}, classes)
+
+
+def test_coverage_sorts_each_object_by_what_its_target_makes_of_it() -> None:
+    from bench.detection_coverage import KINDS, categorise, kept_distances
+
+    classes = ("Car", "Pedestrian")
+    box = (4.0, 1.8, 1.5)
+    gt = [Box3D("Car", (0.0, 0.0, 0.0), box, 0.0), Box3D("Car", (10.0, 0.0, 0.0), box, 0.0),
+          Box3D("Pedestrian", (20.0, 0.0, 0.0), box, 0.0),
+          Box3D("Pedestrian", (30.0, 0.0, 0.0), box, 0.0)]  # fmt: skip
+    pl = [
+        Box3D("Car", (0.5, 0.0, 0.0), box, 0.0, score=0.9),  # kept, right class
+        Box3D("Pedestrian", (10.0, 1.0, 0.0), box, 0.0, score=0.9),  # kept, other class
+        Box3D("Pedestrian", (20.0, 1.5, 0.0), box, 0.0, score=0.3),  # not kept: don't care
+        Box3D("Pedestrian", (-20.0, 0.0, 0.0), box, 0.0, score=0.8),
+    ]  # kept, far from all
+    theta = np.array([0.5, 0.5])
+    kind = categorise(gt, pl, theta, classes)
+    assert [KINDS[k] for k in kind] == ["kept", "kept_other_class", "dont_care", "background"]
+    assert list(categorise(gt, [], theta, classes)) == [KINDS.index("background")] * 4
+    label, dist = kept_distances(gt, pl, theta, classes)
+    assert list(label) == [0, 1, 1]
+    np.testing.assert_allclose(dist, [0.5, np.hypot(10.0, 1.0), 40.0])
