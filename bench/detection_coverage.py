@@ -66,37 +66,44 @@ def categorise(
     return kind
 
 
-def kept_distances(
+def kept_boxes(
     gt: list[Box3D], pl: list[Box3D], theta: npt.NDArray[np.float64], classes: tuple[str, ...]
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """The class id of each kept pseudo-box and its BEV centre distance to the nearest
-    ground-truth box of its class (``inf`` without one), metres."""
+) -> npt.NDArray[np.float64]:
+    """``(n, 5)`` one row per kept pseudo-box: class id, score, supporting teachers, and the
+    BEV centre distance (m; ``inf`` without one) to the nearest ground-truth box of its class
+    and to the nearest of any class."""
     index = {c: k for k, c in enumerate(classes)}
     label = np.array([index[b.type] for b in pl], np.int64)
-    kept = np.array([b.score for b in pl]) >= theta[label] if pl else np.zeros(0, bool)
+    score = np.array([b.score for b in pl], np.float64)
+    kept = score >= theta[label] if pl else np.zeros(0, bool)
     if not kept.any():
-        return np.zeros(0, np.int64), np.zeros(0)
+        return np.zeros((0, 5))
     p = np.array([b.center[:2] for b in pl], np.float64)[kept]
-    dist = np.full(len(p), np.inf)
+    support = np.array([b.support.teachers if b.support else 0 for b in pl], np.float64)
+    same = np.full(len(p), np.inf)
+    near = np.full(len(p), np.inf)
     if gt:
         g = np.array([b.center[:2] for b in gt], np.float64)
-        same = label[kept][:, None] == np.array([index[b.type] for b in gt])[None]
-        d = np.where(same, np.linalg.norm(p[:, None] - g[None], axis=2), np.inf)
-        dist = d.min(axis=1)
-    return label[kept], dist
+        d = np.linalg.norm(p[:, None] - g[None], axis=2)
+        match = label[kept][:, None] == np.array([index[b.type] for b in gt])[None]
+        same, near = np.where(match, d, np.inf).min(axis=1), d.min(axis=1)
+    return np.column_stack([label[kept], score[kept], support[kept], same, near])
 
 
 def coverage(pl_root: Path, frames: dict[Path, list[int]], extent: float) -> dict[str, Any]:
     """Per class, over ``frames``: the count and share of each kind (:func:`categorise`) of
-    the ground-truth boxes, and the share of the kept pseudo-boxes within each Argoverse
-    threshold of a ground-truth box of their class (:func:`kept_distances`), for the
-    pseudo-labels under ``pl_root`` (its manifest gives theta and the classes)."""
+    the ground-truth boxes; the share of the kept pseudo-boxes within each Argoverse
+    threshold of a ground-truth box of their class (:func:`kept_boxes`); and, for the kept
+    boxes within the largest threshold (right) and the others (false), the median score and
+    mean number of supporting teachers, and the share of false ones that far from any
+    object. For the pseudo-labels under ``pl_root`` (its manifest gives theta and the
+    classes)."""
     man = json.loads((pl_root / "manifest.json").read_text())
     classes = tuple(man["classes"])
     theta = np.broadcast_to(np.asarray(man["theta"], np.float64), (len(classes),))
     counts = np.zeros((len(classes), len(KINDS)), np.int64)
     index = {c: k for k, c in enumerate(classes)}
-    labels, dists = [], []
+    rows = []
     for root, idx in frames.items():
         seq = Sequence(root)
         for i in idx:
@@ -106,21 +113,30 @@ def coverage(pl_root: Path, frames: dict[Path, list[int]], extent: float) -> dic
                             / f"{seq.frame_names[i]}.txt")  # fmt: skip
             kind = categorise(gt, pl, theta, classes)
             np.add.at(counts, (np.array([index[b.type] for b in gt], np.int64), kind), 1)
-            lab, dist = kept_distances(gt, pl, theta, classes)
-            labels.append(lab)
-            dists.append(dist)
-    label = np.concatenate(labels) if labels else np.zeros(0, np.int64)
-    dist = np.concatenate(dists) if dists else np.zeros(0)
+            rows.append(kept_boxes(gt, pl, theta, classes))
+    kept = np.concatenate(rows) if rows else np.zeros((0, 5))
+    far = max(AV2_THRESHOLDS_M)
+
+    def stat(x: npt.NDArray[np.float64], how: Any) -> float | None:
+        return float(how(x)) if len(x) else None
+
     out: dict[str, Any] = {}
     for k, name in enumerate(classes):
         n = int(counts[k].sum())
-        d = dist[label == k]
+        mine = kept[kept[:, 0] == k]
+        right = mine[:, 3] < far
         out[name] = {"boxes": n, **{kind: int(counts[k, j]) for j, kind in enumerate(KINDS)},
                      "share": {kind: counts[k, j] / n if n else None
                                for j, kind in enumerate(KINDS)},
-                     "kept_boxes": len(d),
-                     "kept_within_m": {f"{t:g}": float((d < t).mean()) if len(d) else None
-                                       for t in AV2_THRESHOLDS_M}}  # fmt: skip
+                     "kept_boxes": len(mine),
+                     "kept_within_m": {f"{t:g}": stat(mine[:, 3] < t, np.mean)
+                                       for t in AV2_THRESHOLDS_M},
+                     "median_score": {"right": stat(mine[right, 1], np.median),
+                                      "false": stat(mine[~right, 1], np.median)},
+                     "mean_teachers": {"right": stat(mine[right, 2], np.mean),
+                                       "false": stat(mine[~right, 2], np.mean)},
+                     "false_far_from_any_object": stat(mine[~right, 4] >= far,
+                                                       np.mean)}  # fmt: skip
     return {"theta": man["theta"], "lambda": man["lambda"], "by_class": out}
 
 
@@ -149,6 +165,11 @@ def markdown(doc: dict[str, Any]) -> str:
         "background | kept pseudo-boxes | within 0.5 / 1 / 2 / 4 m |",
         "|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
+    tail = ["", "Kept pseudo-boxes within 4 m of a ground-truth box of their class (right) "
+            "and the others (false): median score, mean supporting teachers, and the share "
+            "of false ones 4 m or more from any object.", "",
+            "| method | class | median score, right / false | teachers, right / false | "
+            "false far from any object |", "|---|---|---|---|---|"]  # fmt: skip
 
     def f(x: float | None) -> str:
         return "-" if x is None else f"{x:.2f}"
@@ -159,7 +180,12 @@ def markdown(doc: dict[str, Any]) -> str:
             near = " / ".join(f(x) for x in v["kept_within_m"].values())
             lines.append(f"| {m} ({doc['folders'][m]}, {q['theta']}) | {c} | {v['boxes']} | "
                          f"{shares} | {v['kept_boxes']} | {near} |")  # fmt: skip
-    return "\n".join(lines) + "\n"
+            if v["kept_boxes"]:
+                sc, te = v["median_score"], v["mean_teachers"]
+                tail.append(f"| {m} | {c} | {f(sc['right'])} / {f(sc['false'])} | "
+                            f"{f(te['right'])} / {f(te['false'])} | "
+                            f"{f(v['false_far_from_any_object'])} |")  # fmt: skip
+    return "\n".join(lines + tail) + "\n"
 
 
 def main() -> None:

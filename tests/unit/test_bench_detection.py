@@ -237,7 +237,7 @@ def test_the_theta_probe_reuses_pseudo_labels_made_with_the_same_choice(tmp_path
 
 
 def test_coverage_sorts_each_object_by_what_its_target_makes_of_it() -> None:
-    from bench.detection_coverage import KINDS, categorise, kept_distances
+    from bench.detection_coverage import KINDS, categorise, kept_boxes
 
     classes = ("Car", "Pedestrian")
     box = (4.0, 1.8, 1.5)
@@ -254,6 +254,7 @@ def test_coverage_sorts_each_object_by_what_its_target_makes_of_it() -> None:
     kind = categorise(gt, pl, theta, classes)
     assert [KINDS[k] for k in kind] == ["kept", "kept_other_class", "dont_care", "background"]
     assert list(categorise(gt, [], theta, classes)) == [KINDS.index("background")] * 4
-    label, dist = kept_distances(gt, pl, theta, classes)
-    assert list(label) == [0, 1, 1]
-    np.testing.assert_allclose(dist, [0.5, np.hypot(10.0, 1.0), 40.0])
+    kept = kept_boxes(gt, pl, theta, classes)  # class, score, teachers, same class, any
+    np.testing.assert_allclose(kept[:, [0, 1, 2]], [[0, 0.9, 0], [1, 0.9, 0], [1, 0.8, 0]])
+    np.testing.assert_allclose(kept[:, 3], [0.5, np.hypot(10.0, 1.0), 40.0])
+    np.testing.assert_allclose(kept[:, 4], [0.5, 1.0, 20.0])
