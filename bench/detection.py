@@ -482,10 +482,11 @@ class Matched:
 
 def class_thetas(
     scores: F64, label: npt.NDArray[np.int64], right: Right, n_gt: Mapping[int, int],
-    classes: tuple[str, ...], fallback: float,
+    classes: tuple[str, ...], fallback: float, min_precision: float | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """theta per class: the one with the highest F1 of the class's kept pseudo-boxes (ties:
-    the lowest). A class none of whose pseudo-boxes is right at any theta gets ``KEEP_NONE``
+    the lowest), among those whose precision reaches ``min_precision`` where one is given.
+    A class none of whose pseudo-boxes is right at any (such) theta gets ``KEEP_NONE``
     (its boxes are all don't care: the lowest theta would keep every one of them); a class
     without a validation box (``n_gt``: count per class id) gets ``fallback``. Returns
     ``{"theta": (K,), "by_class": {class: its curve's point}}``."""
@@ -497,8 +498,11 @@ def class_thetas(
             by_class[name] = {"theta": fallback, "num_gt": 0}
             continue
         q = curve(scores[label == k], right[label == k], n)
-        _, j = pick({0.0: q})
-        if not f1(q)[j]:
+        score = f1(q)
+        if min_precision is not None:
+            score[~(np.nan_to_num(np.asarray(q["precision"])) >= min_precision)] = 0.0
+        j = int(np.argmax(score))  # the first of the best: the lowest theta
+        if not score[j]:
             theta[k] = KEEP_NONE
             by_class[name] = {"theta": KEEP_NONE, "num_gt": n, "f1": 0.0}
             continue
@@ -510,7 +514,7 @@ def class_thetas(
 
 def choose_on_validation(
     teachers: list[DetectionPredictor], twin: DetectionPredictor, val: Path, extent: float,
-    per_class: bool = True,
+    per_class: bool = True, min_precision: float | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """theta (and lambda for concordance) of each method, chosen on the validation drives:
     every method pseudo-labels the validation frames (their human boxes are the truth). One
@@ -518,7 +522,9 @@ def choose_on_validation(
     under the ``centre`` match (ties: the lowest theta, then the lowest lambda). With
     ``per_class``, every lambda gets each class's own best theta (:func:`class_thetas`) and
     the lambda with the highest :func:`class_mean_f1` wins (ties: the lowest); the one-theta
-    choice is reported beside it (``global``). The test drives are not read."""
+    choice is reported beside it (``global``). ``min_precision`` (per class only): each
+    class's theta is chosen among those whose kept boxes reach it. The test drives are not
+    read."""
     classes = tuple(teachers[0].classes)
     index = {c: k for k, c in enumerate(classes)}
     ct = best_detector(teachers)
@@ -561,7 +567,7 @@ def choose_on_validation(
                                              n_gt)  # fmt: skip
         best: tuple[float, float, dict[str, Any]] | None = None
         for lam_k, (sc, lab, ok) in arrays.items():  # lambdas ascending: ties keep the lowest
-            th = class_thetas(sc, lab, ok, n_gt, classes, one["theta"])
+            th = class_thetas(sc, lab, ok, n_gt, classes, one["theta"], min_precision)
             mean = class_mean_f1(sc, lab, ok, th["theta"], n_gt)
             if best is None or mean > best[1]:
                 best = (lam_k, mean, th)
@@ -575,6 +581,7 @@ def choose_on_validation(
     out["ct_teacher"] = ct
     out["match"] = "centre"
     out["per_class"] = per_class
+    out["min_precision"] = min_precision
     return out
 
 

@@ -2,12 +2,14 @@
 per class or by one theta for all classes? A probe on validation drives only
 (``bench/results/detection-theta[-world-N].{json,md}``).
 
-The detection benchmark chooses theta per class (each class's best F1 of its kept
-pseudo-boxes on the validation drives). This probe asks whether that helps the students,
-on the benchmark's own drives, models and recipe: for each method (concordance, CT,
-ensemble) it trains the seed-0 student on the pseudo-labels kept by the per-class thetas
-and another on those kept by the one-theta choice (both chosen on validation by
-``bench.detection.choose_on_validation``), and scores both, with the supervised model
+The detection benchmark can choose theta per class (``Scale.theta_per_class``: each
+class's best F1 of its kept pseudo-boxes on the validation drives). This probe asks whether
+that helps the students, on the benchmark's own drives, models and recipe: for each method
+(concordance, CT, ensemble) it trains the seed-0 student on the pseudo-labels kept by the
+per-class thetas, one on those kept by the one-theta choice, and one on per-class thetas
+each chosen among those whose kept boxes are right at least half the time (``PRECISE``; all
+chosen on validation by ``bench.detection.choose_on_validation``), and scores them, with
+the supervised model
 beside them, on the validation drives as the test drives are scored. The test drives are
 not read. Models already in the work folder with the same config and frames are reused
 (a finished ``bench.detection`` run leaves the teachers, the supervised model and the
@@ -51,7 +53,11 @@ from bench.detection_background import ensure_trained
 from models.detection_training import box_split
 from models.sequence import find_sequences
 
-MODES = ("per_class", "one_theta")
+MODES = ("per_class", "one_theta", "per_class_precise")
+# per_class_precise: each class's theta among those whose kept boxes are right more often
+# than wrong on validation (none of the class kept if no theta gets there)
+PRECISE = 0.5
+TAGS = {"per_class": "", "one_theta": "-one-theta", "per_class_precise": "-precise"}
 
 
 def probe(world_seed: int, work: Path, workers: int) -> dict[str, Any]:
@@ -65,16 +71,18 @@ def probe(world_seed: int, work: Path, workers: int) -> dict[str, Any]:
     wide = scale.ranges[-1]
     teachers = [load_model(work, f"teacher-{n}") for n in scale.ranges]
     classes = tuple(teachers[0].classes)
-    choice = choose_on_validation(teachers, load_model(work, f"teacher-{wide}-seed2"),
-                                  data["val"], scale.extent, per_class=True)  # fmt: skip
+    twin = load_model(work, f"teacher-{wide}-seed2")
+    choice = choose_on_validation(teachers, twin, data["val"], scale.extent, per_class=True)
+    precise = choose_on_validation(teachers, twin, data["val"], scale.extent, per_class=True,
+                                   min_precision=PRECISE)  # fmt: skip
     paths = {j.name: work / "models" / f"{j.name}.pt" for j in teachers_jobs}
     names = [f"teacher-{n}" for n in scale.ranges]
     sources = {"concordance": names, "ct": names,
                "ensemble": [names[-1], f"teacher-{wide}-seed2"]}  # fmt: skip
-    picked = {(m, mode): choice[m] if mode == "per_class" else choice[m]["global"]
+    chosen = {"per_class": choice, "per_class_precise": precise}
+    picked = {(m, mode): chosen[mode][m] if mode in chosen else choice[m]["global"]
               for m in METHODS for mode in MODES}  # fmt: skip
-    folder = {(m, mode): work / "pl" / (m if mode == "per_class" else f"{m}-one-theta")
-              for m, mode in picked}  # fmt: skip
+    folder = {(m, mode): work / "pl" / f"{m}{TAGS[mode]}" for m, mode in picked}
     todo = [(m, mode) for (m, mode), c in picked.items() if not _made(folder[m, mode], c, classes)]
     pl_jobs = [PseudoLabelJob(m, [paths[n] for n in sources[m]], unlabeled, folder[m, mode],
                               picked[m, mode]["lambda"], used_theta(picked[m, mode], classes),
@@ -85,10 +93,9 @@ def probe(world_seed: int, work: Path, workers: int) -> dict[str, Any]:
     jobs = {("supervised", "-"): Job(f"supervised-s{seed}", train_config(scale, p, 0, seed),
                                      labeled, work, None)}  # fmt: skip
     for (m, mode), c in picked.items():
-        tag = "" if mode == "per_class" else "-one-theta"
         refs = student_refs(labeled, unlabeled, folder[m, mode], used_theta(c, classes))
         cfg = train_config(scale, p, 0, seed, student=True, background=background)
-        jobs[m, mode] = Job(f"student-{m}{tag}-s{seed}", cfg, refs, work, None)
+        jobs[m, mode] = Job(f"student-{m}{TAGS[mode]}-s{seed}", cfg, refs, work, None)
     ensure_trained(list(jobs.values()), workers, doc)
     scores = validation_scores(work, list(jobs.values()), data["val"], scale.extent)
     rows = []
@@ -100,7 +107,9 @@ def probe(world_seed: int, work: Path, workers: int) -> dict[str, Any]:
                      "val_pl_class_mean_f1": c.get("class_mean_f1"),
                      "val_av2_map": s["av2_map"], "val_av2_ap": s["av2_ap"],
                      "val_av2_vehicle_ap": s["av2_vehicle_ap"]})  # fmt: skip
-    doc.update(choice={m: choice[m] for m in METHODS}, rows=rows, val_drives=scale.val_sequences)
+    doc.update(choice={m: choice[m] for m in METHODS},
+               choice_precise={m: precise[m] for m in METHODS}, min_precision=PRECISE,
+               rows=rows, val_drives=scale.val_sequences)  # fmt: skip
     return doc
 
 
@@ -124,9 +133,9 @@ def markdown(doc: dict[str, Any]) -> str:
         "each choice of theta (both chosen on validation), scored on "
         f"{doc['val_drives']} validation drives; {doc['minutes']:.1f} min, "
         f"{len(doc['reused'])} models reused from the work folder.", "",
-        "| method | theta | lambda | val PL class-mean F1 | Argoverse mAP | vehicle AP | "
-        + " | ".join(classes) + " |",
-        "|---" * (len(classes) + 6) + "|",
+        "| method | choice | theta | lambda | val PL class-mean F1 | Argoverse mAP | "
+        "vehicle AP | " + " | ".join(classes) + " |",
+        "|---" * (len(classes) + 7) + "|",
     ]  # fmt: skip
 
     def f(x: float | None) -> str:
@@ -136,7 +145,8 @@ def markdown(doc: dict[str, Any]) -> str:
         theta = "-" if r["theta"] is None else theta_words(r["theta"])
         lam = "-" if r["lambda"] is None else f"{r['lambda']:g}"
         per = " | ".join(f(r["val_av2_ap"][c]) for c in classes)
-        lines.append(f"| {r['method']} | {theta} | {lam} | {f(r['val_pl_class_mean_f1'])} | "
+        lines.append(f"| {r['method']} | {r['theta_mode'].replace('_', ' ')} | {theta} | "
+                     f"{lam} | {f(r['val_pl_class_mean_f1'])} | "
                      f"{f(r['val_av2_map'])} | {f(r['val_av2_vehicle_ap'])} | {per} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 

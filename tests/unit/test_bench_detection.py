@@ -80,6 +80,9 @@ def test_theta_per_class_is_each_classs_best_f1_and_lambda_the_best_of_all_kept(
     assert th["by_class"]["Truck"]["f1"] == pytest.approx(2 / 3)
     assert th["by_class"]["Pedestrian"] == {"theta": KEEP_NONE, "num_gt": 1, "f1": 0.0}
     assert th["by_class"]["Cyclist"] == {"theta": 0.4, "num_gt": 0}
+    # with a precision floor of 0.9 the truck (precision 1/2 at best) keeps none either
+    precise = class_thetas(scores, label, right, n_gt, classes, 0.4, min_precision=0.9)
+    np.testing.assert_allclose(precise["theta"], [0.35, KEEP_NONE, KEEP_NONE, 0.4])
     q = kept_quality(scores, right, label, th["theta"][:3], n_gt=4)
     assert q == pytest.approx({"precision": 3 / 4, "recall": 3 / 4, "f1": 3 / 4})
     # one theta for all classes cannot do as well: 0.55 keeps the wrong truck and pedestrian
