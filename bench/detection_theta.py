@@ -9,11 +9,10 @@ that helps the students, on the benchmark's own drives, models and recipe: for e
 per-class thetas, one on those kept by the one-theta choice, and one on per-class thetas
 each chosen among those whose kept boxes are right at least half the time (``PRECISE``; all
 chosen on validation by ``bench.detection.choose_on_validation``), and scores them, with
-the supervised model
-beside them, on the validation drives as the test drives are scored. The test drives are
-not read. Models already in the work folder with the same config and frames are reused
-(a finished ``bench.detection`` run leaves the teachers, the supervised model and the
-per-class students); the rest are trained.
+the supervised model beside them, on the validation drives as the test drives are scored.
+The test drives are not read. Models already in the work folder with the same config and
+frames are reused (a finished ``bench.detection`` run leaves the teachers, the supervised
+model and, with per-class theta, its students); the rest are trained.
 """
 
 from __future__ import annotations
