@@ -129,7 +129,7 @@ def markdown(doc: dict[str, Any]) -> str:
         f"# Detection: one theta per class or one for all (validation, world seed "
         f"{doc['world_seed']})", "",
         f"`{doc['command']}`: seed-0 students of each method on the pseudo-labels kept by "
-        "each choice of theta (both chosen on validation), scored on "
+        "each choice of theta (each chosen on validation), scored on "
         f"{doc['val_drives']} validation drives; {doc['minutes']:.1f} min, "
         f"{len(doc['reused'])} models reused from the work folder.", "",
         "| method | choice | theta | lambda | val PL class-mean F1 | Argoverse mAP | "
