@@ -966,6 +966,11 @@ def _per_class_words(choice: dict[str, Any]) -> str:
             "of the classes' F1")  # fmt: skip
 
 
+def cell(x: float | None, digits: int = 3) -> str:
+    """A number in a results table: ``-`` for none."""
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
 def theta_words(theta: float | dict[str, float]) -> str:
     if isinstance(theta, dict):  # above 1: none of the class is kept
         return ", ".join(f"{k} {'none' if v > 1 else f'{v:.2f}'}" for k, v in theta.items())
@@ -1029,25 +1034,23 @@ def markdown(doc: dict[str, Any]) -> str:
               "| model | Argoverse mAP | 95 % CI (drives x seeds) | vehicle AP | KITTI 3D mod "
               "| KITTI BEV mod |", "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
 
-    def f(x: float | None) -> str:
-        return "-" if x is None else f"{x:.3f}"
-
     for name, v in doc["ap"].items():
         ci = doc["ci"][name]
-        lines.append(f"| {name} | {f(v['av2_map'])} | {f(ci['low'])} - {f(ci['high'])} | "
-                     f"{f(v.get('av2_vehicle_ap'))} | "
-                     f"{f(v['kitti_3d_moderate'])} | {f(v['kitti_bev_moderate'])} |")  # fmt: skip
+        lines.append(f"| {name} | {cell(v['av2_map'])} | {cell(ci['low'])} - "
+                     f"{cell(ci['high'])} | {cell(v.get('av2_vehicle_ap'))} | "
+                     f"{cell(v['kitti_3d_moderate'])} | "
+                     f"{cell(v['kitti_bev_moderate'])} |")  # fmt: skip
     gc = doc["gap_closure"]
     gci = doc["ci"]["gap_closure"]
     tp = doc["throughput"]
     lines += ["", f"Intervals: {doc['ci']['over']}, {doc['ci']['draws']} paired draws.", "",
-              f"Gap closure (Argoverse mAP, the floor's): {f(gc)} (95 % CI {f(gci['low'])} - "
-              f"{f(gci['high'])}). Of the Argoverse vehicle AP (cars and trucks as one class, "
-              f"the paper's 0.63): {f(doc.get('gap_closure_vehicle'))}.", ""]  # fmt: skip
+              f"Gap closure (Argoverse mAP, the floor's): {cell(gc)} (95 % CI {cell(gci['low'])} - "
+              f"{cell(gci['high'])}). Of the Argoverse vehicle AP (cars and trucks as one class, "
+              f"the paper's 0.63): {cell(doc.get('gap_closure_vehicle'))}.", ""]  # fmt: skip
     for key in ("concordance_minus_ensemble", "ensemble_minus_supervised",
                 "concordance_minus_ct"):  # fmt: skip
         d = doc["ci"][key]
-        lines.append(f"- {key.replace('_', ' ')}: 95 % CI {f(d['low'])} - {f(d['high'])}")
+        lines.append(f"- {key.replace('_', ' ')}: 95 % CI {cell(d['low'])} - {cell(d['high'])}")
     by = tp.get("scans_per_second_by_threads", {str(tp["threads"]): tp["scans_per_second"]})
     rates = ", ".join(f"{v:.2f} scans/s with {k} thread{'s' if k != '1' else ''}"
                       for k, v in by.items())  # fmt: skip

@@ -42,6 +42,7 @@ from bench.detection import (
     PseudoLabelJob,
     all_refs,
     background_jobs,
+    cell,
     choose_on_validation,
     cpu_seconds,
     ensure_data,
@@ -176,15 +177,13 @@ def markdown(doc: dict[str, Any]) -> str:
         "|---" * (len(classes) + 7) + "|",
     ]  # fmt: skip
 
-    def f(x: float | None) -> str:
-        return "-" if x is None else f"{x:.3f}"
-
     for r in doc["rows"]:
-        per = " | ".join(f(r["val_av2_ap"][c]) for c in classes)
+        per = " | ".join(cell(r["val_av2_ap"][c]) for c in classes)
         lines.append(f"| {r['decode_score']:g} | {r['weight']:g} | {theta_words(r['theta'])} / "
                      f"{r['lambda']:g} | {r['clusters_per_frame']:.1f} / "
-                     f"{r['kept_per_frame']:.1f} | {f(r['val_av2_map'])} | "
-                     f"{f(r['val_av2_vehicle_ap'])} | {per} | {r['final_loss']:.3f} |")  # fmt: skip
+                     f"{r['kept_per_frame']:.1f} | {cell(r['val_av2_map'])} | "
+                     f"{cell(r['val_av2_vehicle_ap'])} | {per} | "
+                     f"{r['final_loss']:.3f} |")  # fmt: skip
     ch = doc["chosen"]
     lines += ["", "Chosen (highest validation mAP; ties to the larger weight, then the larger "
               f"decode score): decode score {ch['decode_score']:g}, "

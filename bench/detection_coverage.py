@@ -24,6 +24,7 @@ import numpy.typing as npt
 from bench.detection import (
     FULL,
     METHODS,
+    cell,
     ensure_data,
     experiment,
     in_grid,
@@ -171,20 +172,17 @@ def markdown(doc: dict[str, Any]) -> str:
             "| method | class | median score, right / false | teachers, right / false | "
             "false far from any object |", "|---|---|---|---|---|"]  # fmt: skip
 
-    def f(x: float | None) -> str:
-        return "-" if x is None else f"{x:.2f}"
-
     for m, q in doc["methods"].items():
         for c, v in q["by_class"].items():
-            shares = " | ".join(f(v["share"][k]) for k in KINDS)
-            near = " / ".join(f(x) for x in v["kept_within_m"].values())
+            shares = " | ".join(cell(v["share"][k], 2) for k in KINDS)
+            near = " / ".join(cell(x, 2) for x in v["kept_within_m"].values())
             lines.append(f"| {m} ({doc['folders'][m]}, {q['theta']}) | {c} | {v['boxes']} | "
                          f"{shares} | {v['kept_boxes']} | {near} |")  # fmt: skip
             if v["kept_boxes"]:
                 sc, te = v["median_score"], v["mean_teachers"]
-                tail.append(f"| {m} | {c} | {f(sc['right'])} / {f(sc['false'])} | "
-                            f"{f(te['right'])} / {f(te['false'])} | "
-                            f"{f(v['false_far_from_any_object'])} |")  # fmt: skip
+                tail.append(f"| {m} | {c} | {cell(sc['right'], 2)} / {cell(sc['false'], 2)} | "
+                            f"{cell(te['right'], 2)} / {cell(te['false'], 2)} | "
+                            f"{cell(v['false_far_from_any_object'], 2)} |")  # fmt: skip
     return "\n".join(lines + tail) + "\n"
 
 

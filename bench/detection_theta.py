@@ -31,6 +31,7 @@ from bench.detection import (
     Job,
     PseudoLabelJob,
     all_refs,
+    cell,
     choose_on_validation,
     cpu_seconds,
     ensure_data,
@@ -137,16 +138,14 @@ def markdown(doc: dict[str, Any]) -> str:
         "|---" * (len(classes) + 7) + "|",
     ]  # fmt: skip
 
-    def f(x: float | None) -> str:
-        return "-" if x is None else f"{x:.3f}"
-
     for r in doc["rows"]:
         theta = "-" if r["theta"] is None else theta_words(r["theta"])
         lam = "-" if r["lambda"] is None else f"{r['lambda']:g}"
-        per = " | ".join(f(r["val_av2_ap"][c]) for c in classes)
+        per = " | ".join(cell(r["val_av2_ap"][c]) for c in classes)
         lines.append(f"| {r['method']} | {r['theta_mode'].replace('_', ' ')} | {theta} | "
-                     f"{lam} | {f(r['val_pl_class_mean_f1'])} | "
-                     f"{f(r['val_av2_map'])} | {f(r['val_av2_vehicle_ap'])} | {per} |")  # fmt: skip
+                     f"{lam} | {cell(r['val_pl_class_mean_f1'])} | "
+                     f"{cell(r['val_av2_map'])} | "
+                     f"{cell(r['val_av2_vehicle_ap'])} | {per} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
