@@ -873,9 +873,10 @@ def write_probe(
     """Write a probe's ``doc`` and its ``markdown`` as ``RESULTS/NAME[-world-N].{json,md}``
     (the suffix on a world other than the default) and print the markdown."""
     stem = name + ("" if world_seed == DEFAULT_WORLD_SEED else f"-world-{world_seed}")
+    text = markdown(doc)
     atomic_write_text(RESULTS / f"{stem}.json", json.dumps(doc, indent=2) + "\n")
-    atomic_write_text(RESULTS / f"{stem}.md", markdown(doc))
-    print(markdown(doc))
+    atomic_write_text(RESULTS / f"{stem}.md", text)
+    print(text)
 
 
 def work_folder(world_seed: int, work: Path | None = None) -> Path:
