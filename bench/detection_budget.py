@@ -31,6 +31,7 @@ from bench.detection import (
     FULL,
     RESULTS,
     Job,
+    Scale,
     all_refs,
     cpu_seconds,
     ensure_data,
@@ -45,8 +46,11 @@ from models.sequence import find_sequences
 TEACHER = 4
 
 
-def probe_world(world_seed: int, budgets: list[int], work: Path, workers: int) -> dict[str, Any]:
-    scale = FULL  # the full run's drives and sizes, at each probed budget
+def probe_world(
+    world_seed: int, budgets: list[int], work: Path, workers: int, scale: Scale = FULL
+) -> dict[str, Any]:
+    """Train the three models of ``scale`` (the full run's drives and sizes by default) at
+    each budget on ``world_seed`` and score them on its validation drives."""
     data = ensure_data(work / "data", scale, world_seed)
     seqs = find_sequences(data["train"])
     labeled, _, _ = box_split(seqs, scale.labeled_fraction)
