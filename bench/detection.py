@@ -41,7 +41,6 @@ import json
 import multiprocessing
 import os
 import resource
-import shutil
 import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor
@@ -53,7 +52,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from bench.world import DEFAULT_WORLD_SEED, WORLD
+from bench.world import DEFAULT_WORLD_SEED, WORLD, ensure_drives
 from models.atomic import atomic_write_bytes, atomic_write_text
 from models.box_concordance import Boxes, box_iou
 from models.box_metrics import AV2_THRESHOLDS_M, argoverse_ap, argoverse_distances, evaluate_boxes
@@ -72,7 +71,6 @@ from models.networks.config import BackboneConfig, EncoderConfig, NetworkConfig
 from models.networks.detection_head import DECODE_SCORE
 from models.sequence import Sequence, Window, find_sequences
 from models.synth.config import SynthConfig
-from models.synth.generate import generate_dataset
 from models.training import TrainConfig, planned_steps
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -185,20 +183,14 @@ def train_config(
 
 
 def ensure_data(root: Path, scale: Scale, world_seed: int) -> dict[str, Path]:
+    """The train/val/test drives of ``world_seed`` at ``scale``, generated once."""
     cfg = SynthConfig(beams=scale.beams, columns=scale.columns, **scale.synth)
-    out = {}
     parts = [("train", scale.train_sequences, scale.frames),
              ("val", scale.val_sequences, scale.eval_frames),
              ("test", scale.test_sequences, scale.eval_frames)]  # fmt: skip
-    for i, (part, n, frames) in enumerate(parts):
-        d = root / f"world{world_seed}" / part
-        seqs = find_sequences(d) if (d / "synth.json").is_file() else []
-        if len(seqs) != n or any(len(q) != frames for q in seqs):  # absent or of another size
-            if d.exists():
-                shutil.rmtree(d)
-            generate_dataset(d, n, frames, world_seed * 100 + i, cfg)
-        out[part] = d
-    return out
+    return {part: ensure_drives(root / f"world{world_seed}" / part, n, frames,
+                                world_seed * 100 + i, cfg)
+            for i, (part, n, frames) in enumerate(parts)}  # fmt: skip
 
 
 def all_refs(data: Path) -> list[DetectionRef]:

@@ -28,8 +28,13 @@ from typing import Any
 
 import torch
 
-from bench.detection import FULL, cpu_seconds, probe_parser, write_probe
+from bench.detection import FULL, Scale, cpu_seconds, probe_parser, write_probe
 from bench.detection_budget import TEACHER, probe_world
+
+
+def at_rate(scale: Scale, rate: float) -> Scale:
+    """``scale`` on the same world recorded at ``rate`` scans per second."""
+    return replace(scale, synth={**scale.synth, "frame_rate": rate})
 
 
 def markdown(doc: dict[str, Any]) -> str:
@@ -72,7 +77,7 @@ def main() -> None:
     t0 = time.perf_counter()
     rates: dict[str, Any] = {}
     for rate in args.rates:
-        scale = replace(FULL, synth={**FULL.synth, "frame_rate": rate})
+        scale = at_rate(FULL, rate)
         work = (args.work or Path("bench") / "cache" / "detection-rate") / f"rate-{rate:g}"
         world = probe_world(args.world_seed, [args.steps], work, args.workers, scale)
         rates[f"{rate:g}"] = world["by_steps"][str(args.steps)]

@@ -20,7 +20,6 @@ import io
 import json
 import os
 import platform
-import shutil
 import subprocess
 import sys
 import time
@@ -35,7 +34,7 @@ import torch
 
 from bench.drive_split import labeled_drives
 from bench.intervals import bootstrap
-from bench.world import WORLD
+from bench.world import WORLD, ensure_drives
 from models.atomic import atomic_write_bytes, atomic_write_text
 from models.calibration import fit_confidence_map
 from models.calibration_metrics import expected_calibration_error
@@ -57,7 +56,6 @@ from models.networks.registry import build_network, count_parameters
 from models.sequence import Sequence, find_sequences
 from models.splits import Split, make_split
 from models.synth.config import SynthConfig
-from models.synth.generate import generate_dataset
 from models.theta_choice import THETA_GRID, lowest_theta_at_precision
 from models.training import TrainConfig, epochs_for_steps, steps_per_epoch, train, with_window
 
@@ -337,19 +335,8 @@ def ensure_data(root: Path, scale: Scale) -> dict[str, Path]:
             ("test", scale.test_sequences),
         ]
     ):
-        d = root / part
         frames = scale.frames if part == "train" else scale.eval_frames
-        want = {"seed": scale.seed * 100 + i, "sequences": n, "frames": frames}
-        meta = d / "synth.json"
-        have = json.loads(meta.read_text()) if meta.is_file() else None
-        if (
-            have is None
-            or {k: have.get(k) for k in want} != want
-            or have.get("config") != json.loads(json.dumps(cfg.model_dump()))
-        ):
-            shutil.rmtree(d, ignore_errors=True)  # another scale's data: regenerate
-            generate_dataset(d, n, frames, want["seed"], cfg)
-        out[part] = d
+        out[part] = ensure_drives(root / part, n, frames, scale.seed * 100 + i, cfg)
     return out
 
 

@@ -11,11 +11,13 @@ from bench.detection import (
     EXPERIMENTS,
     FULL,
     KEEP_NONE,
+    QUICK,
     RESULTS,
     THETAS,
     bootstrap,
     class_mean_f1,
     class_thetas,
+    ensure_data,
     experiment,
     floors,
     gap_closure,
@@ -28,8 +30,9 @@ from bench.detection import (
     theta_words,
     used_theta,
 )
+from bench.detection_rate import at_rate
 from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
-from models.sequence import write_sequence
+from models.sequence import find_sequences, write_sequence
 
 
 def test_pseudo_label_precision_and_recall(tmp_path: Path) -> None:
@@ -261,3 +264,20 @@ def test_coverage_sorts_each_object_by_what_its_target_makes_of_it() -> None:
     np.testing.assert_allclose(kept[:, [0, 1, 2]], [[0, 0.9, 0], [1, 0.9, 0], [1, 0.8, 0]])
     np.testing.assert_allclose(kept[:, 3], [0.5, np.hypot(10.0, 1.0), 40.0])
     np.testing.assert_allclose(kept[:, 4], [0.5, 1.0, 20.0])
+
+
+def test_a_world_at_another_scan_rate_keeps_its_drives_and_spaces_its_scans(
+    tmp_path: Path,
+) -> None:
+    slow = at_rate(QUICK, 2.5)
+    assert slow.synth == {**QUICK.synth, "frame_rate": 2.5} and "frame_rate" not in QUICK.synth
+    data = ensure_data(tmp_path, slow, world_seed=3)
+    seqs = find_sequences(data["train"])
+    assert len(seqs) == QUICK.train_sequences
+    times = np.loadtxt(seqs[0].root / "times.txt")
+    assert len(times) == QUICK.frames and np.allclose(np.diff(times), 0.4)
+    stamp = (data["train"] / "synth.json").stat().st_mtime_ns
+    assert (ensure_data(tmp_path, slow, 3)["train"] / "synth.json").stat().st_mtime_ns == stamp
+    # the same drives at the default rate are another world: generated again, not reused
+    fast = find_sequences(ensure_data(tmp_path, QUICK, world_seed=3)["train"])
+    assert np.allclose(np.diff(np.loadtxt(fast[0].root / "times.txt")), 0.1)
