@@ -46,47 +46,55 @@ from models.sequence import find_sequences
 TEACHER = 4
 
 
-def probe_world(
-    world_seed: int, budgets: list[int], work: Path, workers: int, scale: Scale = FULL
-) -> dict[str, Any]:
-    """Train the three models of ``scale`` (the full run's drives and sizes by default) at
-    each budget on ``world_seed`` and score them on its validation drives."""
-    data = ensure_data(work / "data", scale, world_seed)
-    seqs = find_sequences(data["train"])
-    labeled, _, _ = box_split(seqs, scale.labeled_fraction)
-    every = all_refs(data["train"])
-    p = scale.student_past
-    jobs, names = [], []
-    for steps in budgets:
-        s = replace(scale, steps=steps)
+def probe(
+    variants: list[tuple[str, Scale, Path]], world_seed: int, workers: int
+) -> dict[str, dict[str, Any]]:
+    """For each variant ``(key, scale, work)``: train the three models of ``scale`` on
+    ``world_seed`` (data and models under ``work``) and score them on its validation
+    drives; ``{key: {model: scores, "room": ..., "teacher_lead": ...}}``. Every variant's
+    trainings share one pool, the teachers (the longest) first."""
+    jobs, keys = [], []
+    for key, scale, work in variants:
+        p = scale.student_past
+        data = ensure_data(work / "data", scale, world_seed)
+        labeled, _, _ = box_split(find_sequences(data["train"]), scale.labeled_fraction)
         for name, cfg, refs in (
-            ("supervised", train_config(s, p, 0, 0), labeled),
-            ("oracle", train_config(s, p, 0, 0), every),
-            (f"teacher_{TEACHER}", train_config(s, TEACHER, TEACHER, 1), labeled),
+            (f"teacher_{TEACHER}", train_config(scale, TEACHER, TEACHER, 1), labeled),
+            ("supervised", train_config(scale, p, 0, 0), labeled),
+            ("oracle", train_config(scale, p, 0, 0), all_refs(data["train"])),
         ):
-            jobs.append(Job(f"w{world_seed}-{steps}-{name}", cfg, refs, work, data["val"]))
-            names.append((steps, name))
+            jobs.append(Job(f"w{world_seed}-{key}-{name}", cfg, refs, work, data["val"]))
+            keys.append((key, name, scale.extent))
+    order = sorted(range(len(jobs)), key=lambda j: not keys[j][1].startswith("teacher"))
     doc: dict[str, Any] = {"training": {}}
-    frames = fit_all(jobs, workers, doc)
-    out: dict[str, Any] = {"labeled_frames": len(labeled), "training_frames": len(every),
-                           "by_steps": {}}  # fmt: skip
-    for (steps, name), runs in zip(names, frames, strict=True):
-        gts = [g for d in runs for g in d[0]]
-        prs = [x for d in runs for x in d[1]]
-        res = score(gts, prs, scale.extent)
-        info = doc["training"][f"w{world_seed}-{steps}-{name}"]
-        out["by_steps"].setdefault(str(steps), {})[name] = {
+    frames = dict(zip(order, fit_all([jobs[j] for j in order], workers, doc), strict=True))
+    out: dict[str, dict[str, Any]] = {}
+    for j, (key, name, extent) in enumerate(keys):
+        res = score([g for d in frames[j] for g in d[0]], [x for d in frames[j] for x in d[1]],
+                    extent)  # fmt: skip
+        info = doc["training"][jobs[j].name]
+        out.setdefault(key, {})[name] = {
             "val_av2_map": res["av2_map"],
             "val_av2_ap": res["av2_ap"],
+            "frames": len(jobs[j].refs),
             "final_loss": info["loss"][-1],
             "epochs": len(info["loss"]),
             "seconds": info["seconds"],
         }
-    for row in out["by_steps"].values():
+    for row in out.values():
         m = {k: v["val_av2_map"] or 0.0 for k, v in row.items()}
         row["room"] = m["oracle"] - m["supervised"]
         row["teacher_lead"] = m[f"teacher_{TEACHER}"] - m["supervised"]
     return out
+
+
+def probe_world(world_seed: int, budgets: list[int], work: Path, workers: int) -> dict[str, Any]:
+    """The three models at each step budget on ``world_seed``, the full run's drives."""
+    by_steps = probe([(str(n), replace(FULL, steps=n), work) for n in budgets], world_seed,
+                     workers)  # fmt: skip
+    first = next(iter(by_steps.values()))
+    return {"labeled_frames": first["supervised"]["frames"],
+            "training_frames": first["oracle"]["frames"], "by_steps": by_steps}  # fmt: skip
 
 
 def markdown(doc: dict[str, Any]) -> str:

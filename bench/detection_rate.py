@@ -29,7 +29,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, Scale, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import TEACHER, probe_world
+from bench.detection_budget import TEACHER, probe
 
 
 def at_rate(scale: Scale, rate: float) -> Scale:
@@ -75,12 +75,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    rates: dict[str, Any] = {}
-    for rate in args.rates:
-        scale = at_rate(FULL, rate)
-        work = (args.work or Path("bench") / "cache" / "detection-rate") / f"rate-{rate:g}"
-        world = probe_world(args.world_seed, [args.steps], work, args.workers, scale)
-        rates[f"{rate:g}"] = world["by_steps"][str(args.steps)]
+    work = args.work or Path("bench") / "cache" / "detection-rate"
+    scale = replace(FULL, steps=args.steps)
+    rates = probe([(f"{r:g}", at_rate(scale, r), work / f"rate-{r:g}") for r in args.rates],
+                  args.world_seed, args.workers)  # fmt: skip
     doc = {"world_seed": args.world_seed, "steps": args.steps, "workers": args.workers,
            "minutes": (time.perf_counter() - t0) / 60, "load_1min_end": os.getloadavg()[0],
            "cpu_seconds": cpu_seconds(), "rates": rates}  # fmt: skip

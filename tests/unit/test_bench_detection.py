@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from bench.detection import (
     theta_words,
     used_theta,
 )
+from bench.detection_budget import probe
 from bench.detection_rate import at_rate
 from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
 from models.sequence import find_sequences, write_sequence
@@ -281,3 +283,16 @@ def test_a_world_at_another_scan_rate_keeps_its_drives_and_spaces_its_scans(
     # the same drives at the default rate are another world: generated again, not reused
     fast = find_sequences(ensure_data(tmp_path, QUICK, world_seed=3)["train"])
     assert np.allclose(np.diff(np.loadtxt(fast[0].root / "times.txt")), 0.1)
+
+
+def test_a_probe_scores_each_variants_three_models_on_validation(tmp_path: Path) -> None:
+    tiny = replace(QUICK, frames=4, eval_frames=2, beams=4, columns=32, steps=2)
+    rows = probe([("10", tiny, tmp_path / "a"), ("2.5", at_rate(tiny, 2.5), tmp_path / "b")],
+                 world_seed=3, workers=1)  # fmt: skip
+    assert list(rows) == ["10", "2.5"]
+    for row in rows.values():
+        m = {k: row[k]["val_av2_map"] or 0.0 for k in ("supervised", "oracle", "teacher_4")}
+        assert row["room"] == pytest.approx(m["oracle"] - m["supervised"])
+        assert row["teacher_lead"] == pytest.approx(m["teacher_4"] - m["supervised"])
+        assert row["oracle"]["frames"] == 2 * 4 and row["supervised"]["frames"] < 8
+    assert (tmp_path / "b" / "models" / "w3-2.5-teacher_4.pt").is_file()
