@@ -35,11 +35,14 @@ from bench.detection import (
     all_refs,
     cpu_seconds,
     ensure_data,
-    fit_all,
+    predict_frames,
     score,
     train_config,
 )
+from bench.detection_background import ensure_trained
 from models.atomic import atomic_write_text
+from models.checkpoint import load_checkpoint
+from models.detection_inference import DetectionPredictor
 from models.detection_training import box_split
 from models.sequence import find_sequences
 
@@ -52,7 +55,8 @@ def probe(
     """For each variant ``(key, scale, work)``: train the three models of ``scale`` on
     ``world_seed`` (data and models under ``work``) and score them on its validation
     drives; ``{key: {model: scores, "room": ..., "teacher_lead": ...}}``. Every variant's
-    trainings share one pool, the teachers (the longest) first."""
+    trainings share one pool; a model whose checkpoint is already in ``work`` with the same
+    config and frames is reused."""
     jobs, keys = [], []
     for key, scale, work in variants:
         p = scale.student_past
@@ -63,23 +67,24 @@ def probe(
             ("supervised", train_config(scale, p, 0, 0), labeled),
             ("oracle", train_config(scale, p, 0, 0), all_refs(data["train"])),
         ):
-            jobs.append(Job(f"w{world_seed}-{key}-{name}", cfg, refs, work, data["val"]))
-            keys.append((key, name, scale.extent))
-    order = sorted(range(len(jobs)), key=lambda j: not keys[j][1].startswith("teacher"))
+            jobs.append(Job(f"w{world_seed}-{key}-{name}", cfg, refs, work, None))
+            keys.append((key, name, scale.extent, data["val"]))
     doc: dict[str, Any] = {"training": {}}
-    frames = dict(zip(order, fit_all([jobs[j] for j in order], workers, doc), strict=True))
+    # the teachers (the longest) first, so that two workers stay busy to the end
+    ensure_trained(sorted(jobs, key=lambda j: "teacher" not in j.name), workers, doc)
     out: dict[str, dict[str, Any]] = {}
-    for j, (key, name, extent) in enumerate(keys):
-        res = score([g for d in frames[j] for g in d[0]], [x for d in frames[j] for x in d[1]],
-                    extent)  # fmt: skip
-        info = doc["training"][jobs[j].name]
+    for job, (key, name, extent, val) in zip(jobs, keys, strict=True):
+        ckpt = load_checkpoint(job.work / "models" / f"{job.name}.pt")
+        runs = predict_frames(DetectionPredictor(ckpt, "cpu"), val)
+        res = score([g for d in runs for g in d[0]], [x for d in runs for x in d[1]], extent)
+        loss = ckpt.metrics["loss"]
         out.setdefault(key, {})[name] = {
             "val_av2_map": res["av2_map"],
             "val_av2_ap": res["av2_ap"],
-            "frames": len(jobs[j].refs),
-            "final_loss": info["loss"][-1],
-            "epochs": len(info["loss"]),
-            "seconds": info["seconds"],
+            "frames": len(job.refs),
+            "final_loss": loss[-1],
+            "epochs": len(loss),
+            "seconds": doc["training"].get(job.name, {}).get("seconds"),  # None: reused
         }
     for row in out.values():
         m = {k: v["val_av2_map"] or 0.0 for k, v in row.items()}
