@@ -133,6 +133,9 @@ class Scale:
     # classes. Off: on world 7's validation drives it raised the pseudo-boxes' class-mean F1
     # but not the students (bench/results/detection-theta.md).
     theta_per_class: bool = False
+    # 1: the detectors max-pool the whole window into each BEV cell; 3: the past, reference
+    # and future frames apart (BackboneConfig.window_time_bins).
+    window_time_bins: int = 1
     # the segmentation benchmark's world: diverse drives, 30 % dropout (bench.world)
     synth: dict[str, Any] = field(default_factory=lambda: dict(WORLD))
 
@@ -158,7 +161,8 @@ def network(scale: Scale, past: int, future: int) -> NetworkConfig:
         future=future,
         encoder=EncoderConfig(channels=(16, 32), k=8),
         backbone=BackboneConfig(extent=scale.extent, cell_size=scale.cell_size,
-                                channels=(24, 32, 48), point_channels=32),
+                                channels=(24, 32, 48), point_channels=32,
+                                window_time_bins=scale.window_time_bins),
     )  # fmt: skip
 
 

@@ -64,6 +64,7 @@ from models.detection_inference import DetectionPredictor
 from models.detection_training import box_split
 from models.networks.detection_head import DECODE_SCORE
 from models.sequence import find_sequences
+from models.training import TrainConfig
 
 WEIGHTS = (1.0, 0.3, 0.1, 0.0)
 
@@ -74,7 +75,10 @@ def trained(job: Job) -> bool:
     if not path.is_file():
         return False
     ckpt = load_checkpoint(path)
-    return ckpt.train_config == job.cfg.model_dump(mode="json") and ckpt.split == {
+    # validated first: a checkpoint saved before a config field with a default was added
+    # (one that keeps the old behaviour) has the same config
+    saved = TrainConfig.model_validate(ckpt.train_config).model_dump(mode="json")
+    return saved == job.cfg.model_dump(mode="json") and ckpt.split == {
         "train": [r.to_json() for r in job.refs]
     }
 

@@ -112,7 +112,7 @@ class BevUNetBackbone(nn.Module):
         pc, wc = cfg.point_channels, cfg.window_channels
         self.point_mlp = mlp([POINT_FEATURES + encoder_channels, pc, pc])
         self.window_mlp = mlp([WINDOW_FEATURES, wc, wc]) if wc > 0 else None
-        self.unet = UNet2d(pc + wc, cfg.channels, cfg.norm)
+        self.unet = UNet2d(pc + wc * cfg.window_time_bins, cfg.channels, cfg.norm)
         self.head = mlp(
             [pc + self.unet.out_channels, cfg.head_channels, num_classes - 1], last_relu=False
         )
@@ -128,8 +128,9 @@ class BevUNetBackbone(nn.Module):
         return (inp.point_batch * g + ij[:, 1]) * g + ij[:, 0]
 
     def _window_grid(self, inp: NetInput) -> torch.Tensor:
-        """(B * G * G, window_channels) max-pooled features of the window points in each
-        cell (zeros where none); points outside the grid (and the sentinel) are left out."""
+        """(B * G * G, window_time_bins * window_channels) max-pooled features of the window
+        points in each cell (zeros where none), per time bin (past, reference, future) with
+        3 bins; points outside the grid (and the sentinel) are left out."""
         assert self.window_mlp is not None
         cfg, g = self.cfg, self.cfg.grid
         xyz = inp.window_xyz
@@ -141,8 +142,12 @@ class BevUNetBackbone(nn.Module):
         t = feat[:, :1]
         raw = torch.cat([s, feat[:, 1:2], s[:, :2].norm(dim=1, keepdim=True), t, t.abs()], dim=1)
         f = self.window_mlp(raw)
-        out: torch.Tensor = f.new_zeros(inp.batch_size * g * g, f.shape[1])
-        return out.scatter_reduce(0, cells[:, None].expand_as(f), f, "amax", include_self=False)
+        bins = cfg.window_time_bins
+        if bins == 3:  # sub-cell 0 / 1 / 2: past / reference / future
+            cells = cells * 3 + (torch.sign(t[:, 0]) + 1).long()
+        out: torch.Tensor = f.new_zeros(inp.batch_size * g * g * bins, f.shape[1])
+        out = out.scatter_reduce(0, cells[:, None].expand_as(f), f, "amax", include_self=False)
+        return out.view(inp.batch_size * g * g, bins * f.shape[1])
 
     def bev_features(self, inp: NetInput, enc: torch.Tensor) -> BevFeatures:
         """The U-Net's output grid, every reference point's cell and point feature (see

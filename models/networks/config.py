@@ -73,6 +73,12 @@ class BackboneConfig(BaseModel):
         "(moved into the reference frame, time offset as a feature) are max-pooled into the "
         "BEV grid beside the reference scan's; 0: the grid sees the reference scan only.",
     )
+    window_time_bins: Literal[1, 3] = Field(
+        1,
+        description="1: one max-pool over the whole window; 3: the past, reference and "
+        "future frames pooled apart (window_channels each), so that where a moving object "
+        "was and will be is not merged with where it is now.",
+    )
     norm: Literal["group", "batch", "none"] = Field("group", description="U-Net normalisation.")
     position_scale: float = Field(10.0, gt=0, description="Point xyz are divided by this (m).")
 

@@ -195,3 +195,31 @@ def test_networks_saved_before_the_window_branch_load_without_it() -> None:
     cfg = NetworkConfig.model_validate(saved_network_doc(doc))
     assert cfg.backbone.window_channels == 0
     assert build_network(cfg).backbone.window_mlp is None
+
+
+def test_window_time_bins_pool_past_reference_and_future_apart() -> None:
+    """With 3 bins a lone past point fills only the past third of its cell's window
+    features; with 1 bin the same point fills the cell's only group."""
+    rng = np.random.default_rng(6)
+    w = _window(rng, 200, (-1, 0))
+    w.points[:, :2] = np.clip(w.points[:, :2], -6, 6)
+    far = _far_frame(w, (18.0, -18.0))
+    base = tiny_network(past=1, future=0)
+    for bins in (1, 3):
+        c = base.model_copy(
+            update={"backbone": base.backbone.model_copy(update={"window_time_bins": bins})}
+        )
+        torch.manual_seed(0)
+        net = build_network(c).eval()
+        inp = collate([prepare_window(far, c)]).inp
+        with torch.no_grad():
+            grid = net.backbone._window_grid(inp)
+        wc, g = c.backbone.window_channels, c.backbone.grid
+        assert grid.shape == (g * g, bins * wc)
+        ij = np.floor((np.array([18.0, -18.0]) + c.backbone.extent) / c.backbone.cell_size)
+        cell = grid[int(ij[1]) * g + int(ij[0])].view(bins, wc)
+        past = 0
+        assert cell[past].abs().sum() > 0
+        if bins == 3:  # no reference or future point in that cell
+            assert torch.all(cell[1:] == 0)
+        assert net(inp).shape[0] == len(inp.points)

@@ -1,0 +1,89 @@
+"""``python -m bench.detection_time_bins``: do the detection teachers lead the past-only
+student when their BEV grid pools the past, reference and future frames apart? A probe on
+validation drives only (``bench/results/detection-time-bins.{json,md}``).
+
+Today every window point is max-pooled into its cell with its time offset as a feature, so
+a moving car's trail through the other frames lands in the same channels as the car itself.
+The wider the teacher's window, the longer the trail: on test, car AP falls from 0.65
+(``T_{-3:3}``) to 0.43 (``T_{-5:5}``), and the scan-rate probe found the same at 5 scans/s.
+With ``window_time_bins`` 3 each cell has separate channels for the past, the reference and
+the future frames (``BackboneConfig.window_time_bins``), so the network can tell where an
+object is now from where it was and will be. This probe trains the budget probe's three
+models (``T_{-4:4}``, the supervised ``S_{-5:0}``, the oracle; the full run's recipe and 960
+steps, world recorded at 10 scans/s) with 3 bins, beside the same models with 1 bin (reused
+from the scan-rate probe's work folder when there), and scores them on the validation
+drives. The test drives are not read.
+
+What it decides: 3 bins go into the full run only if the teacher's lead over the supervised
+student (each with its own bins) is clearly above the seed noise (about 0.02) and above the
+1-bin lead.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bench.detection import FULL, cpu_seconds, probe_parser, write_probe
+from bench.detection_budget import TEACHER, probe
+from bench.detection_rate import at_rate
+
+RATE = 10.0
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    lines = [
+        "# Detection: the window pooled per time bin (validation drives)",
+        "",
+        f"`python -m bench.detection_time_bins`: world seed {doc['world_seed']} at "
+        f"{RATE:g} scans/s, {FULL.val_sequences} validation drives, {doc['steps']} steps, one "
+        f"seed per model; {doc['minutes']:.1f} min on {doc['workers']} workers "
+        f"({doc['cpu_seconds']:.0f} CPU-s; models already trained are reused).",
+        "",
+        "| time bins | supervised S_{-5:0} | teacher T_{-4:4} | oracle | room | teacher lead | "
+        "lead / room |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for bins, row in doc["bins"].items():
+        share = row["teacher_lead"] / row["room"] if row["room"] > 0 else float("nan")
+        lines.append(
+            f"| {bins} | {row['supervised']['val_av2_map']:.3f} | "
+            f"{row[f'teacher_{TEACHER}']['val_av2_map']:.3f} | "
+            f"{row['oracle']['val_av2_map']:.3f} | {row['room']:+.3f} | "
+            f"{row['teacher_lead']:+.3f} | {share:.2f} |"
+        )
+    lines += ["", "Per class (Argoverse AP: Car / Truck / Pedestrian / Cyclist; final loss):", ""]
+    for bins, row in doc["bins"].items():
+        for name in ("supervised", f"teacher_{TEACHER}", "oracle"):
+            m = row[name]
+            per = " / ".join("-" if v is None else f"{v:.3f}" for v in m["val_av2_ap"].values())
+            lines.append(f"- {bins} bin(s), {name}: {per}; loss {m['final_loss']:.3f}")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = probe_parser(__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=FULL.steps)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    # the scan-rate probe's folder at this rate: its 1-bin models are these
+    work = args.work or Path("bench") / "cache" / "detection-rate" / f"rate-{RATE:g}"
+    scale = at_rate(replace(FULL, steps=args.steps), RATE)
+    variants = [(f"{RATE:g}", scale, work),
+                (f"{RATE:g}-bins-3", replace(scale, window_time_bins=3), work)]  # fmt: skip
+    rows = probe(variants, args.world_seed, args.workers)
+    doc = {"world_seed": args.world_seed, "steps": args.steps, "workers": args.workers,
+           "minutes": (time.perf_counter() - t0) / 60, "load_1min_end": os.getloadavg()[0],
+           "cpu_seconds": cpu_seconds(),
+           "bins": {"1": rows[variants[0][0]], "3": rows[variants[1][0]]}}  # fmt: skip
+    write_probe("detection-time-bins", args.world_seed, doc, markdown)
+
+
+if __name__ == "__main__":
+    main()
