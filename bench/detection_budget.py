@@ -93,6 +93,12 @@ def probe(
     return out
 
 
+def reused(rows: dict[str, dict[str, Any]]) -> int:
+    """How many of :func:`probe`'s models were reused, not trained by this invocation."""
+    return sum(isinstance(m, dict) and m.get("seconds", 0) is None
+               for row in rows.values() for m in row.values())  # fmt: skip
+
+
 def probe_world(world_seed: int, budgets: list[int], work: Path, workers: int) -> dict[str, Any]:
     """The three models at each step budget on ``world_seed``, the full run's drives."""
     by_steps = probe([(str(n), replace(FULL, steps=n), work) for n in budgets], world_seed,

@@ -29,7 +29,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, Scale, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import TEACHER, probe
+from bench.detection_budget import TEACHER, probe, reused
 
 
 def at_rate(scale: Scale, rate: float) -> Scale:
@@ -41,10 +41,12 @@ def markdown(doc: dict[str, Any]) -> str:
     lines = [
         "# Detection scan-rate probe (validation drives)",
         "",
-        f"`python -m bench.detection_rate`: world seed {doc['world_seed']}, "
+        f"`python -m bench.detection_rate --rates {' '.join(doc['rates'])}`: "
+        f"world seed {doc['world_seed']}, "
         f"{FULL.val_sequences} validation drives, {doc['steps']} steps, one seed per model, "
         f"{doc['minutes']:.1f} min on {doc['workers']} workers "
-        f"({doc['cpu_seconds']:.0f} CPU-s).",
+        f"({doc['cpu_seconds']:.0f} CPU-s; {reused(doc['rates'])} models reused, trained by "
+        "an earlier invocation on the same folder).",
         "",
         "| scans/s | window of T_{-4:4} | supervised S_{-5:0} | teacher T_{-4:4} | oracle | "
         "room | teacher lead | lead / room |",

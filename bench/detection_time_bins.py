@@ -30,7 +30,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import TEACHER, probe
+from bench.detection_budget import TEACHER, probe, reused
 from bench.detection_rate import at_rate
 
 RATE = 10.0
@@ -43,7 +43,8 @@ def markdown(doc: dict[str, Any]) -> str:
         f"`python -m bench.detection_time_bins`: world seed {doc['world_seed']} at "
         f"{RATE:g} scans/s, {FULL.val_sequences} validation drives, {doc['steps']} steps, one "
         f"seed per model; {doc['minutes']:.1f} min on {doc['workers']} workers "
-        f"({doc['cpu_seconds']:.0f} CPU-s; models already trained are reused).",
+        f"({doc['cpu_seconds']:.0f} CPU-s; {reused(doc['bins'])} models reused, trained by "
+        "an earlier invocation on the same folder).",
         "",
         "| time bins | supervised S_{-5:0} | teacher T_{-4:4} | oracle | room | teacher lead | "
         "lead / room |",

@@ -31,8 +31,10 @@ from bench.detection import (
     theta_words,
     used_theta,
 )
-from bench.detection_budget import probe
+from bench.detection_budget import probe, reused
 from bench.detection_rate import at_rate
+from bench.detection_rate import markdown as rate_markdown
+from bench.detection_time_bins import markdown as bins_markdown
 from models.formats.boxes import Box3D, boxes_to_arrays, write_boxes
 from models.sequence import find_sequences, write_sequence
 
@@ -296,3 +298,13 @@ def test_a_probe_scores_each_variants_three_models_on_validation(tmp_path: Path)
         assert row["teacher_lead"] == pytest.approx(m["teacher_4"] - m["supervised"])
         assert row["oracle"]["frames"] == 2 * 4 and row["supervised"]["frames"] < 8
     assert (tmp_path / "b" / "models" / "w3-2.5-teacher_4.pt").is_file()
+    again = probe([("10", tiny, tmp_path / "a")], world_seed=3, workers=1)
+    assert reused(again) == 3 and reused(rows) == 0  # the same models, scored again
+    for name in ("supervised", "oracle", "teacher_4"):
+        first, second = rows["10"][name], again["10"][name]
+        assert (second["val_av2_map"], second["final_loss"]) == (
+            first["val_av2_map"], first["final_loss"])  # fmt: skip
+    doc = {"world_seed": 3, "steps": 2, "workers": 1, "minutes": 0.1, "cpu_seconds": 1.0}
+    text = rate_markdown({**doc, "rates": rows})
+    assert "--rates 10 2.5" in text and "| 2.5 | 3.2 s |" in text
+    assert "| 3 |" in bins_markdown({**doc, "bins": {"1": rows["10"], "3": rows["2.5"]}})
