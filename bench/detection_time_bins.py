@@ -70,19 +70,21 @@ def markdown(doc: dict[str, Any]) -> str:
 def main() -> None:
     ap = probe_parser(__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=FULL.steps)
+    ap.add_argument("--bins", type=int, nargs="+", choices=(1, 3), default=[1, 3])
     args = ap.parse_args()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     # the scan-rate probe's folder at this rate: its 1-bin models are these
     work = args.work or Path("bench") / "cache" / "detection-rate" / f"rate-{RATE:g}"
     scale = at_rate(replace(FULL, steps=args.steps), RATE)
-    variants = [(f"{RATE:g}", scale, work),
-                (f"{RATE:g}-bins-3", replace(scale, window_time_bins=3), work)]  # fmt: skip
+    # keys as the scan-rate probe's (its 1-bin models are reused), "-bins-3" for 3 bins
+    keys = {1: f"{RATE:g}", 3: f"{RATE:g}-bins-3"}
+    variants = [(keys[b], replace(scale, window_time_bins=b), work) for b in args.bins]
     rows = probe(variants, args.world_seed, args.workers)
     doc = {"world_seed": args.world_seed, "steps": args.steps, "workers": args.workers,
            "minutes": (time.perf_counter() - t0) / 60, "load_1min_end": os.getloadavg()[0],
            "cpu_seconds": cpu_seconds(),
-           "bins": {"1": rows[variants[0][0]], "3": rows[variants[1][0]]}}  # fmt: skip
+           "bins": {str(b): rows[keys[b]] for b in args.bins}}  # fmt: skip
     write_probe("detection-time-bins", args.world_seed, doc, markdown)
 
 
