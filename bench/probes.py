@@ -242,14 +242,22 @@ def net_correction(s20: np.ndarray, pl: np.ndarray, gt: np.ndarray) -> dict[str,
     return {"fixed": round(fixed, 4), "broken": round(broken, 4), "net": round(fixed - broken, 4)}
 
 
-def teacher_jobs(scale: Scale, ctx: dict[str, Any]) -> list[Job]:
-    """T_{-1:1}, T_{-2:2}, T_{-3:3} on D^l (seeds 1, 2, 0, as the benchmark's first replicate)."""
+def teacher_jobs(scale: Scale, ctx: dict[str, Any], time_bins: int = 1) -> list[Job]:
+    """T_{-1:1}, T_{-2:2}, T_{-3:3} on D^l (seeds 1, 2, 0, as the benchmark's first
+    replicate); with ``time_bins`` 3 their grids pool the past, reference and future frames
+    apart (``BackboneConfig.window_time_bins``; named ``teacher_N-bins-3``)."""
     split = ctx["split"]
     base = base_config(scale, ctx["cm"].num_classes)
+    if time_bins != 1:
+        backbone = base.network.backbone.model_copy(update={"window_time_bins": time_bins})
+        base = base.model_copy(
+            update={"network": base.network.model_copy(update={"backbone": backbone})}
+        )
     key = data_key(ctx["data"])
+    suffix = "" if time_bins == 1 else f"-bins-{time_bins}"
     return [
         Job(
-            f"teacher_{n}",
+            f"teacher_{n}{suffix}",
             with_steps(
                 with_window(base, n, n).model_copy(update={"seed": n % 3}),
                 split.labeled,
@@ -262,14 +270,14 @@ def teacher_jobs(scale: Scale, ctx: dict[str, Any]) -> list[Job]:
     ]
 
 
-def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
+def teacher_lead(scale: Scale, work: Path, processes: int, time_bins: int = 1) -> dict[str, Any]:
     ctx = _setup(scale, work)
     t0 = time.perf_counter()
     cm, split = ctx["cm"], ctx["split"]
     curve = {j.name: j for j in curve_jobs(scale, ctx)}
     n_lab = len(ctx["info"]["labeled_drives"])
     s20_job, oracle_job = curve[f"drives_{n_lab}"], curve[f"drives_{len(ctx['train'])}"]
-    teachers = teacher_jobs(scale, ctx)
+    teachers = teacher_jobs(scale, ctx, time_bins)
     jobs = [*teachers, s20_job, oracle_job]
     ckpts = train_all(jobs, ctx["val"], work, processes)
     preds = {j.name: Predictor(ckpts[j.name], device="cpu") for j in jobs}
@@ -317,6 +325,7 @@ def teacher_lead(scale: Scale, work: Path, processes: int) -> dict[str, Any]:
     return {
         "probe": "teacher-lead",
         "steps": scale.steps,
+        "teacher_time_bins": time_bins,
         "miou_unlabeled": miou_u,
         "miou_validation": miou_v,
         "room_validation": round(room_val, 4),
@@ -417,7 +426,13 @@ def markdown(doc: dict[str, Any]) -> str:
         ]
     else:
         lines += [
-            f"At {doc['steps']} steps. mIoU on D^u: "
+            f"At {doc['steps']} steps"
+            + (
+                f", teachers pooling their window per time bin ({doc['teacher_time_bins']})"
+                if doc.get("teacher_time_bins", 1) != 1
+                else ""
+            )
+            + ". mIoU on D^u: "
             + ", ".join(f"{k} {v:.4f}" for k, v in doc["miou_unlabeled"].items()),
             "",
             f"Room (oracle - S_20) on validation: {doc['room_validation']:+.4f} "
@@ -503,7 +518,16 @@ def main() -> None:
         default=(0, 1),
         help="curve-interval: the model seeds pooled",
     )
+    ap.add_argument(
+        "--teacher-time-bins",
+        type=int,
+        choices=(1, 3),
+        default=1,
+        help="teacher-lead: 3 pools the teachers' past, reference and future frames apart",
+    )
     args = ap.parse_args()
+    if args.probe != "teacher-lead" and args.teacher_time_bins != 1:
+        ap.error("--teacher-time-bins applies to teacher-lead only")
     if args.probe != "learning-curve" and (args.model_seed or args.drives):
         ap.error("--model-seed and --drives apply to learning-curve only")
     torch.set_num_threads(1)
@@ -515,12 +539,14 @@ def main() -> None:
     elif args.probe == "curve-interval":
         doc = curve_interval(scale, work, args.processes, args.seeds)
     else:
-        doc = teacher_lead(scale, work, args.processes)
+        doc = teacher_lead(scale, work, args.processes, args.teacher_time_bins)
     extra = (f" --model-seed {args.model_seed}" if args.model_seed else "") + (
         f" --drives {','.join(map(str, args.drives))}" if args.drives else ""
     )
     if args.probe == "curve-interval":
         extra += f" --seeds {','.join(map(str, args.seeds))}"
+    if args.teacher_time_bins != 1:
+        extra += f" --teacher-time-bins {args.teacher_time_bins}"
     doc["command"] = (
         f"python -m bench.probes {args.probe} --steps {args.steps} "
         f"--world-seed {args.world_seed}{extra}"
@@ -540,6 +566,8 @@ def main() -> None:
     ) + (f"-seed{args.model_seed}" if args.model_seed else "")
     if args.steps != FULL.steps:  # the benchmark's budget keeps the plain name
         name += f"-steps-{args.steps}"
+    if args.teacher_time_bins != 1:
+        name += f"-bins-{args.teacher_time_bins}"
     atomic_write_text(OUT / f"{name}.json", json.dumps(doc, indent=2) + "\n")
     atomic_write_text(OUT / f"{name}.md", markdown(doc))
     print(json.dumps(doc, indent=2))

@@ -10,6 +10,7 @@ import numpy as np
 
 from bench.probes import curve_interval, learning_curve, markdown, net_correction, teacher_lead
 from bench.segmentation import FULL
+from models.checkpoint import load_checkpoint
 
 TINY = dataclasses.replace(
     FULL,
@@ -48,6 +49,14 @@ def test_both_probes_run_and_share_their_models(tmp_path: Path) -> None:
     some = next(iter(curve["class_gain_20_to_100"]))
     assert curve["class_gain_20_to_100"][some] == round(rows[16][some] - rows[8][some], 4)
     assert set(lead["lead_unlabeled"]) == {"teacher_1", "teacher_2", "teacher_3"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        binned = teacher_lead(TINY, tmp_path, processes=1, time_bins=3)
+    assert set(binned["lead_unlabeled"]) == {f"teacher_{n}-bins-3" for n in (1, 2, 3)}
+    saved = load_checkpoint(tmp_path / "teacher_2-bins-3.pt").train_config
+    assert saved["network"]["backbone"]["window_time_bins"] == 3
+    # S_20 and the oracle are the same models: the room is the same
+    assert binned["room_validation"] == lead["room_validation"]
     ece = lead["ece_unlabeled"]
     assert 0.0 <= ece["calibrated_teachers"] <= 1.0 and 0.0 <= ece["raw_teachers"] <= 1.0
     nc = lead["net_correction_concordance"]
