@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from bench.detection import (
     Job,
     Scale,
     all_refs,
+    cell,
     cpu_seconds,
     ensure_data,
     predict_frames,
@@ -91,6 +93,32 @@ def probe(
         row["room"] = m["oracle"] - m["supervised"]
         row["teacher_lead"] = m[f"teacher_{TEACHER}"] - m["supervised"]
     return out
+
+
+# The columns of a teacher-lead table row (:func:`lead_cells`).
+LEAD_HEADER = (
+    "supervised S_{-5:0} | teacher T_{-4:4} | oracle | room | teacher lead | lead / room |"
+)
+
+
+def lead_cells(row: dict[str, Any]) -> str:
+    """One :func:`probe` row's :data:`LEAD_HEADER` cells (validation Argoverse mAP)."""
+    share = row["teacher_lead"] / row["room"] if row["room"] > 0 else float("nan")
+    m = {k: row[k]["val_av2_map"] or 0.0 for k in ("supervised", f"teacher_{TEACHER}", "oracle")}
+    return (f"{m['supervised']:.3f} | {m[f'teacher_{TEACHER}']:.3f} | {m['oracle']:.3f} | "
+            f"{row['room']:+.3f} | {row['teacher_lead']:+.3f} | {share:.2f} |")  # fmt: skip
+
+
+def class_lines(rows: dict[str, dict[str, Any]], label: Callable[[str], str]) -> list[str]:
+    """Every :func:`probe` model's per-class AP and final loss, as list items headed
+    ``label(key)``."""
+    lines = ["", "Per class (Argoverse AP: Car / Truck / Pedestrian / Cyclist; final loss):", ""]
+    for key, row in rows.items():
+        for name in ("supervised", f"teacher_{TEACHER}", "oracle"):
+            m = row[name]
+            per = " / ".join(cell(v) for v in m["val_av2_ap"].values())
+            lines.append(f"- {label(key)}, {name}: {per}; loss {m['final_loss']:.3f}")
+    return lines
 
 
 def reused(rows: dict[str, dict[str, Any]]) -> int:

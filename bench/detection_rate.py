@@ -29,7 +29,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, Scale, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import TEACHER, probe, reused
+from bench.detection_budget import LEAD_HEADER, TEACHER, class_lines, lead_cells, probe, reused
 
 
 def at_rate(scale: Scale, rate: float) -> Scale:
@@ -48,25 +48,12 @@ def markdown(doc: dict[str, Any]) -> str:
         f"({doc['cpu_seconds']:.0f} CPU-s; {reused(doc['rates'])} models reused, trained by "
         "an earlier invocation on the same folder).",
         "",
-        "| scans/s | window of T_{-4:4} | supervised S_{-5:0} | teacher T_{-4:4} | oracle | "
-        "room | teacher lead | lead / room |",
+        f"| scans/s | window of T_{{-4:4}} | {LEAD_HEADER}",
         "|---|---|---|---|---|---|---|---|",
     ]
     for rate, row in doc["rates"].items():
-        share = row["teacher_lead"] / row["room"] if row["room"] > 0 else float("nan")
-        lines.append(
-            f"| {rate} | {2 * TEACHER / float(rate):.1f} s | "
-            f"{row['supervised']['val_av2_map']:.3f} | "
-            f"{row[f'teacher_{TEACHER}']['val_av2_map']:.3f} | "
-            f"{row['oracle']['val_av2_map']:.3f} | {row['room']:+.3f} | "
-            f"{row['teacher_lead']:+.3f} | {share:.2f} |"
-        )
-    lines += ["", "Per class (Argoverse AP: Car / Truck / Pedestrian / Cyclist):", ""]
-    for rate, row in doc["rates"].items():
-        for name in ("supervised", f"teacher_{TEACHER}", "oracle"):
-            ap = row[name]["val_av2_ap"]
-            per = " / ".join("-" if v is None else f"{v:.3f}" for v in ap.values())
-            lines.append(f"- {rate} scans/s, {name}: {per}")
+        lines.append(f"| {rate} | {2 * TEACHER / float(rate):.1f} s | {lead_cells(row)}")
+    lines += class_lines(doc["rates"], lambda rate: f"{rate} scans/s")
     return "\n".join(lines) + "\n"
 
 

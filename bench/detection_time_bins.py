@@ -30,7 +30,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import TEACHER, probe, reused
+from bench.detection_budget import LEAD_HEADER, class_lines, lead_cells, probe, reused
 from bench.detection_rate import at_rate
 
 RATE = 10.0
@@ -46,24 +46,11 @@ def markdown(doc: dict[str, Any]) -> str:
         f"({doc['cpu_seconds']:.0f} CPU-s; {reused(doc['bins'])} models reused, trained by "
         "an earlier invocation on the same folder).",
         "",
-        "| time bins | supervised S_{-5:0} | teacher T_{-4:4} | oracle | room | teacher lead | "
-        "lead / room |",
+        f"| time bins | {LEAD_HEADER}",
         "|---|---|---|---|---|---|---|",
     ]
-    for bins, row in doc["bins"].items():
-        share = row["teacher_lead"] / row["room"] if row["room"] > 0 else float("nan")
-        lines.append(
-            f"| {bins} | {row['supervised']['val_av2_map']:.3f} | "
-            f"{row[f'teacher_{TEACHER}']['val_av2_map']:.3f} | "
-            f"{row['oracle']['val_av2_map']:.3f} | {row['room']:+.3f} | "
-            f"{row['teacher_lead']:+.3f} | {share:.2f} |"
-        )
-    lines += ["", "Per class (Argoverse AP: Car / Truck / Pedestrian / Cyclist; final loss):", ""]
-    for bins, row in doc["bins"].items():
-        for name in ("supervised", f"teacher_{TEACHER}", "oracle"):
-            m = row[name]
-            per = " / ".join("-" if v is None else f"{v:.3f}" for v in m["val_av2_ap"].values())
-            lines.append(f"- {bins} bin(s), {name}: {per}; loss {m['final_loss']:.3f}")
+    lines += [f"| {bins} | {lead_cells(row)}" for bins, row in doc["bins"].items()]
+    lines += class_lines(doc["bins"], lambda bins: f"{bins} bin(s)")
     return "\n".join(lines) + "\n"
 
 
