@@ -121,6 +121,14 @@ def class_lines(rows: dict[str, dict[str, Any]], label: Callable[[str], str]) ->
     return lines
 
 
+def run_line(doc: dict[str, Any], rows: dict[str, dict[str, Any]], command: str, world: str) -> str:
+    """A lead probe's line under its title: the command, the world, the sizes and the cost."""
+    return (f"`{command}`: {world}, {FULL.val_sequences} validation drives, {doc['steps']} "
+            f"steps, one seed per model; {doc['minutes']:.1f} min on {doc['workers']} workers "
+            f"({doc['cpu_seconds']:.0f} CPU-s; {reused(rows)} models reused, trained by an "
+            "earlier invocation on the same folder).")  # fmt: skip
+
+
 def reused(rows: dict[str, dict[str, Any]]) -> int:
     """How many of :func:`probe`'s models were reused, not trained by this invocation."""
     return sum(isinstance(m, dict) and m.get("seconds", 0) is None

@@ -29,7 +29,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, Scale, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import LEAD_HEADER, TEACHER, class_lines, lead_cells, probe, reused
+from bench.detection_budget import LEAD_HEADER, TEACHER, class_lines, lead_cells, probe, run_line
 
 
 def at_rate(scale: Scale, rate: float) -> Scale:
@@ -41,12 +41,12 @@ def markdown(doc: dict[str, Any]) -> str:
     lines = [
         "# Detection scan-rate probe (validation drives)",
         "",
-        f"`python -m bench.detection_rate --rates {' '.join(doc['rates'])}`: "
-        f"world seed {doc['world_seed']}, "
-        f"{FULL.val_sequences} validation drives, {doc['steps']} steps, one seed per model, "
-        f"{doc['minutes']:.1f} min on {doc['workers']} workers "
-        f"({doc['cpu_seconds']:.0f} CPU-s; {reused(doc['rates'])} models reused, trained by "
-        "an earlier invocation on the same folder).",
+        run_line(
+            doc,
+            doc["rates"],
+            "python -m bench.detection_rate --rates " + " ".join(doc["rates"]),
+            f"world seed {doc['world_seed']}",
+        ),
         "",
         f"| scans/s | window of T_{{-4:4}} | {LEAD_HEADER}",
         "|---|---|---|---|---|---|---|---|",

@@ -30,7 +30,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import LEAD_HEADER, class_lines, lead_cells, probe, reused
+from bench.detection_budget import LEAD_HEADER, class_lines, lead_cells, probe, run_line
 from bench.detection_rate import at_rate
 
 RATE = 10.0
@@ -40,11 +40,12 @@ def markdown(doc: dict[str, Any]) -> str:
     lines = [
         "# Detection: the window pooled per time bin (validation drives)",
         "",
-        f"`python -m bench.detection_time_bins`: world seed {doc['world_seed']} at "
-        f"{RATE:g} scans/s, {FULL.val_sequences} validation drives, {doc['steps']} steps, one "
-        f"seed per model; {doc['minutes']:.1f} min on {doc['workers']} workers "
-        f"({doc['cpu_seconds']:.0f} CPU-s; {reused(doc['bins'])} models reused, trained by "
-        "an earlier invocation on the same folder).",
+        run_line(
+            doc,
+            doc["bins"],
+            "python -m bench.detection_time_bins",
+            f"world seed {doc['world_seed']} at {RATE:g} scans/s",
+        ),
         "",
         f"| time bins | {LEAD_HEADER}",
         "|---|---|---|---|---|---|---|",
