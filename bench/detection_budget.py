@@ -121,12 +121,19 @@ def class_lines(rows: dict[str, dict[str, Any]], label: Callable[[str], str]) ->
     return lines
 
 
-def run_line(doc: dict[str, Any], rows: dict[str, dict[str, Any]], command: str, world: str) -> str:
-    """A lead probe's line under its title: the command, the world, the sizes and the cost."""
-    return (f"`{command}`: {world}, {FULL.val_sequences} validation drives, {doc['steps']} "
+def lead_head(
+    doc: dict[str, Any], rows: dict[str, dict[str, Any]], title: str, command: str, world: str,
+    first: list[str],
+) -> list[str]:  # fmt: skip
+    """A lead probe's markdown down to its table's first row: the title, the command, the
+    world, the sizes and the cost, and the header with the ``first`` columns before
+    :data:`LEAD_HEADER`'s."""
+    return [f"# {title}", "",
+            f"`{command}`: {world}, {FULL.val_sequences} validation drives, {doc['steps']} "
             f"steps, one seed per model; {doc['minutes']:.1f} min on {doc['workers']} workers "
             f"({doc['cpu_seconds']:.0f} CPU-s; {reused(rows)} models reused, trained by an "
-            "earlier invocation on the same folder).")  # fmt: skip
+            "earlier invocation on the same folder).", "",
+            f"| {' | '.join(first)} | {LEAD_HEADER}", "|---" * (len(first) + 6) + "|"]  # fmt: skip
 
 
 def reused(rows: dict[str, dict[str, Any]]) -> int:

@@ -29,7 +29,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, Scale, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import LEAD_HEADER, TEACHER, class_lines, lead_cells, probe, run_line
+from bench.detection_budget import TEACHER, class_lines, lead_cells, lead_head, probe
 
 
 def at_rate(scale: Scale, rate: float) -> Scale:
@@ -38,19 +38,15 @@ def at_rate(scale: Scale, rate: float) -> Scale:
 
 
 def markdown(doc: dict[str, Any]) -> str:
-    lines = [
-        "# Detection scan-rate probe (validation drives)",
-        "",
-        run_line(
-            doc,
-            doc["rates"],
-            "python -m bench.detection_rate --rates " + " ".join(doc["rates"]),
-            f"world seed {doc['world_seed']}",
-        ),
-        "",
-        f"| scans/s | window of T_{{-4:4}} | {LEAD_HEADER}",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    cmd = "python -m bench.detection_rate --rates " + " ".join(doc["rates"])
+    lines = lead_head(
+        doc,
+        doc["rates"],
+        "Detection scan-rate probe (validation drives)",
+        cmd,
+        f"world seed {doc['world_seed']}",
+        ["scans/s", "window of T_{-4:4}"],
+    )
     for rate, row in doc["rates"].items():
         lines.append(f"| {rate} | {2 * TEACHER / float(rate):.1f} s | {lead_cells(row)}")
     lines += class_lines(doc["rates"], lambda rate: f"{rate} scans/s")

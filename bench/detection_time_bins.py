@@ -30,26 +30,21 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import LEAD_HEADER, class_lines, lead_cells, probe, run_line
+from bench.detection_budget import class_lines, lead_cells, lead_head, probe
 from bench.detection_rate import at_rate
 
 RATE = 10.0
 
 
 def markdown(doc: dict[str, Any]) -> str:
-    lines = [
-        "# Detection: the window pooled per time bin (validation drives)",
-        "",
-        run_line(
-            doc,
-            doc["bins"],
-            "python -m bench.detection_time_bins",
-            f"world seed {doc['world_seed']} at {RATE:g} scans/s",
-        ),
-        "",
-        f"| time bins | {LEAD_HEADER}",
-        "|---|---|---|---|---|---|---|",
-    ]
+    lines = lead_head(
+        doc,
+        doc["bins"],
+        "Detection: the window pooled per time bin (validation drives)",
+        "python -m bench.detection_time_bins",
+        f"world seed {doc['world_seed']} at {RATE:g} scans/s",
+        ["time bins"],
+    )
     lines += [f"| {bins} | {lead_cells(row)}" for bins, row in doc["bins"].items()]
     lines += class_lines(doc["bins"], lambda bins: f"{bins} bin(s)")
     return "\n".join(lines) + "\n"
