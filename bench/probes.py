@@ -53,6 +53,7 @@ from bench.segmentation import (
     seed_suffix,
     train_all,
     validation_frames,
+    with_backbone,
     with_steps,
 )
 from bench.world import DEFAULT_WORLD_SEED
@@ -247,12 +248,7 @@ def teacher_jobs(scale: Scale, ctx: dict[str, Any], time_bins: int = 1) -> list[
     replicate); with ``time_bins`` 3 their grids pool the past, reference and future frames
     apart (``BackboneConfig.window_time_bins``; named ``teacher_N-bins-3``)."""
     split = ctx["split"]
-    base = base_config(scale, ctx["cm"].num_classes)
-    if time_bins != 1:
-        backbone = base.network.backbone.model_copy(update={"window_time_bins": time_bins})
-        base = base.model_copy(
-            update={"network": base.network.model_copy(update={"backbone": backbone})}
-        )
+    base = with_backbone(base_config(scale, ctx["cm"].num_classes), window_time_bins=time_bins)
     key = data_key(ctx["data"])
     suffix = "" if time_bins == 1 else f"-bins-{time_bins}"
     return [

@@ -208,13 +208,13 @@ def network(
 def single_scan_config(base: TrainConfig, scale: Scale) -> TrainConfig:
     """``base`` (the teachers' config at window 0:0) with the single-scan models' backbone
     overrides (``scale.single_scan_backbone``) applied; ``base`` itself when there are none."""
-    if not scale.single_scan_backbone:
-        return base
-    backbone = BackboneConfig(
-        **{**base.network.backbone.model_dump(), **scale.single_scan_backbone}
-    )
-    net = base.network.model_copy(update={"backbone": backbone})
-    return base.model_copy(update={"network": net})
+    return with_backbone(base, **scale.single_scan_backbone) if scale.single_scan_backbone else base
+
+
+def with_backbone(cfg: TrainConfig, **fields: Any) -> TrainConfig:
+    """``cfg`` with these fields of its network's backbone replaced (validated)."""
+    backbone = BackboneConfig(**{**cfg.network.backbone.model_dump(), **fields})
+    return cfg.model_copy(update={"network": cfg.network.model_copy(update={"backbone": backbone})})
 
 
 def base_config(scale: Scale, num_classes: int) -> TrainConfig:
