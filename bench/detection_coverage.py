@@ -158,7 +158,6 @@ def markdown(doc: dict[str, Any]) -> str:
         f"`{doc['command']}`: every in-grid ground-truth box of the {doc['frames']} D^u frames, "
         f"by the nearest pseudo-box cluster within {doc['radius_m']:g} m (centre, BEV): kept "
         "of its class (a positive), kept of another class, not kept (don't care), none "
-        "(background, a negative). Shares of the class's boxes.", "",
         "(background, a negative). Shares of the class's boxes. Then the kept pseudo-boxes "
         "of the class, and the share of them within 0.5 / 1 / 2 / 4 m of a ground-truth box "
         "of their class.", "",
