@@ -728,12 +728,13 @@ def validation_scores(
 ) -> dict[str, dict[str, Any]]:
     """Each trained job's :func:`score` on the validation drives ``val``, as the test drives
     are scored (boxes within ``extent``)."""
-    out = {}
-    for job in jobs:
-        frames = predict_frames(load_model(work, job.name), val)
-        out[job.name] = score([g for d in frames for g in d[0]], [x for d in frames for x in d[1]],
-                              extent)  # fmt: skip
-    return out
+    return {job.name: val_score(load_model(work, job.name), val, extent) for job in jobs}
+
+
+def val_score(pred: DetectionPredictor, val: Path, extent: float) -> dict[str, Any]:
+    """``pred``'s :func:`score` over every frame of the drives under ``val``."""
+    frames = predict_frames(pred, val)
+    return score([g for d in frames for g in d[0]], [x for d in frames for x in d[1]], extent)
 
 
 def run(

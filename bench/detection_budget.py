@@ -37,9 +37,8 @@ from bench.detection import (
     cell,
     cpu_seconds,
     ensure_data,
-    predict_frames,
-    score,
     train_config,
+    val_score,
 )
 from bench.detection_background import ensure_trained
 from models.atomic import atomic_write_text
@@ -49,6 +48,8 @@ from models.detection_training import box_split
 from models.sequence import find_sequences
 
 TEACHER = 4
+# the three models every variant trains, in the order the tables list them
+MODELS = ("supervised", f"teacher_{TEACHER}", "oracle")
 
 
 def probe(
@@ -77,8 +78,7 @@ def probe(
     out: dict[str, dict[str, Any]] = {}
     for job, (key, name, extent, val) in zip(jobs, keys, strict=True):
         ckpt = load_checkpoint(job.work / "models" / f"{job.name}.pt")
-        runs = predict_frames(DetectionPredictor(ckpt, "cpu"), val)
-        res = score([g for d in runs for g in d[0]], [x for d in runs for x in d[1]], extent)
+        res = val_score(DetectionPredictor(ckpt, "cpu"), val, extent)
         loss = ckpt.metrics["loss"]
         out.setdefault(key, {})[name] = {
             "val_av2_map": res["av2_map"],
@@ -104,7 +104,7 @@ LEAD_HEADER = (
 def lead_cells(row: dict[str, Any]) -> str:
     """One :func:`probe` row's :data:`LEAD_HEADER` cells (validation Argoverse mAP)."""
     share = row["teacher_lead"] / row["room"] if row["room"] > 0 else float("nan")
-    m = {k: row[k]["val_av2_map"] or 0.0 for k in ("supervised", f"teacher_{TEACHER}", "oracle")}
+    m = {k: row[k]["val_av2_map"] or 0.0 for k in MODELS}
     return (f"{m['supervised']:.3f} | {m[f'teacher_{TEACHER}']:.3f} | {m['oracle']:.3f} | "
             f"{row['room']:+.3f} | {row['teacher_lead']:+.3f} | {share:.2f} |")  # fmt: skip
 
@@ -114,7 +114,7 @@ def class_lines(rows: dict[str, dict[str, Any]], label: Callable[[str], str]) ->
     ``label(key)``."""
     lines = ["", "Per class (Argoverse AP: Car / Truck / Pedestrian / Cyclist; final loss):", ""]
     for key, row in rows.items():
-        for name in ("supervised", f"teacher_{TEACHER}", "oracle"):
+        for name in MODELS:
             m = row[name]
             per = " / ".join(cell(v) for v in m["val_av2_ap"].values())
             lines.append(f"- {label(key)}, {name}: {per}; loss {m['final_loss']:.3f}")
