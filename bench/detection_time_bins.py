@@ -16,7 +16,9 @@ drives. The test drives are not read.
 
 What it decides: 3 bins go into the full run only if the teacher's lead over the supervised
 student (each with its own bins) is clearly above the seed noise (about 0.02) and above the
-1-bin lead.
+1-bin lead. ``--seeds N`` trains every model N times and ``--val-drives N`` scores on N
+validation drives (the first 3 are the benchmark's own) to measure that lead more tightly;
+such a run writes ``detection-time-bins-replicated{,-world-N}.{json,md}``.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any
 import torch
 
 from bench.detection import FULL, cpu_seconds, probe_parser, write_probe
-from bench.detection_budget import class_lines, lead_cells, lead_head, probe
+from bench.detection_budget import class_lines, lead_cells, lead_head, probe, seed_lines
 from bench.detection_rate import at_rate
 
 RATE = 10.0
@@ -46,6 +48,7 @@ def markdown(doc: dict[str, Any]) -> str:
         ["time bins"],
     )
     lines += [f"| {bins} | {lead_cells(row)}" for bins, row in doc["bins"].items()]
+    lines += seed_lines(doc["bins"], lambda bins: f"{bins} bin(s)")
     lines += class_lines(doc["bins"], lambda bins: f"{bins} bin(s)")
     return "\n".join(lines) + "\n"
 
@@ -54,21 +57,26 @@ def main() -> None:
     ap = probe_parser(__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=FULL.steps)
     ap.add_argument("--bins", type=int, nargs="+", choices=(1, 3), default=[1, 3])
+    ap.add_argument("--seeds", type=int, default=1, help="replicates of every model")
+    ap.add_argument("--val-drives", type=int, default=FULL.val_sequences)
     args = ap.parse_args()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     # the scan-rate probe's folder at this rate: its 1-bin models are these
     work = args.work or Path("bench") / "cache" / "detection-rate" / f"rate-{RATE:g}"
-    scale = at_rate(replace(FULL, steps=args.steps), RATE)
+    scale = at_rate(replace(FULL, steps=args.steps, val_sequences=args.val_drives), RATE)
     # keys as the scan-rate probe's (its 1-bin models are reused), "-bins-3" for 3 bins
     keys = {1: f"{RATE:g}", 3: f"{RATE:g}-bins-3"}
     variants = [(keys[b], replace(scale, window_time_bins=b), work) for b in args.bins]
-    rows = probe(variants, args.world_seed, args.workers)
+    rows = probe(variants, args.world_seed, args.workers, args.seeds)
     doc = {"world_seed": args.world_seed, "steps": args.steps, "workers": args.workers,
+           "seeds": args.seeds, "val_drives": args.val_drives,
            "minutes": (time.perf_counter() - t0) / 60, "load_1min_end": os.getloadavg()[0],
            "cpu_seconds": cpu_seconds(),
            "bins": {str(b): rows[keys[b]] for b in args.bins}}  # fmt: skip
-    write_probe("detection-time-bins", args.world_seed, doc, markdown)
+    replicated = (args.seeds, args.val_drives) != (1, FULL.val_sequences)
+    name = "detection-time-bins" + ("-replicated" if replicated else "")
+    write_probe(name, args.world_seed, doc, markdown)
 
 
 if __name__ == "__main__":

@@ -308,3 +308,27 @@ def test_a_probe_scores_each_variants_three_models_on_validation(tmp_path: Path)
     text = rate_markdown({**doc, "rates": rows})
     assert "--rates 10 2.5" in text and "| 2.5 | 3.2 s |" in text
     assert "| 3 |" in bins_markdown({**doc, "bins": {"1": rows["10"], "3": rows["2.5"]}})
+
+
+def test_a_replicated_probe_reuses_the_first_replicate_and_reports_the_means(
+    tmp_path: Path,
+) -> None:
+    tiny = replace(QUICK, frames=4, eval_frames=2, beams=4, columns=32, steps=2)
+    once = probe([("10", tiny, tmp_path)], world_seed=3, workers=1)
+    rows = probe([("10", tiny, tmp_path)], world_seed=3, workers=2, seeds=2)
+    row = rows["10"]
+    assert reused(rows) == 3  # the first replicate's three models; the second's are new
+    assert (tmp_path / "models" / "w3-10-teacher_4-s1.pt").is_file()
+    for name in ("supervised", "oracle", "teacher_4"):
+        reps = row[name]["by_seed"]
+        assert reps[0]["val_av2_map"] == once["10"][name]["val_av2_map"]
+        maps = [r["val_av2_map"] or 0.0 for r in reps]
+        assert row[name]["val_av2_map"] == pytest.approx(sum(maps) / 2)
+    sup, teacher = (row[k]["by_seed"] for k in ("supervised", "teacher_4"))
+    assert row["lead_by_seed"] == pytest.approx(
+        [(t["val_av2_map"] or 0.0) - (s["val_av2_map"] or 0.0) for t, s in zip(teacher, sup)])
+    doc = {"world_seed": 3, "steps": 2, "workers": 2, "minutes": 0.1, "cpu_seconds": 1.0,
+           "seeds": 2, "val_drives": 1, "bins": {"3": row}}  # fmt: skip
+    text = bins_markdown(doc)
+    assert "1 validation drives, 2 steps, 2 seeds per model" in text
+    assert "- 3 bin(s): supervised " in text and "; teacher lead " in text
