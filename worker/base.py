@@ -45,10 +45,7 @@ class ChunkTask(Task):  # type: ignore[misc]
             self.apply_async(args=[cid], countdown=delay, queue=queue)
 
         worker = str(getattr(self.request, "hostname", "") or "")
-        run_chunk(
-            chunk_id, kind.body, kind.finish, settings, retry_later, worker,
-            (SoftTimeLimitExceeded,), kind.after,
-        )  # fmt: skip
+        run_chunk(chunk_id, kind, settings, retry_later, worker, (SoftTimeLimitExceeded,))
 
 
 def chunk_task(app: Any, job_type: str, kind: ChunkKind) -> Any:

@@ -34,5 +34,4 @@ def finalise_task(job_id: int) -> bool:
         job_type = db.scalar(select(Job.type).where(Job.id == job_id))
     if job_type is None or JobType(job_type) not in CHUNK_KINDS:
         return False
-    kind = CHUNK_KINDS[JobType(job_type)]
-    return finalise(job_id, settings, kind.finish, kind.after)
+    return finalise(job_id, settings, CHUNK_KINDS[JobType(job_type)])

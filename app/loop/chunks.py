@@ -24,7 +24,8 @@ claim time. Celery still carries the messages (one task per chunk, ``send_task``
 * the finaliser runs exactly once: the conditional ``UPDATE jobs SET status='succeeded'
   WHERE status='running' AND <no unfinished chunk>`` is done in the same transaction as
   the finaliser's writes, so of two chunks finishing together only one wins (the other's
-  UPDATE waits on the row lock, then matches nothing);
+  UPDATE waits on the row lock, then matches nothing); what a kind prepares before (an
+  export's archive) is made with no row locked, so a cancel need not wait for it;
 * a chunk's permanent failure fails the job (in the same transaction); the other chunks
   stop at their next report.
 
@@ -64,8 +65,14 @@ from app.settings import Settings
 
 log = logging.getLogger("concord.worker")
 
-# (session, job, chunk results in chunk order, settings) -> the job's result
-Finaliser = Callable[[Session, JobInfo, list[dict[str, Any]], Settings], dict[str, Any]]
+# (settings, job, chunk results in chunk order) -> what the finaliser needs that takes long
+# to make (an export's archive), made before the job's row is locked
+Prepare = Callable[[Settings, JobInfo, list[dict[str, Any]]], dict[str, Any]]
+# (session, job, chunk results in chunk order, settings, what Prepare made or {}) -> the
+# job's result
+Finaliser = Callable[
+    [Session, JobInfo, list[dict[str, Any]], Settings, dict[str, Any]], dict[str, Any]
+]
 # (settings, chunk results) -> None, run once the finaliser committed (scratch removal)
 AfterFinalise = Callable[[Settings, list[dict[str, Any]]], None]
 
@@ -242,12 +249,15 @@ class ChunkContext(JobContext):
 
 @dataclass(frozen=True)
 class ChunkKind:
-    """A fanned-out job type: the body of one chunk, the finaliser of the job, and what to
-    do once the finaliser committed (``after``: e.g. remove the chunks' scratch blobs)."""
+    """A fanned-out job type: the body of one chunk, the finaliser of the job, what to make
+    before the finaliser locks the job (``prepare``: blobs that take long to write, so that
+    a cancel meanwhile need not wait) and what to do once the finaliser committed
+    (``after``: e.g. remove the chunks' scratch blobs)."""
 
     body: Callable[[ChunkContext], dict[str, Any]]
     finish: Finaliser
     after: AfterFinalise | None = None
+    prepare: Prepare | None = None
 
 
 def claim_chunk(chunk_id: int, settings: Settings, worker: str) -> tuple[JobInfo, ChunkInfo] | None:
@@ -304,23 +314,29 @@ def claim_chunk(chunk_id: int, settings: Settings, worker: str) -> tuple[JobInfo
         time.sleep(min(max(silence - silent, 0.0) + 0.05, silence))
 
 
-def finalise(
-    job_id: int, settings: Settings, finaliser: Finaliser, after: AfterFinalise | None = None
-) -> bool:
-    """Finish the job once every chunk succeeded: ``finaliser``'s writes and the job's
-    ``succeeded`` commit together, exactly once; then ``after`` (not transactional: a
+def finalise(job_id: int, settings: Settings, kind: ChunkKind) -> bool:
+    """Finish the job once every chunk succeeded: ``kind.finish``'s writes and the job's
+    ``succeeded`` commit together, exactly once; then ``kind.after`` (not transactional: a
     finaliser whose worker dies between the commit and ``after`` leaves its scratch).
-    ``False`` when not (yet) this caller's."""
+    ``False`` when not (yet) this caller's.
+
+    ``kind.prepare`` runs first, with no row locked: a cancel while it runs wins, and the
+    finaliser then matches nothing. What it wrote is content-addressed, so two finalisers
+    racing write the same blob; a cancelled job's is an orphan that ``concord admin check
+    --repair`` removes."""
+    unfinished = exists().where(JobChunk.job_id == job_id, JobChunk.status != JobStatus.SUCCEEDED)
     with session_scope(settings.database_url) as s:
         job = s.get(Job, job_id)
-        if job is None or job.status != JobStatus.RUNNING:
-            return False
-        unfinished = exists().where(
-            JobChunk.job_id == job_id, JobChunk.status != JobStatus.SUCCEEDED
-        )
-        if s.scalar(select(unfinished)):
+        if job is None or job.status != JobStatus.RUNNING or s.scalar(select(unfinished)):
             return False
         info = JobInfo(job.id, job.project_id, job.type, dict(job.params or {}), job.attempts)
+        results = s.scalars(
+            select(JobChunk.result).where(JobChunk.job_id == job_id).order_by(JobChunk.index)
+        ).all()
+        # every chunk succeeded: their results no longer change
+        chunks = [dict(r or {}) for r in results]
+    prepared = kind.prepare(settings, info, chunks) if kind.prepare else {}
+    with session_scope(settings.database_url) as s:
         # The conditional UPDATE first: its row lock makes a concurrent finaliser wait and
         # then match nothing, so the finaliser's writes below happen once.
         won = s.execute(
@@ -330,16 +346,12 @@ def finalise(
         )
         if not getattr(won, "rowcount", 0):
             return False
-        results = s.scalars(
-            select(JobChunk.result).where(JobChunk.job_id == job_id).order_by(JobChunk.index)
-        ).all()
-        chunks = [dict(r or {}) for r in results]
-        result = finaliser(s, info, chunks, settings)
+        result = kind.finish(s, info, chunks, settings, prepared)
         prog = {**job_progress(s, job_id, "done", utcnow()), "eta_s": 0.0}
         s.execute(update(Job).where(Job.id == job_id).values(result=result, progress=prog))
     log.info("job %s finalised: job %s succeeded", job_id, job_id)
-    if after is not None:
-        after(settings, chunks)
+    if kind.after is not None:
+        kind.after(settings, chunks)
     return True
 
 
@@ -364,17 +376,15 @@ def _fail_job(ctx: ChunkContext, error: str) -> None:
 
 def run_chunk(
     chunk_id: int,
-    body: Callable[[ChunkContext], dict[str, Any]],
-    finaliser: Finaliser,
+    kind: ChunkKind,
     settings: Settings,
     retry_later: Callable[[int, float], None],
     worker: str = "",
     time_limit_errors: tuple[type[BaseException], ...] = (),
-    after: AfterFinalise | None = None,
 ) -> Outcome:
-    """Claim chunk ``chunk_id``, run ``body`` with heartbeats, record its result and, when
-    it was the last chunk, run the finaliser (then ``after``). A transient error puts the
-    chunk back to ``queued`` and calls ``retry_later(chunk_id, delay)``."""
+    """Claim chunk ``chunk_id``, run ``kind.body`` with heartbeats, record its result and,
+    when it was the last chunk, :func:`finalise` the job. A transient error puts the chunk
+    back to ``queued`` and calls ``retry_later(chunk_id, delay)``."""
     claimed = claim_chunk(int(chunk_id), settings, worker)
     if claimed is None:
         log.info("chunk %s: not queued or its job not running; skipping", chunk_id)
@@ -388,7 +398,7 @@ def run_chunk(
     beat = threading.Thread(target=_heartbeat, args=(ctx, stop), daemon=True)
     beat.start()
     try:
-        result = body(ctx)
+        result = kind.body(ctx)
         ctx.check()
         done = {
             "status": JobStatus.SUCCEEDED.value,
@@ -421,5 +431,5 @@ def run_chunk(
     finally:
         stop.set()
         beat.join(timeout=5)
-    finalise(info.id, settings, finaliser, after)
+    finalise(info.id, settings, kind)
     return Outcome("succeeded", info)

@@ -25,6 +25,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db.labelsets import latest_complete_pseudo_set
+from app.db.session import session_scope
 from app.db.tables import FrameRow, LabelSetFrame, ModelVersion
 from app.enums import JobType, ModelRole, ReviewStatus, Split
 from app.loop.chunks import ChunkContext, ChunkKind, chunk_plans, fan_out, job_plan
@@ -233,8 +234,9 @@ def pseudo_label_chunk(ctx: ChunkContext) -> dict[str, Any]:
 
 
 def finish_pseudo_label(
-    db: Session, job: JobInfo, chunks: list[dict[str, Any]], _settings: Settings
-) -> dict[str, Any]:
+    db: Session, job: JobInfo, chunks: list[dict[str, Any]], _settings: Settings,
+    _prepared: dict[str, Any],
+) -> dict[str, Any]:  # fmt: skip
     """The finaliser: open the review items of every chunk's frames; the job's result."""
     conf = project_conf(db, job.project_id)
     frames = [fr for c in chunks for fr in c.get("frames", [])]
@@ -315,8 +317,9 @@ def evaluate_chunk(ctx: ChunkContext) -> dict[str, Any]:
 
 
 def finish_evaluate(
-    db: Session, job: JobInfo, chunks: list[dict[str, Any]], _settings: Settings
-) -> dict[str, Any]:
+    db: Session, job: JobInfo, chunks: list[dict[str, Any]], _settings: Settings,
+    _prepared: dict[str, Any],
+) -> dict[str, Any]:  # fmt: skip
     """The finaliser: sum the chunks' confusion counts per model into the official-style
     mIoU (``models.metrics.SegmentationEvaluator``), stored in each model version's
     metrics as ``eval_miou``; the job's result."""
@@ -426,16 +429,25 @@ def export_chunk(ctx: ChunkContext) -> dict[str, Any]:
     return {"part": store.put_chunks(part)}
 
 
-def finish_export(
-    db: Session, job: JobInfo, chunks: list[dict[str, Any]], settings: Settings
-) -> dict[str, Any]:
-    """The finaliser: splice the chunks' parts into the archive blob; the job's result."""
+def splice_export(settings: Settings, job: JobInfo, chunks: list[dict[str, Any]]) -> dict[str, Any]:
+    """Before the finaliser: splice the chunks' parts into the archive blob (the long part,
+    done with no row locked); ``{"blob": id}``."""
     store = BlobStore(settings.blob_dir)
+    with session_scope(settings.database_url) as db:
+        stored = job_plan(db, job.id)
+        plan = _export_plan(stored, chunk_plans(db, job.id))
+    parts = [str(c["part"]) for c in chunks]
+    return {"blob": store.put_chunks(assemble_zip(store, plan, parts, str(stored["compression"])))}
+
+
+def finish_export(
+    db: Session, job: JobInfo, _chunks: list[dict[str, Any]], _settings: Settings,
+    spliced: dict[str, Any],
+) -> dict[str, Any]:  # fmt: skip
+    """The finaliser: the job's result, naming the archive :func:`splice_export` wrote."""
     stored = job_plan(db, job.id)
     plan = _export_plan(stored, chunk_plans(db, job.id))
-    parts = [str(c["part"]) for c in chunks]
-    blob = store.put_chunks(assemble_zip(store, plan, parts, str(stored["compression"])))
-    return _export_result(blob, int(stored["label_set_id"]), plan)
+    return _export_result(str(spliced["blob"]), int(stored["label_set_id"]), plan)
 
 
 def drop_export_parts(settings: Settings, chunks: list[dict[str, Any]]) -> None:
@@ -450,7 +462,7 @@ def drop_export_parts(settings: Settings, chunks: list[dict[str, Any]]) -> None:
 CHUNK_KINDS: dict[JobType, ChunkKind] = {
     JobType.PSEUDO_LABEL: ChunkKind(pseudo_label_chunk, finish_pseudo_label),
     JobType.EVALUATE: ChunkKind(evaluate_chunk, finish_evaluate),
-    JobType.EXPORT: ChunkKind(export_chunk, finish_export, drop_export_parts),
+    JobType.EXPORT: ChunkKind(export_chunk, finish_export, drop_export_parts, splice_export),
 }
 
 BODIES = {

@@ -326,7 +326,11 @@ def test_a_replicated_probe_reuses_the_first_replicate_and_reports_the_means(
         assert row[name]["val_av2_map"] == pytest.approx(sum(maps) / 2)
     sup, teacher = (row[k]["by_seed"] for k in ("supervised", "teacher_4"))
     assert row["lead_by_seed"] == pytest.approx(
-        [(t["val_av2_map"] or 0.0) - (s["val_av2_map"] or 0.0) for t, s in zip(teacher, sup)])
+        [
+            (t["val_av2_map"] or 0.0) - (s["val_av2_map"] or 0.0)
+            for t, s in zip(teacher, sup, strict=True)
+        ]
+    )
     doc = {"world_seed": 3, "steps": 2, "workers": 2, "minutes": 0.1, "cpu_seconds": 1.0,
            "seeds": 2, "val_drives": 1, "bins": {"3": row}}  # fmt: skip
     text = bins_markdown(doc)

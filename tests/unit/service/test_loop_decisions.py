@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sqlalchemy import select, update
+from sqlalchemy import select, text, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
@@ -39,6 +39,7 @@ from app.enums import Decision, JobStatus, JobType, Split
 from app.loop import review
 from app.loop.chunks import (
     ChunkContext,
+    ChunkKind,
     chunk_plans,
     claim_chunk,
     fan_out,
@@ -68,6 +69,7 @@ from models.classmap import ClassMap
 from models.dataset import FrameRef
 from models.networks.config import NetworkConfig
 from models.training import TrainConfig, epochs_for_steps, planned_epochs
+from tests.support.servers import postgres_database
 
 POINTS = 8
 
@@ -493,7 +495,11 @@ def test_a_fanned_out_job_finishes_once_after_its_last_chunk(settings: Settings)
     calls: list[list[dict[str, object]]] = []
 
     def fin(
-        db: Session, job: JobInfo, chunks: list[dict[str, object]], _s: Settings
+        db: Session,
+        job: JobInfo,
+        chunks: list[dict[str, object]],
+        _s: Settings,
+        _p: dict[str, object],
     ) -> dict[str, object]:
         calls.append(chunks)
         return {"frames": sum(len(c["ids"]) for c in chunks)}  # type: ignore[arg-type]
@@ -503,18 +509,19 @@ def test_a_fanned_out_job_finishes_once_after_its_last_chunk(settings: Settings)
         return {"ids": ctx.chunk.frame_ids}
 
     ids = [i for _t, i, _q in sent.sent]
+    kind = ChunkKind(body, fin)
     never = lambda c, d: None  # noqa: E731
-    assert run_chunk(ids[0], body, fin, settings, never, "w1").kind == "succeeded"
-    assert run_chunk(ids[0], body, fin, settings, never, "w1").kind == "skipped"  # duplicate
-    assert run_chunk(ids[1], body, fin, settings, never, "w2").kind == "succeeded"
+    assert run_chunk(ids[0], kind, settings, never, "w1").kind == "succeeded"
+    assert run_chunk(ids[0], kind, settings, never, "w1").kind == "skipped"  # duplicate
+    assert run_chunk(ids[1], kind, settings, never, "w2").kind == "succeeded"
     mid = _job(settings, jid)
     assert mid.status == JobStatus.RUNNING and calls == []
     assert mid.progress["done"] == 4 and mid.progress["chunks_done"] == 2
-    assert run_chunk(ids[2], body, fin, settings, never, "w1").kind == "succeeded"
+    assert run_chunk(ids[2], kind, settings, never, "w1").kind == "succeeded"
     job = _job(settings, jid)
     assert job.status == JobStatus.SUCCEEDED and job.result == {"frames": 5}
     assert len(calls) == 1 and [c["ids"] for c in calls[0]] == [[0, 1], [2, 3], [4]]
-    assert not finalise(jid, settings, fin) and len(calls) == 1  # exactly once
+    assert not finalise(jid, settings, kind) and len(calls) == 1  # exactly once
     with session_scope(settings.database_url) as db:
         workers = db.scalars(select(JobChunk.worker).order_by(JobChunk.index)).all()
     assert workers == ["w1", "w2", "w1"]
@@ -572,7 +579,11 @@ def test_cancelling_a_fanned_out_job_stops_its_chunks(settings: Settings) -> Non
     ids = [i for _t, i, _q in sent.sent]
 
     def fin(
-        db: Session, job: JobInfo, chunks: list[dict[str, object]], _s: Settings
+        db: Session,
+        job: JobInfo,
+        chunks: list[dict[str, object]],
+        _s: Settings,
+        _p: dict[str, object],
     ) -> dict[str, object]:
         raise AssertionError("a cancelled job is never finalised")
 
@@ -584,13 +595,69 @@ def test_cancelling_a_fanned_out_job_stops_its_chunks(settings: Settings) -> Non
         return {}
 
     never = lambda c, d: None  # noqa: E731
-    assert run_chunk(ids[0], cancel_then_report, fin, settings, never).kind == "stopped"
+    assert run_chunk(ids[0], ChunkKind(cancel_then_report, fin), settings, never).kind == "stopped"
     for cid in ids[1:]:  # not started: never run
-        assert run_chunk(cid, cancel_then_report, fin, settings, never).kind == "skipped"
+        assert run_chunk(cid, ChunkKind(cancel_then_report, fin), settings, never).kind == "skipped"
     with session_scope(settings.database_url) as db:
         states = db.scalars(select(JobChunk.status).order_by(JobChunk.index)).all()
     assert states == [JobStatus.RUNNING] + [JobStatus.CANCELLED] * 3
     assert _job(settings, jid).status == JobStatus.CANCELLED
+
+
+@pytest.fixture
+def pg_settings(tmp_path: Path) -> Iterator[Settings]:
+    """As :func:`settings` on a fresh PostgreSQL database (row locks are PostgreSQL's)."""
+    with postgres_database("concord_decisions") as url:
+        s = Settings(data_dir=tmp_path, database_url=url, broker_url="filesystem://")
+        upgrade(s.database_url)
+        yield s
+        dispose_all()
+
+
+def test_a_cancel_while_the_finaliser_prepares_wins_at_once(pg_settings: Settings) -> None:
+    """What a finaliser prepares (an export's archive splice) runs with no row locked: a
+    cancel meanwhile neither waits for it nor is overridden, and the finaliser never runs.
+    The cancel's session has a lock timeout, so a held lock fails the test, not hangs it."""
+    settings = pg_settings
+    jid, sent = _fanned_out(settings, frames=2, chunk=2)
+    cancelled: list[bool] = []
+
+    def prepare(_s: Settings, job: JobInfo, chunks: list[dict[str, object]]) -> dict[str, object]:
+        assert job.id == jid and chunks == [{"ids": [0, 1]}]
+        with session_scope(settings.database_url) as db:
+            db.execute(text("SET LOCAL lock_timeout = '2s'"))
+            row = db.get(Job, jid)
+            assert row is not None
+            cancelled.append(cancel_job(db, row))
+        return {"blob": "spliced"}
+
+    def fin(
+        db: Session, job: JobInfo, chunks: list[dict[str, object]], _s: Settings,
+        _p: dict[str, object],
+    ) -> dict[str, object]:  # fmt: skip
+        raise AssertionError("a job cancelled while its finaliser prepared is never finalised")
+
+    kind = ChunkKind(lambda ctx: {"ids": ctx.chunk.frame_ids}, fin, prepare=prepare)
+    assert run_chunk(sent.sent[0][1], kind, settings, lambda c, d: None).kind == "succeeded"
+    assert cancelled == [True]
+    job = _job(settings, jid)
+    assert job.status == JobStatus.CANCELLED and not job.result
+
+
+def test_a_finaliser_gets_what_its_kind_prepared(settings: Settings) -> None:
+    jid, sent = _fanned_out(settings, frames=3, chunk=2)
+
+    def fin(
+        db: Session, job: JobInfo, chunks: list[dict[str, object]], _s: Settings,
+        prepared: dict[str, object],
+    ) -> dict[str, object]:  # fmt: skip
+        return {"archive": prepared["blob"], "chunks": len(chunks)}
+
+    kind = ChunkKind(lambda ctx: {}, fin, prepare=lambda _s, _j, c: {"blob": f"{len(c)} parts"})
+    for _t, cid, _q in sent.sent:
+        assert run_chunk(cid, kind, settings, lambda c, d: None).kind == "succeeded"
+    job = _job(settings, jid)
+    assert job.status == JobStatus.SUCCEEDED and job.result == {"archive": "2 parts", "chunks": 2}
 
 
 def test_a_failed_chunk_fails_its_job(settings: Settings) -> None:
@@ -600,15 +667,22 @@ def test_a_failed_chunk_fails_its_job(settings: Settings) -> None:
         raise ValueError("frame 7 has no points")
 
     def fin(
-        db: Session, job: JobInfo, chunks: list[dict[str, object]], _s: Settings
+        db: Session,
+        job: JobInfo,
+        chunks: list[dict[str, object]],
+        _s: Settings,
+        _p: dict[str, object],
     ) -> dict[str, object]:
         raise AssertionError("a failed job is never finalised")
 
-    out = run_chunk(sent.sent[0][1], bad, fin, settings, lambda c, d: None)
+    out = run_chunk(sent.sent[0][1], ChunkKind(bad, fin), settings, lambda c, d: None)
     assert out.kind == "failed"
     job = _job(settings, jid)
     assert job.status == JobStatus.FAILED and "chunk 0: ValueError" in (job.error or "")
-    assert run_chunk(sent.sent[1][1], bad, fin, settings, lambda c, d: None).kind == "skipped"
+    assert (
+        run_chunk(sent.sent[1][1], ChunkKind(bad, fin), settings, lambda c, d: None).kind
+        == "skipped"
+    )
 
 
 def test_a_jobs_chunk_frames_and_plans_reach_its_chunks(settings: Settings) -> None:
