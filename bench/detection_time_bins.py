@@ -38,12 +38,28 @@ from bench.detection_rate import at_rate
 RATE = 10.0
 
 
+def replicated(doc: dict[str, Any]) -> bool:
+    """Whether ``doc`` has more replicates or validation drives than the first probe's."""
+    return (doc.get("seeds", 1), doc.get("val_drives", FULL.val_sequences)) != (
+        1, FULL.val_sequences)  # fmt: skip
+
+
+def command(doc: dict[str, Any]) -> str:
+    """The command line that wrote ``doc``: the flags of a replicated run spelled out."""
+    cmd = "python -m bench.detection_time_bins"
+    if replicated(doc):
+        bins = " ".join(doc["bins"])
+        cmd += f" --bins {bins} --seeds {doc['seeds']} --val-drives {doc['val_drives']}"
+        cmd += f" --world-seed {doc['world_seed']}"
+    return cmd
+
+
 def markdown(doc: dict[str, Any]) -> str:
     lines = lead_head(
         doc,
         doc["bins"],
         "Detection: the window pooled per time bin (validation drives)",
-        "python -m bench.detection_time_bins",
+        command(doc),
         f"world seed {doc['world_seed']} at {RATE:g} scans/s",
         ["time bins"],
     )
@@ -74,8 +90,7 @@ def main() -> None:
            "minutes": (time.perf_counter() - t0) / 60, "load_1min_end": os.getloadavg()[0],
            "cpu_seconds": cpu_seconds(),
            "bins": {str(b): rows[keys[b]] for b in args.bins}}  # fmt: skip
-    replicated = (args.seeds, args.val_drives) != (1, FULL.val_sequences)
-    name = "detection-time-bins" + ("-replicated" if replicated else "")
+    name = "detection-time-bins" + ("-replicated" if replicated(doc) else "")
     write_probe(name, args.world_seed, doc, markdown)
 
 

@@ -334,5 +334,6 @@ def test_a_replicated_probe_reuses_the_first_replicate_and_reports_the_means(
     doc = {"world_seed": 3, "steps": 2, "workers": 2, "minutes": 0.1, "cpu_seconds": 1.0,
            "seeds": 2, "val_drives": 1, "bins": {"3": row}}  # fmt: skip
     text = bins_markdown(doc)
+    assert "--bins 3 --seeds 2 --val-drives 1 --world-seed 3`" in text
     assert "1 validation drives, 2 steps, 2 seeds per model" in text
     assert "- 3 bin(s): supervised " in text and "; teacher lead " in text
