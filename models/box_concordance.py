@@ -178,9 +178,12 @@ def paired_iou(a: Boxes, b: Boxes, kind: IoUKind = "bev") -> F64:
     cross, cross_ok = _edge_crossings(ca, cb)
     pts = np.concatenate([ca, cb, cross], axis=1)
     ok = np.concatenate([_inside(ca, b), _inside(cb, a), cross_ok], axis=1)
-    inter = _convex_area(pts, ok)
     area_a = a.size[:, 0] * a.size[:, 1]
     area_b = b.size[:, 0] * b.size[:, 1]
+    # The inside test's tolerance lets a corner a hair outside the other box into the hull
+    # (two unit squares 6e-8 rad apart gave an IoU of 1 + 6e-8); no overlap exceeds the
+    # smaller footprint, and with that bound the IoU stays <= 1.
+    inter = np.minimum(_convex_area(pts, ok), np.minimum(area_a, area_b))
     if kind == "bev":
         return np.asarray(inter / np.maximum(area_a + area_b - inter, _EPS))
     if kind != "3d":

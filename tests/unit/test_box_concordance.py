@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from models.box_concordance import Boxes, box_concordance, box_iou
@@ -77,6 +77,8 @@ def test_iou_3d_uses_vertical_overlap():
     st.lists(st.floats(0.5, 5), min_size=4, max_size=4),
     st.lists(st.floats(-math.pi, math.pi), min_size=2, max_size=2),
 )
+# two unit squares a float32 epsilon of yaw apart (an IoU of 1 + 6e-8 before the bound)
+@example([0.0, 0.0], [1.0, 1.0, 1.0, 1.0], [0.0, 5.960464477539063e-08])
 def test_iou_matches_sampling_and_is_symmetric(offset, dims, yaws):
     a = one(ln=dims[0], w=dims[1], yaw=yaws[0])
     b = one(x=offset[0], y=offset[1], ln=dims[2], w=dims[3], yaw=yaws[1])
