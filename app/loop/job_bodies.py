@@ -430,24 +430,24 @@ def export_chunk(ctx: ChunkContext) -> dict[str, Any]:
 
 
 def splice_export(settings: Settings, job: JobInfo, chunks: list[dict[str, Any]]) -> dict[str, Any]:
-    """Before the finaliser: splice the chunks' parts into the archive blob (the long part,
-    done with no row locked); ``{"blob": id}``."""
+    """Before the finaliser, with no row locked: splice the chunks' parts into the archive
+    blob (the long part); the job's result, naming it."""
     store = BlobStore(settings.blob_dir)
     with session_scope(settings.database_url) as db:
         stored = job_plan(db, job.id)
         plan = _export_plan(stored, chunk_plans(db, job.id))
     parts = [str(c["part"]) for c in chunks]
-    return {"blob": store.put_chunks(assemble_zip(store, plan, parts, str(stored["compression"])))}
+    blob = store.put_chunks(assemble_zip(store, plan, parts, str(stored["compression"])))
+    return _export_result(blob, int(stored["label_set_id"]), plan)
 
 
 def finish_export(
-    db: Session, job: JobInfo, _chunks: list[dict[str, Any]], _settings: Settings,
+    _db: Session, _job: JobInfo, _chunks: list[dict[str, Any]], _settings: Settings,
     spliced: dict[str, Any],
 ) -> dict[str, Any]:  # fmt: skip
-    """The finaliser: the job's result, naming the archive :func:`splice_export` wrote."""
-    stored = job_plan(db, job.id)
-    plan = _export_plan(stored, chunk_plans(db, job.id))
-    return _export_result(str(spliced["blob"]), int(stored["label_set_id"]), plan)
+    """The finaliser: the result :func:`splice_export` made (the plan is fixed, so it holds
+    at commit time too)."""
+    return spliced
 
 
 def drop_export_parts(settings: Settings, chunks: list[dict[str, Any]]) -> None:
