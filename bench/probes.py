@@ -19,6 +19,9 @@
 All use the full benchmark's world, split, networks and step budget
 (``bench.segmentation.FULL``) and share one training cache (the 8- and 40-drive models
 are S_20 and the oracle). Results: ``bench/results/probes/<probe>.{json,md}``.
+``--set FIELD=VALUE --tag NAME`` changes ``Scale`` fields, as ``bench.run`` does (e.g.
+``--set frames=20 --tag frames-20``: longer drives); the run gets its own cache and
+writes ``<probe>-NAME.{json,md}``.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import copy
 import dataclasses
 import json
 import os
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -36,6 +40,7 @@ import numpy as np
 import torch
 
 from bench.intervals import bootstrap, miou_of
+from bench.run import overrides
 from bench.segmentation import (
     FULL,
     RESULTS,
@@ -521,14 +526,26 @@ def main() -> None:
         default=1,
         help="teacher-lead: 3 pools the teachers' past, reference and future frames apart",
     )
+    ap.add_argument("--set", action="append", default=[], help="FIELD=VALUE of Scale")
+    ap.add_argument("--tag", default=None, help="with --set: names the run and its cache")
     args = ap.parse_args()
+    if bool(args.set) != bool(args.tag):
+        ap.error("--set and --tag go together")
+    if args.tag and not re.fullmatch(r"[a-z0-9][a-z0-9-]*", args.tag):
+        ap.error(f"--tag {args.tag!r}: lower-case letters, digits and '-' only")
+    try:
+        over = overrides(args.set)
+    except ValueError as e:
+        ap.error(str(e))
     if args.probe != "teacher-lead" and args.teacher_time_bins != 1:
         ap.error("--teacher-time-bins applies to teacher-lead only")
     if args.probe != "learning-curve" and (args.model_seed or args.drives):
         ap.error("--model-seed and --drives apply to learning-curve only")
     torch.set_num_threads(1)
-    scale = dataclasses.replace(FULL, steps=args.steps, seed=args.world_seed)
+    scale = dataclasses.replace(FULL, **over, steps=args.steps, seed=args.world_seed)
     work = args.work / f"world-{args.world_seed}-steps-{args.steps}"
+    if args.tag:
+        work = work.with_name(f"{work.name}-{args.tag}")
     load0 = os.getloadavg()[0]
     if args.probe == "learning-curve":
         doc = learning_curve(scale, work, args.processes, args.model_seed, args.drives)
@@ -543,6 +560,9 @@ def main() -> None:
         extra += f" --seeds {','.join(map(str, args.seeds))}"
     if args.teacher_time_bins != 1:
         extra += f" --teacher-time-bins {args.teacher_time_bins}"
+    if args.tag:
+        extra += "".join(f' --set "{pair}"' for pair in args.set) + f" --tag {args.tag}"
+        doc["scale_overrides"] = over
     doc["command"] = (
         f"python -m bench.probes {args.probe} --steps {args.steps} "
         f"--world-seed {args.world_seed}{extra}"
@@ -564,6 +584,8 @@ def main() -> None:
         name += f"-steps-{args.steps}"
     if args.teacher_time_bins != 1:
         name += f"-bins-{args.teacher_time_bins}"
+    if args.tag:
+        name += f"-{args.tag}"
     atomic_write_text(OUT / f"{name}.json", json.dumps(doc, indent=2) + "\n")
     atomic_write_text(OUT / f"{name}.md", markdown(doc))
     print(json.dumps(doc, indent=2))
