@@ -7,7 +7,16 @@ A consumer can therefore take a message before it is written and fail on an empt
 under a name no consumer matches and renames the file into place, and a consumer claims a
 message by renaming it into the processed folder. Both renames stay within one filesystem,
 so they are atomic: a consumer sees a whole message or none, and exactly one consumer wins
-each message. Selected by :func:`app.loop.enqueue.broker_transport`.
+each message.
+
+The exchange tables (which queue is bound to which exchange, read on every publish) get the
+same treatment. kombu creates a table file by opening it for writing, which truncates it
+before the lock is taken: two processes that bind their queues at once on a fresh broker
+folder (``concord up`` starting its workers) can lose one binding, and a publisher can read
+an empty table. Here every change to a table is a read-modify-write under an exclusive lock
+on a sidecar ``.lock`` file, and the new table replaces the old one by a rename, so a
+reader sees a whole table and no change is lost. Selected by
+:func:`app.loop.enqueue.broker_transport`.
 """
 
 from __future__ import annotations
@@ -15,18 +24,21 @@ from __future__ import annotations
 import contextlib
 import os
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from queue import Empty
 from time import monotonic
 from typing import Any
 
 from kombu.exceptions import ChannelError
-from kombu.transport import filesystem
+from kombu.transport import filesystem, virtual
 from kombu.utils.json import dumps, loads
 
 # A message is written as "<name>.part" with a leading dot: kombu's consumers match
 # "<anything>.<queue>.msg" after the first dot, which such a name never gives.
 PARTIAL_PREFIX, PARTIAL_SUFFIX = ".", ".part"
+
+Binding = filesystem.exchange_queue_t  # (routing_key, pattern, queue)
 
 
 class Channel(filesystem.Channel):
@@ -69,6 +81,48 @@ class Channel(filesystem.Channel):
                 raise ChannelError(f"Cannot read a message of queue {queue!r}") from exc
             return loads(payload)
         raise Empty()
+
+    def _queue_bind(self, exchange: str, routing_key: str, pattern: str, queue: str) -> None:
+        """Add ``queue``'s binding to ``exchange``'s table (first, as kombu does)."""
+        new = Binding(routing_key or "", pattern or "", queue or "")
+        self._update_table(exchange, lambda table: table if new in table else [new, *table])
+
+    def _delete(
+        self, queue: str, exchange: str, routing_key: str, pattern: str, *args: Any, **kwargs: Any
+    ) -> None:
+        """Delete ``queue`` and remove its binding from ``exchange``'s table."""
+        # the virtual channel's delete (the queue's messages), not kombu's filesystem one,
+        # whose table rewrite this replaces
+        virtual.Channel._delete(self, queue, exchange, routing_key, pattern, *args, **kwargs)
+        old = Binding(routing_key or "", pattern or "", queue or "")
+        self._update_table(exchange, lambda table: [b for b in table if b != old])
+
+    def _update_table(
+        self, exchange: str, change: Callable[[list[Binding]], list[Binding]]
+    ) -> None:
+        """Replace ``exchange``'s table with ``change(table)``, one writer at a time."""
+        file = self._exchange_file(exchange)  # validates the name
+        partial = file.with_name(f"{PARTIAL_PREFIX}{file.name}.{uuid.uuid4().hex}{PARTIAL_SUFFIX}")
+        try:
+            self.control_folder.mkdir(parents=True, exist_ok=True)
+            with open(file.with_name(file.name + ".lock"), "ab") as guard:
+                filesystem.lock(guard, filesystem.LOCK_EX)  # released when closed
+                try:
+                    raw = file.read_bytes()
+                except FileNotFoundError:
+                    raw = b""
+                # an empty file is a table kombu's own writer left cut: nothing to keep
+                table = [Binding(*b) for b in loads(raw)] if raw.strip() else []
+                new = change(table)
+                if new == table and raw:
+                    return
+                try:
+                    partial.write_bytes(dumps(new).encode())
+                    os.replace(partial, file)
+                finally:
+                    partial.unlink(missing_ok=True)
+        except OSError as exc:
+            raise ChannelError(f"Cannot update the bindings of exchange {exchange!r}") from exc
 
 
 class Transport(filesystem.Transport):

@@ -112,3 +112,47 @@ def test_the_embedded_celery_app_and_producer_use_it(settings: Settings) -> None
     assert broker_transport(redis) is None
     with make_celery(redis).connection_for_write() as conn:
         assert not isinstance(conn.transport, Transport)
+
+
+BINDERS, ROUNDS = 8, 30
+
+
+def _bind_each_round(settings: Settings, transport: str, me: int, barrier: Any) -> None:
+    """Bind queue ``q<me>`` to a fresh exchange each round, all binders at once; in every
+    other round also unbind it again, so that adds and removals race too."""
+    with _connection(settings, transport) as conn:
+        channel = conn.channel()
+        for r in range(ROUNDS):
+            channel.exchange_declare(f"ex{r}", "direct")
+            channel.queue_declare(f"q{me}-{r}")
+            barrier.wait(timeout=60)  # every binder creates round r's table together
+            channel.queue_bind(f"q{me}-{r}", f"ex{r}", routing_key=f"q{me}")
+            if r % 2:
+                barrier.wait(timeout=60)
+                if me % 2:
+                    channel.queue_delete(f"q{me}-{r}")
+
+
+def test_bindings_made_at_once_are_all_kept(settings: Settings) -> None:
+    """Workers starting together on a fresh broker folder each bind their queue: no binding
+    is lost and no table is left cut (kombu's own writer truncates a new table outside its
+    lock, and here lost about one binding in 80 and corrupted tables)."""
+    transport = broker_transport(settings)
+    assert transport is not None
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(BINDERS)
+    procs = [ctx.Process(target=_bind_each_round, args=(settings, transport, me, barrier))
+             for me in range(BINDERS)]  # fmt: skip
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=120)
+    assert [p.exitcode for p in procs] == [0] * BINDERS
+    with _connection(settings, transport) as conn:
+        channel = conn.channel()
+        for r in range(ROUNDS):
+            kept = sorted(b.queue for b in channel.get_table(f"ex{r}"))
+            odd_removed = [f"q{me}-{r}" for me in range(BINDERS) if not (r % 2 and me % 2)]
+            assert kept == sorted(odd_removed), f"exchange ex{r}"
+    control = settings.broker_dir / "control"
+    assert not [p.name for p in control.iterdir() if p.name.endswith(".part")]
