@@ -22,6 +22,7 @@ reader sees a whole table and no change is lost. Selected by
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import uuid
 from collections.abc import Callable
@@ -39,6 +40,7 @@ from kombu.utils.json import dumps, loads
 PARTIAL_PREFIX, PARTIAL_SUFFIX = ".", ".part"
 
 Binding = filesystem.exchange_queue_t  # (routing_key, pattern, queue)
+log = logging.getLogger(__name__)
 
 
 class Channel(filesystem.Channel):
@@ -111,10 +113,9 @@ class Channel(filesystem.Channel):
                     raw = file.read_bytes()
                 except FileNotFoundError:
                     raw = b""
-                # an empty file is a table kombu's own writer left cut: nothing to keep
-                table = [Binding(*b) for b in loads(raw)] if raw.strip() else []
-                new = change(table)
-                if new == table and raw:
+                table = _parse_table(raw, exchange)
+                new = change(table or [])
+                if new == table:  # never for a missing or cut table (None)
                     return
                 try:
                     partial.write_bytes(dumps(new).encode())
@@ -123,6 +124,20 @@ class Channel(filesystem.Channel):
                     partial.unlink(missing_ok=True)
         except OSError as exc:
             raise ChannelError(f"Cannot update the bindings of exchange {exchange!r}") from exc
+
+
+def _parse_table(raw: bytes, exchange: str) -> list[Binding] | None:
+    """The bindings in a table file's bytes; None for a missing, empty or unreadable table.
+    An empty or unreadable one is a table kombu's own writer left cut (a broker folder from
+    before this transport): it is started afresh, and every process binds its queues again
+    when it connects."""
+    if not raw.strip():
+        return None
+    try:
+        return [Binding(*b) for b in loads(raw)]
+    except (ValueError, TypeError):
+        log.warning("the bindings of exchange %r were unreadable; starting them afresh", exchange)
+        return None
 
 
 class Transport(filesystem.Transport):

@@ -156,3 +156,21 @@ def test_bindings_made_at_once_are_all_kept(settings: Settings) -> None:
             assert kept == sorted(odd_removed), f"exchange ex{r}"
     control = settings.broker_dir / "control"
     assert not [p.name for p in control.iterdir() if p.name.endswith(".part")]
+
+
+def test_a_cut_table_from_kombus_writer_is_started_afresh(settings: Settings) -> None:
+    """A broker folder whose table kombu's writer left cut (its bytes overwritten by a
+    shorter table) does not fail every later bind: the next bind starts it afresh."""
+    transport = broker_transport(settings)
+    assert transport is not None
+    control = settings.broker_dir / "control"
+    control.mkdir(parents=True)
+    (control / "ex.exchange").write_text('[["a", "", "a"]]"", "b"]]')
+    with _connection(settings, transport) as conn:
+        channel = conn.channel()
+        channel.exchange_declare("ex", "direct")
+        channel.queue_declare("a")
+        channel.queue_bind("a", "ex", routing_key="a")
+        assert channel.get_table("ex") == [("a", "", "a")]
+        channel.queue_delete("a")
+        assert channel.get_table("ex") == []
