@@ -35,6 +35,8 @@ from kombu.exceptions import ChannelError
 from kombu.transport import filesystem, virtual
 from kombu.utils.json import dumps, loads
 
+from models.atomic import atomic_write_bytes
+
 # A message is written as "<name>.part" with a leading dot: kombu's consumers match
 # "<anything>.<queue>.msg" after the first dot, which such a name never gives.
 PARTIAL_PREFIX, PARTIAL_SUFFIX = ".", ".part"
@@ -104,7 +106,6 @@ class Channel(filesystem.Channel):
     ) -> None:
         """Replace ``exchange``'s table with ``change(table)``, one writer at a time."""
         file = self._exchange_file(exchange)  # validates the name
-        partial = file.with_name(f"{PARTIAL_PREFIX}{file.name}.{uuid.uuid4().hex}{PARTIAL_SUFFIX}")
         try:
             self.control_folder.mkdir(parents=True, exist_ok=True)
             with open(file.with_name(file.name + ".lock"), "ab") as guard:
@@ -117,11 +118,7 @@ class Channel(filesystem.Channel):
                 new = change(table or [])
                 if new == table:  # never for a missing or cut table (None)
                     return
-                try:
-                    partial.write_bytes(dumps(new).encode())
-                    os.replace(partial, file)
-                finally:
-                    partial.unlink(missing_ok=True)
+                atomic_write_bytes(file, dumps(new).encode())
         except OSError as exc:
             raise ChannelError(f"Cannot update the bindings of exchange {exchange!r}") from exc
 

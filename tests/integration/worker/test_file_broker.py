@@ -154,8 +154,10 @@ def test_bindings_made_at_once_are_all_kept(settings: Settings) -> None:
             kept = sorted(b.queue for b in channel.get_table(f"ex{r}"))
             odd_removed = [f"q{me}-{r}" for me in range(BINDERS) if not (r % 2 and me % 2)]
             assert kept == sorted(odd_removed), f"exchange ex{r}"
+    # the tables and their lock files only: no temporary file left behind
     control = settings.broker_dir / "control"
-    assert not [p.name for p in control.iterdir() if p.name.endswith(".part")]
+    names = {p.name for p in control.iterdir()}
+    assert names == {f"ex{r}.exchange{s}" for r in range(ROUNDS) for s in ("", ".lock")}
 
 
 def test_a_cut_table_from_kombus_writer_is_started_afresh(settings: Settings) -> None:
