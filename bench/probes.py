@@ -11,6 +11,11 @@
   and the (unthresholded) concordance pseudo-labels get right, minus the reverse - the
   ceiling of any student recipe that learns from them.
 
+- ``student-targets``: students trained on the teacher-lead probe's concordance
+  pseudo-labels handed over three ways (hard labels at the validation theta, hard labels
+  on every point, soft targets on every point; ``bench.student_targets``), two seeds each,
+  scored on the validation drives.
+
 - ``curve-interval``: the learning curve's floor number (S_20 against all drives) pooled
   over the model seeds ``--seeds`` (default 0,1), with a 95 % bootstrap interval over the
   validation drives and the seeds; ``learning-curve --model-seed N --drives 8,40`` trains
@@ -61,6 +66,8 @@ from bench.segmentation import (
     with_backbone,
     with_steps,
 )
+from bench.student_targets import markdown_lines as targets_markdown
+from bench.student_targets import probe as targets_probe
 from bench.world import DEFAULT_WORLD_SEED
 from models.atomic import atomic_write_text
 from models.calibration_metrics import expected_calibration_error
@@ -248,6 +255,13 @@ def net_correction(s20: np.ndarray, pl: np.ndarray, gt: np.ndarray) -> dict[str,
     return {"fixed": round(fixed, 4), "broken": round(broken, 4), "net": round(fixed - broken, 4)}
 
 
+def lead_references(scale: Scale, ctx: dict[str, Any]) -> tuple[Job, Job]:
+    """The learning curve's S_20 (exactly D^l) and oracle (every training drive) jobs."""
+    curve = {j.name: j for j in curve_jobs(scale, ctx)}
+    n_lab = len(ctx["info"]["labeled_drives"])
+    return curve[f"drives_{n_lab}"], curve[f"drives_{len(ctx['train'])}"]
+
+
 def teacher_jobs(scale: Scale, ctx: dict[str, Any], time_bins: int = 1) -> list[Job]:
     """T_{-1:1}, T_{-2:2}, T_{-3:3} on D^l (seeds 1, 2, 0, as the benchmark's first
     replicate); with ``time_bins`` 3 their grids pool the past, reference and future frames
@@ -275,9 +289,8 @@ def teacher_lead(scale: Scale, work: Path, processes: int, time_bins: int = 1) -
     ctx = _setup(scale, work)
     t0 = time.perf_counter()
     cm, split = ctx["cm"], ctx["split"]
-    curve = {j.name: j for j in curve_jobs(scale, ctx)}
     n_lab = len(ctx["info"]["labeled_drives"])
-    s20_job, oracle_job = curve[f"drives_{n_lab}"], curve[f"drives_{len(ctx['train'])}"]
+    s20_job, oracle_job = lead_references(scale, ctx)
     teachers = teacher_jobs(scale, ctx, time_bins)
     jobs = [*teachers, s20_job, oracle_job]
     ckpts = train_all(jobs, ctx["val"], work, processes)
@@ -358,6 +371,17 @@ def teacher_lead(scale: Scale, work: Path, processes: int, time_bins: int = 1) -
     }
 
 
+def student_targets(
+    scale: Scale, work: Path, processes: int, seeds: tuple[int, ...]
+) -> dict[str, Any]:
+    """The teacher-lead probe's teachers, S_20 and oracle (shared cache), then the students
+    of ``bench.student_targets``."""
+    ctx = _setup(scale, work)
+    s20_job, oracle_job = lead_references(scale, ctx)
+    teachers = teacher_jobs(scale, ctx)
+    return targets_probe(scale, work, processes, ctx, teachers, s20_job, oracle_job, seeds)
+
+
 def _ece(conf: np.ndarray, label: np.ndarray, gt: np.ndarray) -> float:
     """ECE (ECE_BINS bins) of the (P,) concordance confidence against the correctness of
     the (P,) pseudo-labels, over the points with a non-ignored ground truth."""
@@ -409,6 +433,8 @@ def markdown(doc: dict[str, Any]) -> str:
             f"{'met' if doc['floor_met'] else 'NOT met'}).",
             *_class_rows(doc),
         ]
+    elif doc["probe"] == "student-targets":
+        lines += targets_markdown(doc)
     elif doc["probe"] == "curve-interval":
         g = doc["gain_20_to_100"]
         lines += [
@@ -499,7 +525,9 @@ def _class_rows(doc: dict[str, Any]) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("probe", choices=("learning-curve", "teacher-lead", "curve-interval"))
+    ap.add_argument(
+        "probe", choices=("learning-curve", "teacher-lead", "curve-interval", "student-targets")
+    )
     ap.add_argument("--steps", type=int, default=FULL.steps)
     ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
     ap.add_argument("--processes", type=int, default=2)
@@ -517,7 +545,7 @@ def main() -> None:
         "--seeds",
         type=lambda v: tuple(int(x) for x in v.split(",")),
         default=(0, 1),
-        help="curve-interval: the model seeds pooled",
+        help="curve-interval, student-targets: the model seeds pooled",
     )
     ap.add_argument(
         "--teacher-time-bins",
@@ -551,12 +579,14 @@ def main() -> None:
         doc = learning_curve(scale, work, args.processes, args.model_seed, args.drives)
     elif args.probe == "curve-interval":
         doc = curve_interval(scale, work, args.processes, args.seeds)
+    elif args.probe == "student-targets":
+        doc = student_targets(scale, work, args.processes, args.seeds)
     else:
         doc = teacher_lead(scale, work, args.processes, args.teacher_time_bins)
     extra = (f" --model-seed {args.model_seed}" if args.model_seed else "") + (
         f" --drives {','.join(map(str, args.drives))}" if args.drives else ""
     )
-    if args.probe == "curve-interval":
+    if args.probe in ("curve-interval", "student-targets"):
         extra += f" --seeds {','.join(map(str, args.seeds))}"
     if args.teacher_time_bins != 1:
         extra += f" --teacher-time-bins {args.teacher_time_bins}"

@@ -1,11 +1,12 @@
 """Training/inference data: frame references, prepared windows, augmentation, batching.
 
 A :class:`FrameRef` names one reference frame: its sequence folder, index, and optionally
-a label file and a per-point confidence ``.npy`` that override the sequence's own
-``labels/`` (the service keeps accepted labels in blob storage; pseudo-labels live in a
-``PL`` folder). Neighbour indices are computed once per (frame, window) and cached,
-because the radius search is the CPU bottleneck; augmentation is applied afterwards with
-rigid (distance-preserving) transforms plus a small scale and jitter.
+a label file, a per-point confidence ``.npy`` and per-point soft targets that override the
+sequence's own ``labels/`` (the service keeps accepted labels in blob storage;
+pseudo-labels live in a ``PL`` folder). Neighbour indices are computed once per (frame,
+window) and cached, because the radius search is the CPU bottleneck; augmentation is
+applied afterwards with rigid (distance-preserving) transforms plus a small scale and
+jitter.
 """
 
 from __future__ import annotations
@@ -36,13 +37,17 @@ class FrameRef:
     """One reference frame: ``sequence`` folder, frame ``index``, optional overrides.
 
     ``labels``: uint32 raw-id ``.label`` file to use instead of ``sequence/labels/``;
-    ``confidence``: (P,) float32 ``.npy`` of per-point loss weights ``c`` (default 1).
+    ``confidence``: (P,) float32 ``.npy`` of per-point loss weights ``c`` (default 1);
+    ``soft``: (P, K) ``.npy`` (float16 or float32) of per-point target distributions over
+    the training ids, learned in place of the one-hot labels (the labels still say which
+    points are ignored).
     """
 
     sequence: Path
     index: int
     labels: Path | None = None
     confidence: Path | None = None
+    soft: Path | None = None
 
     def label_path(self) -> Path:
         """The label file this reference trains on (override, else the sequence's own)."""
@@ -56,6 +61,7 @@ class FrameRef:
             "index": self.index,
             "labels": None if self.labels is None else str(self.labels),
             "confidence": None if self.confidence is None else str(self.confidence),
+            "soft": None if self.soft is None else str(self.soft),
         }
 
 
@@ -78,7 +84,8 @@ class Prepared:
     ``ref_xyz`` (R, 3) float32; ``nbr_idx`` (R, F*k) int64 into the window (padding repeats a
     real point);
     ``points`` (N, 4) float32 reference scan; ``point_to_ref`` (N,) int64;
-    ``labels`` (N,) int64 training ids or None; ``weights`` (N,) float32 or None.
+    ``labels`` (N,) int64 training ids or None; ``weights`` (N,) float32 or None;
+    ``soft`` (N, K) float32 target distributions or None (one-hot ``labels``).
     """
 
     window_xyz: F32
@@ -89,6 +96,7 @@ class Prepared:
     point_to_ref: I64
     labels: I64 | None = None
     weights: F32 | None = None
+    soft: F32 | None = None
 
 
 def prepare_window(window: Window, cfg: NetworkConfig, workers: int = 1) -> Prepared:
@@ -183,6 +191,34 @@ def load_targets(ref: FrameRef, n_points: int, classmap: ClassMap) -> tuple[I64,
     return labels, conf.astype(np.float32)
 
 
+# float16 files hold each probability to about 1e-3, so a row may miss 1 by a little
+_SOFT_SUM_TOL = 1e-2
+
+
+def load_soft_targets(ref: FrameRef, n_points: int, num_classes: int) -> F32 | None:
+    """(N, K) float32 target distributions of ``ref`` (None without a soft file).
+
+    Raises :class:`LabelCountError` / :class:`DataError` naming the file on a shape
+    mismatch or rows that are not distributions.
+    """
+    if ref.soft is None:
+        return None
+    try:
+        raw = np.load(ref.soft, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise DataError(ref.soft, f"cannot read soft targets: {exc}") from exc
+    if raw.shape != (n_points, num_classes):
+        raise LabelCountError(
+            ref.soft, f"soft targets shape {raw.shape}, expected ({n_points}, {num_classes})"
+        )
+    soft: F32 = np.asarray(raw, dtype=np.float32)
+    if not np.isfinite(soft).all() or (soft < 0).any():
+        raise DataError(ref.soft, "soft targets must be finite and non-negative")
+    if (np.abs(soft.sum(axis=1) - 1.0) > _SOFT_SUM_TOL).any():
+        raise DataError(ref.soft, "each point's soft targets must sum to 1")
+    return soft
+
+
 class WindowDataset:
     """Prepared (cached) windows for a list of frame references and one network window."""
 
@@ -221,8 +257,10 @@ class WindowDataset:
             seq.window(ref.index, self.cfg.past, self.cfg.future), self.cfg, self.workers
         )
         if self.classmap is not None:
-            labels, weights = load_targets(ref, len(prep.points), self.classmap)
-            prep = Prepared(**{**prep.__dict__, "labels": labels, "weights": weights})
+            n, k = len(prep.points), self.classmap.num_classes
+            labels, weights = load_targets(ref, n, self.classmap)
+            soft = load_soft_targets(ref, n, k)
+            prep = replace(prep, labels=labels, weights=weights, soft=soft)
         self._cache[i] = prep
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
@@ -278,12 +316,15 @@ def rigid_view(p: Prepared, view: int, views: int) -> Prepared:
 
 @dataclass(frozen=True)
 class Batch:
-    """Network input plus flattened targets: ``labels`` (N,) int64, ``weights`` (N,) float32."""
+    """Network input plus flattened targets: ``labels`` (N,) int64, ``weights`` (N,) float32,
+    ``soft`` (N, K) float32 target distributions when any sample has soft targets (the
+    others' rows one-hot of their labels), else None."""
 
     inp: NetInput
     labels: torch.Tensor | None
     weights: torch.Tensor | None
     sizes: list[int]
+    soft: torch.Tensor | None = None
 
 
 def collate(items: list[Prepared]) -> Batch:
@@ -326,4 +367,20 @@ def collate(items: list[Prepared]) -> Batch:
         labels=torch.from_numpy(np.concatenate(labs)) if full else None,
         weights=torch.from_numpy(np.concatenate(wts)) if full else None,
         sizes=[len(p.points) for p in items],
+        soft=_soft_rows(items) if full else None,
     )
+
+
+def _soft_rows(items: list[Prepared]) -> torch.Tensor | None:
+    """(N, K) float32 soft targets of a batch, one-hot labels for samples without them;
+    None when no sample has soft targets (the loss then uses the labels alone)."""
+    soft = [p.soft for p in items]
+    if all(s is None for s in soft):
+        return None
+    k = next(s for s in soft if s is not None).shape[1]
+    eye = np.eye(k, dtype=np.float32)
+    rows = []
+    for s, p in zip(soft, items, strict=True):  # loop over samples, never points
+        assert p.labels is not None
+        rows.append(s if s is not None else eye[p.labels])
+    return torch.from_numpy(np.concatenate(rows))

@@ -29,6 +29,7 @@ from models.calibration import ConfidenceMap
 from models.checkpoint import Checkpoint, file_sha256, load_checkpoint
 from models.classmap import ClassMap
 from models.concordance import (
+    IGNORE_ID,
     PseudoLabels,
     apply_threshold,
     concordance,
@@ -189,6 +190,31 @@ def combine(
     return pl if theta is None else apply_threshold(pl, theta, num_classes=probs.shape[2])
 
 
+def soft_targets(
+    probs: F32, pl: PseudoLabels, method: Method, ct_teacher: int = 0, ignore_id: int = IGNORE_ID
+) -> F32:
+    """(P, K) float32 target distributions that ``method``'s pseudo-labels ``pl`` stand for,
+    from the teachers' ``probs`` (T, P, K): the strongest teacher's probabilities
+    (``concordance``: the teacher the label comes from), teacher ``ct_teacher``'s (``ct``)
+    or the mean (``ensemble``). The ignore class gets no mass (it is never a target) and
+    each row is renormalised."""
+    if method == "concordance":
+        q = probs[pl.strongest.astype(np.int64), np.arange(probs.shape[1])]
+    elif method == "ct":
+        q = probs[ct_teacher]
+    elif method == "ensemble":
+        q = probs.mean(axis=0)
+    else:
+        raise ValueError(f"unknown pseudo-label method {method!r}; choose from {METHODS}")
+    q = np.array(q, dtype=np.float32)
+    q[:, ignore_id] = 0.0
+    # a point whose teacher put all its mass on the ignore class keeps a zero row: its
+    # label is the ignore id, so the loss skips it
+    total = q.sum(axis=1, keepdims=True)
+    out: F32 = np.divide(q, total, out=np.zeros_like(q), where=total > 0)
+    return out
+
+
 def pseudo_label_frames(
     teachers: list[Predictor],
     sequence: Sequence,
@@ -236,12 +262,20 @@ def _npy_bytes(arr: npt.NDArray[Any]) -> bytes:
 
 
 def write_pseudo_labels(
-    out_root: str | Path, sequence_name: str, frame_name: str, pl: PseudoLabels, classmap: ClassMap
+    out_root: str | Path,
+    sequence_name: str,
+    frame_name: str,
+    pl: PseudoLabels,
+    classmap: ClassMap,
+    soft: F32 | None = None,
 ) -> None:
     """Write one frame under ``out_root/sequences/SS/``: ``predictions/NNNNNN.label`` (uint32
     raw ids, ignore -> 0), ``confidence/NNNNNN.npy`` (P,) float32, ``votes/NNNNNN.npy`` (P,)
-    uint8 agreement counts. Each file is written atomically."""
+    uint8 agreement counts and, with ``soft`` (P, K) target distributions
+    (:func:`soft_targets`), ``soft/NNNNNN.npy`` float16. Each file is written atomically."""
     base = Path(out_root) / "sequences" / sequence_name
+    if soft is not None:
+        atomic_write_bytes(base / "soft" / f"{frame_name}.npy", _npy_bytes(soft.astype(np.float16)))
     raw = np.where(pl.label == 0, np.uint32(0), classmap.to_raw(pl.label)).astype(np.uint32)
     write_label(base / "predictions" / f"{frame_name}.label", raw)
     atomic_write_bytes(
@@ -257,6 +291,7 @@ class PseudoLabelPaths:
     labels: Path
     confidence: Path
     votes: Path
+    soft: Path  # only with soft targets
 
     @classmethod
     def of(cls, out_root: str | Path, sequence_name: str, frame_name: str) -> PseudoLabelPaths:
@@ -265,6 +300,7 @@ class PseudoLabelPaths:
             base / "predictions" / f"{frame_name}.label",
             base / "confidence" / f"{frame_name}.npy",
             base / "votes" / f"{frame_name}.npy",
+            base / "soft" / f"{frame_name}.npy",
         )
 
 

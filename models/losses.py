@@ -1,8 +1,10 @@
 """Student loss: confidence-weighted cross-entropy + Lovász-softmax, ignore label excluded.
 
 ``L = (1/M) sum_i c_i CE_i + lovasz_weight * Lovasz(c ⊙ e)`` over the M non-ignored points,
-with ``c = 1`` for human labels (METHOD.md "Student loss"). Unlike the paper's reference
-code, ignored points are not counted in M and CE is not rescaled.
+with ``c = 1`` for human labels (METHOD.md "Student loss"). With soft targets ``q_i`` (a
+distribution per point, e.g. the teacher's probabilities) ``CE_i = -sum_k q_ik log p_ik``,
+which is the usual cross-entropy for a one-hot ``q_i``; Lovász keeps the hard labels.
+Unlike the paper's reference code, ignored points are not counted in M and CE is not rescaled.
 
 Weighting the Lovász term: the Lovász extension is positively homogeneous, so multiplying
 each point's error ``e_i = |1[y_i = k] - p_ik|`` by ``c_i`` before sorting gives exactly
@@ -82,10 +84,16 @@ def weighted_cross_entropy(
     weights: Tensor | None = None,
     ignore_index: int = IGNORE_ID,
     class_weights: Tensor | None = None,
+    soft: Tensor | None = None,
 ) -> Tensor:
     """``sum_i c_i w_{y_i} CE_i / M`` over the M non-ignored points; ``logits: (N, K)``
-    float; ``class_weights``: ``(K,)`` float ``w`` (``None`` = 1 for every class)."""
+    float; ``class_weights``: ``(K,)`` float ``w`` (``None`` = 1 for every class);
+    ``soft``: ``(N, K)`` target distributions (``None`` = one-hot ``labels``), then
+    ``CE_i = -sum_k w_k q_ik log p_ik``."""
     _check_inputs(logits, labels, weights, "logits")
+    if soft is not None and soft.shape != logits.shape:
+        got = tuple(soft.shape)
+        raise DataError("soft", f"expected {tuple(logits.shape)}, got shape {got}")
     if class_weights is not None:
         k = logits.shape[1]
         if class_weights.shape != (k,):
@@ -95,14 +103,21 @@ def weighted_cross_entropy(
             raise DataError("class_weights", "must be finite and non-negative")
         class_weights = class_weights.to(device=logits.device, dtype=torch.float32)
     y = labels.long()
-    ce = nnf.cross_entropy(
-        _at_least_float32(logits),
-        y,
-        weight=class_weights,
-        reduction="none",
-        ignore_index=ignore_index,
-    )
     keep = y != ignore_index
+    if soft is None:
+        ce = nnf.cross_entropy(
+            _at_least_float32(logits),
+            y,
+            weight=class_weights,
+            reduction="none",
+            ignore_index=ignore_index,
+        )
+    else:
+        q = soft.to(device=logits.device, dtype=torch.float32)
+        if class_weights is not None:
+            q = q * class_weights[None, :]
+        logp = torch.log_softmax(_at_least_float32(logits), dim=1)
+        ce = torch.where(keep, -(q * logp).sum(dim=1), torch.zeros((), device=logits.device))
     if weights is not None:
         ce = ce * weights.to(ce.dtype)
     # ignored points already have CE 0; dividing by M (not N) leaves them out of the mean
@@ -116,6 +131,7 @@ def student_loss(
     ignore_index: int = IGNORE_ID,
     lovasz_weight: float = 1.0,
     class_weights: Tensor | None = None,
+    soft: Tensor | None = None,
 ) -> Tensor:
     """Confidence-weighted CE + ``lovasz_weight`` x weighted Lovász-softmax; a scalar.
 
@@ -123,7 +139,8 @@ def student_loss(
     int64 training ids with ``ignore_index`` for don't-care; ``weights``: ``(N,)`` float
     confidences c in [0, 1] (``None`` = human labels, c = 1); ``class_weights``: ``(K,)``
     per-class factors of the cross-entropy only (Lovász-softmax already averages over the
-    classes present). Returns 0 (with grad) when every point is ignored.
+    classes present); ``soft``: ``(N, K)`` target distributions of the CE term
+    (:func:`weighted_cross_entropy`). Returns 0 (with grad) when every point is ignored.
     """
     if (
         weights is not None
@@ -135,7 +152,7 @@ def student_loss(
         )
     ):
         raise DataError("weights", "confidences must be finite and lie in [0, 1]")
-    ce = weighted_cross_entropy(logits, labels, weights, ignore_index, class_weights)
+    ce = weighted_cross_entropy(logits, labels, weights, ignore_index, class_weights, soft)
     if lovasz_weight == 0.0:
         return ce
     probs = torch.softmax(_at_least_float32(logits), dim=1)

@@ -404,6 +404,7 @@ def train(
             batch.weights.to(device),
             lovasz_weight=config.lovasz_weight,
             class_weights=cw,
+            soft=None if batch.soft is None else batch.soft.to(device),
         )
 
     ckpt = run_epochs(

@@ -13,7 +13,15 @@ from models.concordance import concordance
 from models.dataset import prepare_window, rigid_view
 from models.errors import DataError
 from models.formats.semantickitti import read_label
-from models.inference import Predictor, pseudo_label_dataset, pseudo_label_frames
+from models.inference import (
+    Predictor,
+    PseudoLabelPaths,
+    combine,
+    pseudo_label_dataset,
+    pseudo_label_frames,
+    soft_targets,
+    write_pseudo_labels,
+)
 from models.sequence import Sequence
 from tests.unit.engine_data import tiny_teachers
 
@@ -144,3 +152,36 @@ def test_bad_inputs_are_named(setup: tuple[Path, list[Path]], tmp_path: Path) ->
     with pytest.raises(ValueError, match="method"):
         pseudo_label_dataset(teachers, {seq: [1]}, tmp_path / "x", method="vote")  # type: ignore[arg-type]
     assert not (tmp_path / "x").exists()
+
+
+def test_soft_targets_are_the_distribution_each_method_labels_from(tmp_path: Path) -> None:
+    rng = np.random.default_rng(4)
+    probs = rng.dirichlet(np.ones(5), size=(3, 40)).astype(np.float32)  # (T, P, K)
+    probs[1, 0] = [0.9, 0.1, 0.0, 0.0, 0.0]  # mostly the ignore class
+    pl = combine(probs, "concordance", 0.1, None)
+    q = soft_targets(probs, pl, "concordance")
+    assert q.shape == (40, 5) and (q[:, 0] == 0).all()
+    np.testing.assert_allclose(q.sum(1), 1.0, atol=1e-6)
+    # the concordance's rows come from the teacher its label comes from, ignore mass removed
+    t = pl.strongest.astype(int)
+    want = probs[t, np.arange(40), 1:] / probs[t, np.arange(40), 1:].sum(1, keepdims=True)
+    np.testing.assert_allclose(q[:, 1:], want, rtol=1e-5)
+    ct = soft_targets(probs, combine(probs, "ct", 0.1, None, ct_teacher=2), "ct", ct_teacher=2)
+    np.testing.assert_allclose(ct[:, 1:].argmax(1), probs[2, :, 1:].argmax(1))
+    ens = soft_targets(probs, combine(probs, "ensemble", 0.1, None), "ensemble")
+    mean = probs.mean(0)[:, 1:]
+    np.testing.assert_allclose(ens[:, 1:], mean / mean.sum(1, keepdims=True), rtol=1e-5)
+    # a row with all its mass on the ignore class stays zero (its point is ignored)
+    only_ignore = np.zeros((1, 2, 5), np.float32)
+    only_ignore[0, :, 0] = 1.0
+    z = soft_targets(only_ignore, combine(only_ignore, "ct", 0.1, None), "ct")
+    assert (z == 0).all()
+    with pytest.raises(ValueError, match="unknown pseudo-label method"):
+        soft_targets(probs, pl, "vote")  # type: ignore[arg-type]
+    # written as float16 beside the labels, where PseudoLabelPaths says
+    write_pseudo_labels(tmp_path, "00", "000007", pl, CM, soft=np.eye(CM.num_classes)[pl.label])
+    paths = PseudoLabelPaths.of(tmp_path, "00", "000007")
+    back = np.load(paths.soft)
+    assert back.dtype == np.float16 and back.shape == (40, CM.num_classes)
+    write_pseudo_labels(tmp_path, "00", "000008", pl, CM)
+    assert not PseudoLabelPaths.of(tmp_path, "00", "000008").soft.exists()

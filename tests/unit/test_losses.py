@@ -226,3 +226,27 @@ def test_class_weights_scale_each_points_cross_entropy_by_its_class():
     for bad, why in ((torch.ones(3), r"expected \(4,\)"), (-w, "non-negative")):
         with pytest.raises(DataError, match=why):
             student_loss(logits, labels, class_weights=bad)
+
+
+def test_soft_targets_equal_hard_ones_when_one_hot_and_mix_classes_otherwise():
+    g = torch.Generator().manual_seed(5)
+    logits = torch.randn(30, 4, generator=g, requires_grad=True)
+    labels = torch.randint(0, 4, (30,), generator=g)  # some ignored (0)
+    c = torch.rand(30, generator=g)
+    w = torch.tensor([0.0, 2.0, 0.5, 1.0])
+    one_hot = torch.nn.functional.one_hot(labels, 4).float()
+    for cw in (None, w):
+        hard = student_loss(logits, labels, c, class_weights=cw)
+        soft = student_loss(logits, labels, c, class_weights=cw, soft=one_hot)
+        assert soft.item() == pytest.approx(hard.item(), rel=1e-6)
+    # a point's soft CE is the q-weighted mix of its per-class CEs, ignored points excluded
+    q = torch.softmax(torch.randn(30, 4, generator=g), dim=1)
+    logp = torch.log_softmax(logits, dim=1)
+    keep = labels != 0
+    want = (-(q * logp).sum(1) * c)[keep].sum() / keep.sum()
+    got = weighted_cross_entropy(logits, labels, c, soft=q)
+    assert got.item() == pytest.approx(want.item(), rel=1e-6)
+    got.backward()
+    assert logits.grad is not None and bool(logits.grad[~keep].eq(0).all())
+    with pytest.raises(DataError, match=r"^soft: expected \(30, 4\)"):
+        student_loss(logits, labels, c, soft=q[:, :3])

@@ -8,7 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.probes import curve_interval, learning_curve, markdown, net_correction, teacher_lead
+from bench.probes import (
+    curve_interval,
+    learning_curve,
+    markdown,
+    net_correction,
+    student_targets,
+    teacher_lead,
+)
 from bench.segmentation import FULL
 from models.checkpoint import load_checkpoint
 
@@ -78,6 +85,21 @@ def test_both_probes_run_and_share_their_models(tmp_path: Path) -> None:
     assert lo <= gain <= hi and set(ci["gain_per_seed"]) == {"0", "1"}
     pooled = ci["miou"]["all_drives"][0] - ci["miou"]["supervised_20"][0]
     assert abs(gain - pooled) <= 1e-4  # the pooled means' difference, each rounded
-    for doc in (curve, lead, ci):
+    # the student recipes reuse the teacher-lead models and score on validation only
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        st = student_targets(TINY, tmp_path, processes=1, seeds=(0, 1))
+    assert st["miou_validation"]["supervised_20"] == lead["miou_validation"]["drives_8"]
+    assert set(st["gap_closure_validation"]) == {"theta", "all", "soft"}
+    for r in ("theta", "all", "soft"):
+        mean, lo, hi = st["miou_validation"][r]
+        assert lo <= mean <= hi
+    assert set(st["final_loss"]) == {
+        f"student_{r}{s}" for r in st["gap_closure_validation"] for s in ("", "_seed1")
+    }
+    soft = sorted((tmp_path / "PL-targets-soft").rglob("soft/*.npy"))
+    assert soft and not list((tmp_path / "PL-targets-all").rglob("soft/*.npy"))
+    assert np.load(soft[0]).dtype == np.float16
+    for doc in (curve, lead, ci, st):
         doc |= {"command": "x", "load": "y"}
         assert markdown(doc).startswith(f"# probe: {doc['probe']}")

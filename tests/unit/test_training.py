@@ -208,3 +208,34 @@ def test_class_weighting_weights_rare_classes_and_records_the_weights(seq: Path)
     rarest, commonest = min(seen, key=lambda k: counts[k]), max(seen, key=lambda k: counts[k])
     assert counts[rarest] < counts[commonest] and w[names[rarest]] > w[names[commonest]]
     assert "class_weights" not in train(_cfg(epochs=1), refs, CM).metrics
+
+
+def test_soft_targets_train_in_place_of_the_labels_and_bad_files_are_named(
+    seq: Path, tmp_path: Path
+) -> None:
+    n = len(np.fromfile(seq / "velodyne" / "000001.bin", dtype=np.float32)) // 4
+    k = CM.num_classes
+    labels, _ = load_targets(FrameRef(seq, 1), n, CM)
+    one_hot = tmp_path / "one_hot.npy"
+    np.save(one_hot, np.eye(k, dtype=np.float16)[labels])
+    # one-hot soft targets (float16, as the pseudo-labeler writes them) train exactly as
+    # the labels do; a frame without soft targets in the same batch gets one-hot rows
+    cfg = _cfg(epochs=1, batch_size=2)
+    plain = train(cfg, [FrameRef(seq, 1), FrameRef(seq, 2)], CM)
+    soft = train(cfg, [FrameRef(seq, 1, soft=one_hot), FrameRef(seq, 2)], CM)
+    assert soft.metrics["loss"] == pytest.approx(plain.metrics["loss"], rel=1e-5)
+    # uniform targets over the real classes are another loss
+    uniform = tmp_path / "uniform.npy"
+    rows = np.full((n, k), 1.0 / (k - 1), np.float32)
+    rows[:, 0] = 0.0
+    np.save(uniform, rows)
+    other = train(cfg, [FrameRef(seq, 1, soft=uniform), FrameRef(seq, 2)], CM)
+    assert other.metrics["loss"] != pytest.approx(plain.metrics["loss"], rel=1e-3)
+    for name, arr, why in (
+        ("short.npy", rows[:-1], "shape"),
+        ("negative.npy", -rows, "non-negative"),
+        ("half.npy", rows / 2, "sum to 1"),
+    ):
+        np.save(tmp_path / name, arr)
+        with pytest.raises((DataError, LabelCountError), match=f"{name}.*{why}"):
+            WindowDataset([FrameRef(seq, 1, soft=tmp_path / name)], tiny_network(), CM)[0]
