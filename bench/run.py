@@ -66,10 +66,11 @@ def main() -> None:
         ap.error(str(exc))
     scale, results = (QUICK if args.quick else FULL), RESULTS
     if args.experiment:
-        scale, results = (
-            dataclasses.replace(FULL, name=args.experiment, **over),
-            RESULTS / "experiments",
-        )
+        try:
+            scale = dataclasses.replace(FULL, name=args.experiment, **over)
+        except ValueError as exc:
+            ap.error(f"--set: {exc}")
+        results = RESULTS / "experiments"
     if args.world_seed != DEFAULT_WORLD_SEED:
         scale = dataclasses.replace(
             scale, seed=args.world_seed, name=f"{scale.name}-world-{args.world_seed}"

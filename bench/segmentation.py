@@ -43,7 +43,14 @@ from models.class_balance import ClassWeighting, label_counts
 from models.classmap import ClassMap
 from models.concordance import IGNORE_ID, PseudoLabels, Theta, apply_threshold, below_threshold
 from models.dataset import FrameRef
-from models.inference import Predictor, PseudoLabelPaths, combine, write_pseudo_labels
+from models.inference import (
+    Method,
+    Predictor,
+    PseudoLabelPaths,
+    combine,
+    soft_targets,
+    write_pseudo_labels,
+)
 from models.metrics import (
     PrecisionCoverage,
     SegmentationEvaluator,
@@ -63,6 +70,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # Candidate thresholds: the product's grid, so the bench chooses theta as the service does.
 THETAS = THETA_GRID
 PL_METHODS = ("concordance", "ct", "ensemble")  # the pseudo-labels the students learn from
+STUDENT_TARGETS = ("theta", "all", "soft")  # Scale.student_targets
 
 
 @dataclass(frozen=True)
@@ -146,8 +154,19 @@ class Scale:
     # Every reported number is pooled over the replicates, with 95 % bootstrap intervals
     # over test drives and replicates (bench.intervals).
     seeds: tuple[int, ...] = (0,)
+    # How the students get D^u's pseudo-labels (bench.student_targets): "theta", hard labels
+    # where c reaches each method's theta; "all", hard labels on every point, weighted by
+    # c; "soft", every point's target is the distribution its label comes from
+    # (models.inference.soft_targets), weighted by c. theta is reported either way.
+    student_targets: str = "theta"
     # Offset of the teachers' seeds in the replicate being run (set by run()).
     teacher_seed_offset: int = 0
+
+    def __post_init__(self) -> None:
+        if self.student_targets not in STUDENT_TARGETS:
+            raise ValueError(
+                f"student_targets {self.student_targets!r}: one of {', '.join(STUDENT_TARGETS)}"
+            )
 
 
 QUICK = Scale(
@@ -590,8 +609,10 @@ def collect_pseudo(
     classmap: ClassMap,
     lam: float,
     timer: Timer | None,
+    soft: dict[str, dict[tuple[str, int], np.ndarray]] | None = None,
 ) -> dict[str, dict[tuple[str, int], PseudoLabels]]:
-    """Unthresholded pseudo-labels of every unlabeled frame for each method."""
+    """Unthresholded pseudo-labels of every unlabeled frame for each method; with ``soft``
+    (a dict), also each method's (P, K) float16 soft targets, stored there."""
     out: dict[str, dict[tuple[str, int], PseudoLabels]] = {m: {} for m in PL_METHODS}
     seqs: dict[Path, Sequence] = {}
     t_conc = 0.0
@@ -611,10 +632,18 @@ def collect_pseudo(
         out["ct"][key] = combine(probs, "ct", lam, None, ct_teacher=ct_index)
         ens = teachers["ensemble"]
         w3 = seq.window(ref.index, ens[0].past, ens[0].future)
-        out["ensemble"][key] = combine(
-            np.stack([t.predict_window(w3) for t in ens]), "ensemble", lam, None
-        )
+        ens_probs = np.stack([t.predict_window(w3) for t in ens])
+        out["ensemble"][key] = combine(ens_probs, "ensemble", lam, None)
         t_other += time.perf_counter() - t0
+        if soft is not None:
+            sources: tuple[tuple[Method, np.ndarray], ...] = (
+                ("concordance", probs),
+                ("ct", probs),
+                ("ensemble", ens_probs),
+            )
+            for m, p in sources:
+                q = soft_targets(p, out[m][key], m, ct_teacher=ct_index)
+                soft.setdefault(m, {})[key] = q.astype(np.float16)
     n = len(unlabeled)
     if timer is None:
         return out
@@ -759,16 +788,28 @@ def write_pl_folder(
     theta: Theta,
     classmap: ClassMap,
     roots: dict[str, Path],
+    soft: dict[tuple[str, int], np.ndarray] | None = None,
 ) -> list[FrameRef]:
+    """The student's pseudo-labeled frames, written under ``out``: labels cut at ``theta``,
+    and with ``soft`` each frame's soft targets."""
     refs = []
     for (name, i), pl in sorted(pls.items()):
         seq = Sequence(roots[name])
         fname = seq.frame_names[i]
         assert theta is not None
         thr = apply_threshold(pl, theta, num_classes=classmap.num_classes)
-        write_pseudo_labels(out, name, fname, thr, classmap)
+        q = None if soft is None else soft[(name, i)]
+        write_pseudo_labels(out, name, fname, thr, classmap, q)
         p = PseudoLabelPaths.of(out, name, fname)
-        refs.append(FrameRef(seq.root, i, labels=p.labels, confidence=p.confidence))
+        refs.append(
+            FrameRef(
+                seq.root,
+                i,
+                labels=p.labels,
+                confidence=p.confidence,
+                soft=None if soft is None else p.soft,
+            )
+        )
     return refs
 
 
@@ -924,7 +965,10 @@ def run_replicate(
             )
             for m, p in val_pls.items()
         }
-    pls = collect_pseudo(teachers, ct_index, split.unlabeled, cm, best_lam, timer)
+    soft: dict[str, dict[tuple[str, int], np.ndarray]] | None = (
+        {} if scale.student_targets == "soft" else None
+    )
+    pls = collect_pseudo(teachers, ct_index, split.unlabeled, cm, best_lam, timer, soft)
     roots = {s.name: s.root for s in train_seqs}
     gts = ground_truth(split.unlabeled, cm)
     quality = {m: pl_quality(p, gts, thetas[m], cm) for m, p in pls.items()}
@@ -968,10 +1012,17 @@ def run_replicate(
 
     student_jobs = []
     for method in PL_METHODS:
+        # the students' cut: the method's theta, or every point ("all", "soft")
+        cut = thetas[method] if scale.student_targets == "theta" else 0.0
         refs = split.labeled + write_pl_folder(
-            work / f"PL-{method}", pls[method], thetas[method], cm, roots
+            work / f"PL-{method}",
+            pls[method],
+            cut,
+            cm,
+            roots,
+            None if soft is None else soft[method],
         )
-        th_key = np.asarray(thetas[method]).round(4).tolist()
+        th_key = np.asarray(cut).round(4).tolist()
         # the pseudo-labels depend on the teachers' weights too: retrained teachers must
         # never reuse a student trained on the previous teachers' labels
         source = teachers["ensemble" if method == "ensemble" else "concordance"]
@@ -981,6 +1032,8 @@ def run_replicate(
         )
         if scale.teacher_views != 1:  # other views, other pseudo-labels
             student_key += f",views={scale.teacher_views}"
+        if scale.student_targets != "theta":
+            student_key += f",targets={scale.student_targets}"
         for s in seeds:
             scfg = single_scan(refs, s, labeled_fraction_per_batch=scale.student_labeled_fraction)
             name = f"student_{method}{seed_suffix(s)}"
@@ -1118,6 +1171,7 @@ def run_replicate(
                 k: round(v.temperature, 4) for k, v in trained.items() if k.startswith("teacher")
             },
             "student_labeled_fraction_per_batch": scale.student_labeled_fraction,
+            "student_targets": scale.student_targets,
             "seed": scale.seed,
             "single_scan_seeds": list(seeds),
             "teacher_views": scale.teacher_views,
@@ -1442,6 +1496,14 @@ def _mixing_text(fraction: float | None) -> str:
     return f"{fraction} from D^l"
 
 
+def _targets_text(recipe: str) -> str:
+    return {
+        "theta": "hard labels where c reaches theta",
+        "all": "hard labels on every D^u point, weighted by c",
+        "soft": "soft (the distribution each label comes from) on every D^u point, weighted by c",
+    }[recipe]
+
+
 def _unlabeled_text(doc: dict[str, Any]) -> list[str]:
     u = doc.get("miou_unlabeled")
     if not u:
@@ -1577,6 +1639,7 @@ def markdown(doc: dict[str, Any]) -> str:
         f"lambda {p['lambda']}; theta {p['theta_rule']}, global theta "
         f"{p.get('theta_global', p['theta'])}; {p.get('steps', '?')} steps per "
         f"model, student batches {_mixing_text(p.get('student_labeled_fraction_per_batch'))}"
+        f", student targets {_targets_text(p.get('student_targets', 'theta'))}"
         f"; teachers calibrated: {p.get('calibrated_teachers')} "
         f"(temperatures {p.get('temperatures')}). "
         f"Wall time of this invocation {doc['total_seconds']} s; sum of stage times "

@@ -27,9 +27,11 @@ from bench.segmentation import (
     represented_classes,
     seed_suffix,
     train_all,
+    write_pl_folder,
 )
 from models.classmap import ClassMap
-from models.dataset import FrameRef
+from models.concordance import concordance
+from models.dataset import FrameRef, WindowDataset
 from models.training import TrainConfig
 from tests.unit.engine_data import make_sequence, tiny_network
 
@@ -157,3 +159,23 @@ def test_unlabeled_frames_line_names_teachers_and_every_seed() -> None:
     (line, blank) = _unlabeled_text({"miou_unlabeled": u})
     assert "teachers 0.4500 / 0.4100 / 0.4400, S_20 0.4300 (0.4200 / 0.4400)" in line
     assert blank == "" and _unlabeled_text({}) == []
+
+
+def test_pseudo_label_folder_cuts_at_theta_and_carries_soft_targets(tmp_path: Path) -> None:
+    seq = make_sequence(tmp_path / "data" / "00", frames=2, points=300)
+    cm = ClassMap.builtin()
+    n = len(np.fromfile(seq / "velodyne" / "000001.bin", dtype=np.float32)) // 4
+    rng = np.random.default_rng(0)
+    probs = rng.dirichlet(np.ones(cm.num_classes), size=(2, n)).astype(np.float32)
+    probs[..., 0] = 0.0  # teachers that never vote for the ignore class
+    probs /= probs.sum(axis=2, keepdims=True)
+    pls = {("00", 1): concordance(probs, lam=0.1, theta=None)}
+    soft = {("00", 1): rng.dirichlet(np.ones(cm.num_classes), size=n).astype(np.float16)}
+    hard = write_pl_folder(tmp_path / "hard", pls, 0.99, cm, {"00": seq})
+    every = write_pl_folder(tmp_path / "soft", pls, 0.0, cm, {"00": seq}, soft)
+    assert hard[0].soft is None and every[0].soft is not None
+    ds = WindowDataset([*hard, *every], tiny_network(), cm)
+    # theta 0.99 drops (nearly) every point of random teachers; theta 0 keeps them all
+    assert (ds[0].labels == 0).mean() > 0.9 and (ds[1].labels != 0).all()
+    assert ds[0].soft is None
+    np.testing.assert_allclose(ds[1].soft, soft[("00", 1)].astype(np.float32), atol=1e-3)

@@ -58,3 +58,10 @@ def test_class_weighting_override_reaches_teachers_and_single_scan_models() -> N
     assert base_config(FULL, 20).class_weighting == "none"
     with pytest.raises(ValueError, match="class_weighting"):  # pydantic names a bad scheme
         base_config(dataclasses.replace(FULL, class_weighting="inverse"), 20)  # type: ignore[arg-type]
+
+
+def test_student_targets_is_one_of_the_recipes() -> None:
+    soft = dataclasses.replace(FULL, **overrides(['student_targets="soft"']))
+    assert soft.student_targets == "soft" and FULL.student_targets == "theta"
+    with pytest.raises(ValueError, match="student_targets 'hot': one of theta, all, soft"):
+        dataclasses.replace(FULL, student_targets="hot")
