@@ -214,8 +214,10 @@ def load_soft_targets(ref: FrameRef, n_points: int, num_classes: int) -> F32 | N
     soft: F32 = np.asarray(raw, dtype=np.float32)
     if not np.isfinite(soft).all() or (soft < 0).any():
         raise DataError(ref.soft, "soft targets must be finite and non-negative")
-    if (np.abs(soft.sum(axis=1) - 1.0) > _SOFT_SUM_TOL).any():
-        raise DataError(ref.soft, "each point's soft targets must sum to 1")
+    total = soft.sum(axis=1)
+    # a zero row is a point no teacher gave a real class (its label is the ignore id)
+    if ((np.abs(total - 1.0) > _SOFT_SUM_TOL) & (total != 0)).any():
+        raise DataError(ref.soft, "each point's soft targets must sum to 1 (or 0 if ignored)")
     return soft
 
 

@@ -231,6 +231,10 @@ def test_soft_targets_train_in_place_of_the_labels_and_bad_files_are_named(
     np.save(uniform, rows)
     other = train(cfg, [FrameRef(seq, 1, soft=uniform), FrameRef(seq, 2)], CM)
     assert other.metrics["loss"] != pytest.approx(plain.metrics["loss"], rel=1e-3)
+    # a zero row (a point no teacher gave a real class, so ignored) is a valid file
+    zero = tmp_path / "zero.npy"
+    np.save(zero, np.where(np.arange(n)[:, None] == 0, 0.0, rows).astype(np.float16))
+    assert (WindowDataset([FrameRef(seq, 1, soft=zero)], tiny_network(), CM)[0].soft[0] == 0).all()
     for name, arr, why in (
         ("short.npy", rows[:-1], "shape"),
         ("negative.npy", -rows, "non-negative"),
