@@ -123,7 +123,7 @@ def probe(
     theta = choose_theta(curve, scale.target_precision)
     labeled = label_frames(conc, split.unlabeled)
     roots = {s.name: s.root for s in ctx["train"]}
-    versions = ",".join(Predictor(ckpts[t.name]).version[:12] for t in teachers)
+    versions = ",".join(t.version[:12] for t in conc)
     base = single_scan_config(base_config(scale, cm.num_classes), scale)
     jobs = []
     for recipe in RECIPES:
