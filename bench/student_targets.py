@@ -40,16 +40,15 @@ from bench.segmentation import (
     single_scan_config,
     train_all,
     with_steps,
+    write_pl_folder,
 )
 from models.classmap import ClassMap
-from models.concordance import PseudoLabels, apply_threshold
+from models.concordance import PseudoLabels
 from models.dataset import FrameRef
 from models.inference import (
     Predictor,
-    PseudoLabelPaths,
     combine,
     soft_targets,
-    write_pseudo_labels,
 )
 from models.sequence import Sequence
 
@@ -83,23 +82,9 @@ def write_recipe(
     cm: ClassMap,
 ) -> list[FrameRef]:
     """The pseudo-labeled frames of one recipe, written under ``out``."""
-    refs = []
-    for (name, i), (pl, soft) in sorted(labeled.items()):
-        seq = Sequence(roots[name])
-        fname = seq.frame_names[i]
-        kept = apply_threshold(pl, theta if recipe == "theta" else 0.0, num_classes=cm.num_classes)
-        write_pseudo_labels(out, name, fname, kept, cm, soft if recipe == "soft" else None)
-        p = PseudoLabelPaths.of(out, name, fname)
-        refs.append(
-            FrameRef(
-                seq.root,
-                i,
-                labels=p.labels,
-                confidence=p.confidence,
-                soft=p.soft if recipe == "soft" else None,
-            )
-        )
-    return refs
+    pls = {k: pl for k, (pl, _) in labeled.items()}
+    soft = {k: q for k, (_, q) in labeled.items()} if recipe == "soft" else None
+    return write_pl_folder(out, pls, theta if recipe == "theta" else 0.0, cm, roots, soft)
 
 
 def probe(
