@@ -570,10 +570,7 @@ def main() -> None:
     if args.probe != "learning-curve" and (args.model_seed or args.drives):
         ap.error("--model-seed and --drives apply to learning-curve only")
     torch.set_num_threads(1)
-    try:
-        scale = dataclasses.replace(FULL, **over, steps=args.steps, seed=args.world_seed)
-    except ValueError as exc:
-        ap.error(f"--set: {exc}")
+    scale = dataclasses.replace(FULL, **over, steps=args.steps, seed=args.world_seed)
     work = args.work / f"world-{args.world_seed}-steps-{args.steps}"
     if args.tag:
         work = work.with_name(f"{work.name}-{args.tag}")

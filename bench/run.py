@@ -37,6 +37,10 @@ def overrides(pairs: list[str]) -> dict[str, Any]:
             out[key] = ast.literal_eval(text)
         except (ValueError, SyntaxError):
             raise ValueError(f"--set {pair!r}: {text!r} is not a Python literal") from None
+    try:  # Scale checks its own values (e.g. student_targets)
+        dataclasses.replace(FULL, **out)
+    except ValueError as exc:
+        raise ValueError(f"--set: {exc}") from None
     return out
 
 
@@ -66,10 +70,7 @@ def main() -> None:
         ap.error(str(exc))
     scale, results = (QUICK if args.quick else FULL), RESULTS
     if args.experiment:
-        try:
-            scale = dataclasses.replace(FULL, name=args.experiment, **over)
-        except ValueError as exc:
-            ap.error(f"--set: {exc}")
+        scale = dataclasses.replace(FULL, name=args.experiment, **over)
         results = RESULTS / "experiments"
     if args.world_seed != DEFAULT_WORLD_SEED:
         scale = dataclasses.replace(

@@ -65,3 +65,5 @@ def test_student_targets_is_one_of_the_recipes() -> None:
     assert soft.student_targets == "soft" and FULL.student_targets == "theta"
     with pytest.raises(ValueError, match="student_targets 'hot': one of theta, all, soft"):
         dataclasses.replace(FULL, student_targets="hot")
+    with pytest.raises(ValueError, match=r"^--set: student_targets 'hot': one of"):
+        overrides(['student_targets="hot"'])
